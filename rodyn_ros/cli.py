@@ -1,0 +1,36 @@
+"""`rodyn`: the umbrella command line. Each subcommand lives in the module that implements it."""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from collections.abc import Sequence
+
+from .config import ConfigError
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from .data import bag2dataset
+    from .data.bag_source import BagError
+    from .data.clip_store import ClipStoreError
+
+    logging.basicConfig(level=os.environ.get('RODYN_LOG_LEVEL', 'WARNING'), format='%(levelname)s %(message)s')
+    parser = argparse.ArgumentParser(prog='rodyn', description='RoDyn world model tools')
+    sub = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
+    commands = {
+        'bag2dataset': (bag2dataset.build_parser, bag2dataset.run,
+                        'convert rosbag2 / mcap demos into a clip store'),
+    }
+    for name, (build, _, help_text) in commands.items():
+        build(sub.add_parser(name, help=help_text, description=help_text))
+    args = parser.parse_args(argv)
+    try:
+        return commands[args.command][1](args)
+    except (BagError, ClipStoreError, ConfigError) as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,109 @@
+"""YAML -> nested dataclasses, validated once at the edge: unknown keys and wrong types are errors."""
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+T = TypeVar('T')
+
+
+class ConfigError(ValueError):
+    """A configuration file or override does not fit the expected schema."""
+
+
+def from_dict(cls: type[T], data: dict[str, Any] | None, where: str = '') -> T:
+    """Build dataclass `cls` from a mapping; nested dataclass fields are built recursively."""
+    data = {} if data is None else data
+    if not isinstance(data, dict):
+        raise ConfigError(f'{where or cls.__name__}: expected a mapping, got {type(data).__name__}')
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f'{where or cls.__name__}: unknown key(s) {unknown}; known: {sorted(fields)}')
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for name, value in data.items():
+        kwargs[name] = _coerce(hints[name], value, f'{where}.{name}' if where else name)
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f'{where or cls.__name__}: {exc}') from exc
+
+
+def _coerce(hint: Any, value: Any, where: str) -> Any:
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        non_none = [a for a in args if a is not type(None)]
+        errors = []
+        for arg in non_none:
+            try:
+                return _coerce(arg, value, where)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError('; '.join(errors))
+    if dataclasses.is_dataclass(hint):
+        return from_dict(hint, value, where)
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f'{where}: expected a list, got {value!r}')
+        inner = args[0] if args else Any
+        items = [_coerce(inner, v, f'{where}[{i}]') for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f'{where}: expected a mapping, got {value!r}')
+        return dict(value)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f'{where}: expected a number, got {value!r}')
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f'{where}: expected an integer, got {value!r}')
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f'{where}: expected true/false, got {value!r}')
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f'{where}: expected a string, got {value!r}')
+        return value
+    if typing.get_origin(hint) is typing.Literal:
+        if value not in args:
+            raise ConfigError(f'{where}: expected one of {list(args)}, got {value!r}')
+        return value
+    return value
+
+
+def load_yaml(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f'config file {path} does not exist')
+    with path.open() as f:
+        data = yaml.safe_load(f)
+    return data or {}
+
+
+def load_config(cls: type[T], path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> T:
+    """Defaults of `cls`, updated by the YAML at `path`, updated by `overrides` (dotted keys allowed)."""
+    data: dict[str, Any] = load_yaml(path) if path is not None else {}
+    for key, value in (overrides or {}).items():
+        node = data
+        *parents, leaf = key.split('.')
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return from_dict(cls, data, where=str(path) if path else cls.__name__)
+
+
+def to_dict(obj: Any) -> dict[str, Any]:
+    return dataclasses.asdict(obj)

@@ -1,0 +1,643 @@
+"""`rodyn bag2dataset`: recorded demos (rosbag2 mcap/sqlite3, bare .mcap) -> clip store episodes.
+
+Per bag, two passes over the file keep memory bounded by the *output* size:
+  1. index: every message's stamps; small messages (pose, gripper, camera_info) decoded, image layouts
+     checked without touching pixels;
+  2. decode: only the colour/depth/mask frames the resampling kept, cropped and resized on the fly.
+In between, pure functions (`sync.py`) order each stream, split on clock jumps, resample colour to the
+target rate and match depth / pose / gripper / mask by nearest stamp. Every grid slot that does not
+become a frame is counted under the reason it was dropped. Bags convert in parallel processes; the
+store is written only by the parent, one committed episode at a time (see clip_store.py).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from collections import Counter
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from tqdm import tqdm
+
+from msg_adapters import (
+    MessageFormatError,
+    camera_info_to_intrinsics,
+    check_image,
+    compressed_to_numpy,
+    image_to_numpy,
+    joint_value,
+    pose_to_numpy,
+    stamp_to_ns,
+    to_depth_m,
+    to_mask,
+    to_rgb,
+)
+
+from ..config import ConfigError, load_config
+from . import sync
+from .actions import ACTION_DEFINITION, ACTION_NAMES, continuous_quaternions, make_actions
+from .bag_source import BagError, BagSource, MissingTopicError, RawMessage
+from .clip_store import ClipStore, ClipStoreError
+from .resize import resize_depth, resize_mask, resize_rgb
+
+log = logging.getLogger(__name__)
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'bag2dataset.yaml'
+IMAGE_ROLES = ('color', 'depth', 'robot_mask', 'object_mask')
+REQUIRED_ROLES = ('color', 'depth', 'camera_info', 'ee_pose', 'gripper')
+
+
+# -- configuration ---------------------------------------------------------------------------------------
+@dataclass
+class TopicMap:
+    color: str = '/camera/camera/color/image_raw'
+    depth: str = '/camera/camera/aligned_depth_to_color/image_raw'
+    camera_info: str = '/camera/camera/color/camera_info'
+    ee_pose: str = '/end_effector_pose'
+    gripper: str = '/joint_states_host'
+    robot_mask: str | None = '/rodyn/robot_mask'
+    object_mask: str | None = None
+
+
+@dataclass
+class SyncConfig:
+    stamp_source: Literal['header', 'receive'] = 'header'
+    receive_time_fallback: bool = True
+    depth_tolerance_s: float = 0.02
+    state_tolerance_s: float = 0.03
+    mask_tolerance_s: float = 0.02
+    clock_jump_s: float = 1.0
+
+
+@dataclass
+class Bag2DatasetConfig:
+    topics: TopicMap = field(default_factory=TopicMap)
+    gripper_joint: str = 'gripper'
+    gripper_field: Literal['position', 'velocity', 'effort'] = 'position'
+    depth_scale_m: float = 0.001
+    sync: SyncConfig = field(default_factory=SyncConfig)
+    rate_hz: float = 10.0
+    resolution: list[int] = field(default_factory=lambda: [64, 64])
+    depth_min_valid_fraction: float = 0.5
+    split_gap_s: float | None = 1.0
+    min_episode_frames: int = 10
+    drop_all_invalid_depth: bool = True
+    chunk_frames: int = 16
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        if len(self.resolution) != 2 or min(self.resolution) < 8:
+            raise ValueError(f'resolution must be [width, height] with both >= 8, got {self.resolution}')
+        if self.rate_hz <= 0:
+            raise ValueError(f'rate_hz must be > 0, got {self.rate_hz}')
+        if self.min_episode_frames < 1 or self.workers < 1 or self.chunk_frames < 1:
+            raise ValueError('min_episode_frames, workers and chunk_frames must be >= 1')
+        if not 0.0 < self.depth_min_valid_fraction <= 1.0:
+            raise ValueError(f'depth_min_valid_fraction must be in (0, 1], got {self.depth_min_valid_fraction}')
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return int(self.resolution[0]), int(self.resolution[1])
+
+
+# -- report ----------------------------------------------------------------------------------------------
+@dataclass
+class BagReport:
+    source: str
+    storage: str = ''
+    topics: dict[str, str] = field(default_factory=dict)
+    messages_read: dict[str, int] = field(default_factory=dict)
+    malformed: dict[str, dict[str, int]] = field(default_factory=dict)
+    duplicates: dict[str, int] = field(default_factory=dict)
+    out_of_order: dict[str, int] = field(default_factory=dict)
+    receive_time_fallback: dict[str, int] = field(default_factory=dict)
+    clock_jumps: int = 0
+    grid_slots: int = 0
+    frames_kept: int = 0
+    frames_dropped: dict[str, int] = field(default_factory=dict)
+    episodes: int = 0
+    notes: list[str] = field(default_factory=list)
+    damage: str | None = None
+    lost_messages: dict[str, int] = field(default_factory=dict)
+    error: str | None = None
+
+    def drop(self, reason: str, n: int = 1) -> None:
+        if n:
+            self.frames_dropped[reason] = self.frames_dropped.get(reason, 0) + int(n)
+
+    def summary(self) -> str:
+        lines = [f'{self.source} [{self.storage}]']
+        if self.error:
+            lines.append(f'  ERROR: {self.error}')
+        if self.damage:
+            lost = ', '.join(f'{t}: {n}' for t, n in self.lost_messages.items()) or 'count unknown'
+            lines.append(f'  DAMAGED: {self.damage}; messages lost: {lost}')
+        for topic, n in self.messages_read.items():
+            extra = []
+            for label, table in (('malformed', None), ('duplicate', self.duplicates),
+                                 ('out-of-order', self.out_of_order), ('receive-time', self.receive_time_fallback)):
+                count = sum(self.malformed.get(topic, {}).values()) if table is None else table.get(topic, 0)
+                if count:
+                    extra.append(f'{count} {label}')
+            lines.append(f'  read {n:7d}  {topic}' + (f'  ({", ".join(extra)})' if extra else ''))
+        for topic, reasons in self.malformed.items():
+            for reason, n in reasons.items():
+                lines.append(f'    malformed {topic}: {n} x {reason}')
+        if self.clock_jumps:
+            lines.append(f'  clock jumps: {self.clock_jumps} (split into separate episodes)')
+        lines.append(f'  frames: {self.grid_slots} slots at the target rate -> kept {self.frames_kept} '
+                     f'in {self.episodes} episode(s)')
+        for reason, n in sorted(self.frames_dropped.items(), key=lambda kv: -kv[1]):
+            lines.append(f'    dropped {n:6d}  {reason}')
+        lines.extend(f'  note: {n}' for n in self.notes)
+        return '\n'.join(lines)
+
+
+@dataclass
+class EpisodeData:
+    arrays: dict[str, np.ndarray]
+    info: dict[str, Any]
+
+
+@dataclass
+class BagResult:
+    report: BagReport
+    episodes: list[EpisodeData]
+
+
+# -- pass 1: index ---------------------------------------------------------------------------------------
+@dataclass
+class Stream:
+    """One role's messages in receive order: stamps plus whatever pass 1 decoded."""
+
+    topic: str
+    msgtype: str
+    stamp: list[int] = field(default_factory=list)
+    recv: list[int] = field(default_factory=list)
+    ordinal: list[int] = field(default_factory=list)     # position among the topic's messages
+    value: list[Any] = field(default_factory=list)
+    malformed: Counter = field(default_factory=Counter)
+    fallback: int = 0
+    read: int = 0
+
+
+def _header_stamp(msg: Any) -> int:
+    header = getattr(msg, 'header', None)
+    return stamp_to_ns(header.stamp) if header is not None else 0
+
+
+def _resolve_topics(src: BagSource, cfg: Bag2DatasetConfig, report: BagReport) -> dict[str, str]:
+    wanted = {k: v for k, v in asdict(cfg.topics).items() if v}
+    roles: dict[str, str] = {}
+    for role, topic in wanted.items():
+        candidates = [topic]
+        if role == 'color':
+            candidates.append(topic.rstrip('/') + '/compressed')
+        if role == 'depth':
+            candidates.append(topic.rstrip('/') + '/compressedDepth')
+        found = next((t for t in candidates if t in src.topics), None)
+        if found is None:
+            if role in REQUIRED_ROLES:
+                raise MissingTopicError(role, topic, src.topics)
+            report.notes.append(f'no {role} topic {topic!r}: {role} marked absent')
+            continue
+        if found != topic:
+            report.notes.append(f'{role}: {topic!r} not recorded, using {found!r}')
+        roles[role] = found
+    return roles
+
+
+def _index_value(role: str, msg: Any, cfg: Bag2DatasetConfig) -> Any:
+    """Pass-1 decode: the full value for small messages, a layout check for images."""
+    if role in IMAGE_ROLES:
+        if hasattr(msg, 'encoding'):
+            enc, h, w, _ = check_image(msg)
+            allowed = {'color': ('rgb8', 'bgr8', 'rgba8', 'bgra8', 'mono8'), 'depth': ('16UC1', 'mono16', '32FC1')}
+            allowed_enc = allowed.get(role, ('mono8', '8UC1'))
+            if msg.encoding not in allowed_enc:
+                raise MessageFormatError('encoding', f'{msg.encoding!r} is not usable as {role}; expected one of '
+                                         f'{", ".join(allowed_enc)}')
+            return (w, h)
+        return None   # CompressedImage: size known after decoding in pass 2
+    if role == 'camera_info':
+        return camera_info_to_intrinsics(msg)
+    if role == 'ee_pose':
+        pos, quat = pose_to_numpy(msg)
+        return np.concatenate([pos, quat])
+    if role == 'gripper':
+        return joint_value(msg, cfg.gripper_joint, cfg.gripper_field)
+    raise AssertionError(role)
+
+
+def _index(src: BagSource, roles: dict[str, str], cfg: Bag2DatasetConfig) -> dict[str, Stream]:
+    by_topic: dict[str, list[str]] = {}
+    for role, topic in roles.items():
+        by_topic.setdefault(topic, []).append(role)
+    streams = {role: Stream(topic, src.topics[topic]) for role, topic in roles.items()}
+    ordinal: Counter = Counter()
+    for raw in src.messages(list(by_topic)):
+        n = ordinal[raw.topic]
+        ordinal[raw.topic] += 1
+        for role in by_topic[raw.topic]:
+            _index_one(streams[role], role, raw, n, src, cfg)
+    return streams
+
+
+def _index_one(stream: Stream, role: str, raw: RawMessage, n: int, src: BagSource, cfg: Bag2DatasetConfig) -> None:
+    stream.read += 1
+    try:
+        msg = src.deserialize(raw)
+        value = _index_value(role, msg, cfg)
+    except MessageFormatError as exc:
+        stream.malformed[str(exc)] += 1
+        return
+    except Exception as exc:  # noqa: BLE001 - a CDR payload that does not deserialize is malformed data
+        stream.malformed[f'does not deserialize as {raw.msgtype}: {type(exc).__name__}'] += 1
+        return
+    stamp = raw.recv_ns if cfg.sync.stamp_source == 'receive' else _header_stamp(msg)
+    if stamp == 0:
+        if not cfg.sync.receive_time_fallback:
+            stream.malformed['header stamp is zero (receive_time_fallback is off)'] += 1
+            return
+        stamp = raw.recv_ns
+        stream.fallback += 1
+    stream.stamp.append(stamp)
+    stream.recv.append(raw.recv_ns)
+    stream.ordinal.append(n)
+    stream.value.append(value)
+
+
+# -- between the passes: sync plan -----------------------------------------------------------------------
+@dataclass
+class Sorted:
+    """A stream restricted to one clock segment, in stamp order with unique stamps."""
+
+    stamp: np.ndarray
+    ordinal: np.ndarray
+    value: list[Any]
+
+
+def _segment(stream: Stream, lo: int, hi: int, report: BagReport) -> Sorted:
+    recv = np.asarray(stream.recv, dtype=np.int64)
+    sel = np.nonzero((recv >= lo) & (recv < hi))[0]
+    stamps = np.asarray(stream.stamp, dtype=np.int64)[sel]
+    order = sync.order_by_stamp(stamps)
+    report.duplicates[stream.topic] = report.duplicates.get(stream.topic, 0) + order.duplicates
+    report.out_of_order[stream.topic] = report.out_of_order.get(stream.topic, 0) + order.out_of_order
+    keep = sel[order.index]
+    return Sorted(stamps[order.index], np.asarray(stream.ordinal, dtype=np.int64)[keep],
+                  [stream.value[i] for i in keep])
+
+
+@dataclass
+class PlannedFrame:
+    stamp: int
+    color: int                 # ordinal of the colour message
+    depth: int
+    pose: np.ndarray
+    gripper: float
+    masks: dict[str, int]      # role -> ordinal, only where matched
+    segment: int
+
+
+def _plan(streams: dict[str, Stream], cfg: Bag2DatasetConfig, report: BagReport) -> list[PlannedFrame]:
+    s = cfg.sync
+    color = streams['color']
+    jumps = sync.clock_jumps(np.asarray(color.stamp, np.int64), int(s.clock_jump_s * sync.NS))
+    report.clock_jumps = int(jumps.size)
+    recv = np.asarray(color.recv, np.int64)
+    bounds = [np.iinfo(np.int64).min, *recv[jumps].tolist(), np.iinfo(np.int64).max]
+    frames: list[PlannedFrame] = []
+    for seg in range(len(bounds) - 1):
+        lo, hi = bounds[seg], bounds[seg + 1]
+        part = {role: _segment(st, lo, hi, report) for role, st in streams.items() if role != 'camera_info'}
+        c = part['color']
+        res = sync.resample(c.stamp, cfg.rate_hz)
+        report.grid_slots += int(res.index.size + res.empty_slots + res.repeats)
+        report.drop('no colour frame near the grid time', res.empty_slots)
+        report.drop('colour stream slower than rate_hz (frame already used)', res.repeats)
+        t = c.stamp[res.index]
+        match = {
+            'depth': sync.nearest(part['depth'].stamp, t, int(s.depth_tolerance_s * sync.NS)),
+            'ee_pose': sync.nearest(part['ee_pose'].stamp, t, int(s.state_tolerance_s * sync.NS)),
+            'gripper': sync.nearest(part['gripper'].stamp, t, int(s.state_tolerance_s * sync.NS)),
+        }
+        masks = {role: sync.nearest(part[role].stamp, t, int(s.mask_tolerance_s * sync.NS))
+                 for role in ('robot_mask', 'object_mask') if role in part}
+        for k, ci in enumerate(res.index):
+            missing = [r for r, m in match.items() if m[k] < 0]
+            if missing:
+                tol = s.depth_tolerance_s if missing[0] == 'depth' else s.state_tolerance_s
+                report.drop(f'no {missing[0]} within {tol * 1e3:.0f} ms')
+                continue
+            frames.append(PlannedFrame(
+                stamp=int(t[k]), color=int(c.ordinal[ci]), depth=int(part['depth'].ordinal[match['depth'][k]]),
+                pose=part['ee_pose'].value[match['ee_pose'][k]], gripper=part['gripper'].value[match['gripper'][k]],
+                masks={r: int(part[r].ordinal[m[k]]) for r, m in masks.items() if m[k] >= 0}, segment=seg))
+    return frames
+
+
+# -- pass 2: decode the kept frames ----------------------------------------------------------------------
+def _decode_image(role: str, msg: Any, cfg: Bag2DatasetConfig) -> tuple[np.ndarray, tuple[int, int]]:
+    """(resized array, source (width, height)) for one image role."""
+    if hasattr(msg, 'encoding'):
+        arr, enc = image_to_numpy(msg), str(msg.encoding)
+    else:
+        arr, enc = compressed_to_numpy(msg)
+    src_size = (arr.shape[1], arr.shape[0])
+    if role == 'color':
+        return resize_rgb(to_rgb(arr, enc), cfg.size), src_size
+    if role == 'depth':
+        depth = to_depth_m(arr, enc, cfg.depth_scale_m)
+        return resize_depth(depth, cfg.size, cfg.depth_min_valid_fraction), src_size
+    return resize_mask(to_mask(arr, enc), cfg.size), src_size
+
+
+def _decode(src: BagSource, streams: dict[str, Stream], frames: list[PlannedFrame], cfg: Bag2DatasetConfig
+            ) -> dict[str, dict[int, tuple[np.ndarray, tuple[int, int]] | str]]:
+    wanted: dict[str, set[int]] = {'color': {f.color for f in frames}, 'depth': {f.depth for f in frames}}
+    for role in ('robot_mask', 'object_mask'):
+        wanted[role] = {f.masks[role] for f in frames if role in f.masks}
+    topic_roles: dict[str, list[str]] = {}
+    for role, ords in wanted.items():
+        if ords:
+            topic_roles.setdefault(streams[role].topic, []).append(role)
+    out: dict[str, dict[int, Any]] = {role: {} for role in wanted}
+    ordinal: Counter = Counter()
+    for raw in src.messages(list(topic_roles)):
+        n = ordinal[raw.topic]
+        ordinal[raw.topic] += 1
+        for role in topic_roles[raw.topic]:
+            if n in wanted[role]:
+                try:
+                    out[role][n] = _decode_image(role, src.deserialize(raw), cfg)
+                except Exception as exc:  # noqa: BLE001 - undecodable payloads become a counted drop
+                    out[role][n] = f'{type(exc).__name__}: {exc}'
+    return out
+
+
+def _intrinsics_for(infos: Sorted, stamp: int, size: tuple[int, int]):
+    """The latest camera_info at or before `stamp` with the frame's source size (else the first after)."""
+    best = None
+    for s, intr in zip(infos.stamp, infos.value):
+        if (intr.width, intr.height) != size:
+            continue
+        if s <= stamp or best is None:
+            best = intr
+        if s > stamp:
+            break
+    return best
+
+
+def _assemble(frames: list[PlannedFrame], decoded: dict, streams: dict[str, Stream], cfg: Bag2DatasetConfig,
+              report: BagReport, source: Path) -> list[EpisodeData]:
+    infos = _segment(streams['camera_info'], np.iinfo(np.int64).min, np.iinfo(np.int64).max, BagReport(''))
+    rows: list[dict[str, Any]] = []
+    for f in frames:
+        color, depth = decoded['color'].get(f.color), decoded['depth'].get(f.depth)
+        if isinstance(color, str) or color is None:
+            report.drop('colour frame does not decode')
+            continue
+        if isinstance(depth, str) or depth is None:
+            report.drop('depth frame does not decode')
+            continue
+        (rgb, csize), (dep, dsize) = color, depth
+        if csize != dsize:
+            report.drop(f'depth {dsize[0]}x{dsize[1]} is not aligned to colour {csize[0]}x{csize[1]}')
+            continue
+        intr = _intrinsics_for(infos, f.stamp, csize)
+        if intr is None:
+            report.drop(f'no camera_info for {csize[0]}x{csize[1]}')
+            continue
+        if cfg.drop_all_invalid_depth and not np.isfinite(dep).any():
+            report.drop('depth all invalid')
+            continue
+        row = {'stamp': f.stamp, 'rgb': rgb, 'depth': dep, 'pose': f.pose, 'gripper': f.gripper,
+               'intr': intr.center_crop_resize(*cfg.size), 'segment': f.segment}
+        for role in ('robot_mask', 'object_mask'):
+            m = decoded[role].get(f.masks.get(role, -1)) if role in f.masks else None
+            row[role] = m[0] if isinstance(m, tuple) and m[1] == csize else None
+        rows.append(row)
+    if frames and not rows and report.frames_dropped.get('depth all invalid'):
+        raise BagError(f'{source}: depth is invalid (no data) in every frame: check the depth topic, its '
+                       f'encoding and depth_scale_m')
+    episodes = []
+    gap = None if cfg.split_gap_s is None else int(cfg.split_gap_s * sync.NS)
+    segments = sorted({r['segment'] for r in rows})
+    n_index = 0
+    for seg in segments:
+        seg_rows = [r for r in rows if r['segment'] == seg]
+        for a, b in sync.split_on_gaps(np.array([r['stamp'] for r in seg_rows], np.int64), gap):
+            ep_rows = seg_rows[a:b]
+            if len(ep_rows) < cfg.min_episode_frames:
+                report.drop(f'episode shorter than min_episode_frames={cfg.min_episode_frames}', len(ep_rows))
+                continue
+            episodes.append(_episode(ep_rows, cfg, report, source, n_index))
+            n_index += 1
+    report.frames_kept = sum(e.arrays['timestamp'].size for e in episodes)
+    report.episodes = len(episodes)
+    return episodes
+
+
+def _episode(rows: list[dict[str, Any]], cfg: Bag2DatasetConfig, report: BagReport, source: Path, n: int
+             ) -> EpisodeData:
+    w, h = cfg.size
+    pose = np.stack([r['pose'] for r in rows]).astype(np.float64)
+    pose[:, 3:] = continuous_quaternions(pose[:, 3:])
+    gripper = np.array([r['gripper'] for r in rows], np.float32)
+    arrays = {
+        'rgb': np.stack([r['rgb'] for r in rows]),
+        'depth': np.stack([r['depth'] for r in rows]).astype(np.float32),
+        'ee_pose': pose.astype(np.float32),
+        'gripper': gripper,
+        'action': make_actions(pose.astype(np.float32), gripper),
+        'timestamp': np.array([r['stamp'] for r in rows], np.int64),
+        'intrinsics': np.stack([r['intr'].as_array() for r in rows]),
+    }
+    for role in ('robot_mask', 'object_mask'):
+        valid = np.array([r[role] is not None for r in rows], bool)
+        arrays[role] = np.stack([r[role] if r[role] is not None else np.zeros((h, w), np.uint8) for r in rows])
+        arrays[f'{role}_valid'] = valid
+    intr = rows[0]['intr']
+    info = {
+        'uid': f'{source.resolve()}#{n}',
+        'source': str(source.resolve()),
+        'source_kind': 'rosbag2',
+        'storage': report.storage,
+        'topics': report.topics,
+        'message_counts': report.messages_read,
+        'distortion_model': intr.distortion_model,
+        'distortion': list(intr.d),
+        'start_ns': int(arrays['timestamp'][0]),
+        'end_ns': int(arrays['timestamp'][-1]),
+    }
+    return EpisodeData(arrays, info)
+
+
+# -- one bag ---------------------------------------------------------------------------------------------
+def convert_bag(path: str | Path, cfg: Bag2DatasetConfig) -> BagResult:
+    """Convert one bag in memory (episodes at the target resolution) with its report; raises BagError."""
+    path = Path(path)
+    report = BagReport(source=str(path))
+    with BagSource(path) as src:
+        report.storage = src.storage
+        roles = _resolve_topics(src, cfg, report)
+        report.topics = roles
+        streams = _index(src, roles, cfg)
+        for st in streams.values():
+            report.messages_read[st.topic] = st.read
+            if st.malformed:
+                report.malformed[st.topic] = dict(st.malformed)
+            if st.fallback:
+                report.receive_time_fallback[st.topic] = st.fallback
+        for role in REQUIRED_ROLES:
+            if not streams[role].stamp:
+                raise BagError(f'{path}: no usable {role} message on {roles[role]!r} '
+                               f'({streams[role].read} read, {sum(streams[role].malformed.values())} malformed)')
+        frames = _plan(streams, cfg, report)
+        decoded = _decode(src, streams, frames, cfg)
+        report.damage = src.status.damage
+        report.lost_messages = dict(src.status.lost)
+        episodes = _assemble(frames, decoded, streams, cfg, report, path)
+    for ep in episodes:
+        ep.info['report'] = asdict(report)
+    return BagResult(report, episodes)
+
+
+def _convert_safe(path: str, cfg: Bag2DatasetConfig) -> BagResult:
+    """Worker entry: a bag that cannot be converted becomes a report with `error`, never a crash."""
+    try:
+        return convert_bag(path, cfg)
+    except (BagError, ClipStoreError, MessageFormatError, OSError) as exc:
+        return BagResult(BagReport(source=str(path), error=str(exc)), [])
+
+
+# -- many bags into one store ----------------------------------------------------------------------------
+def fingerprint(path: Path) -> str:
+    """Identifies a bag's content cheaply: resolved path + total size + newest mtime of its files."""
+    files = [path] if path.is_file() else sorted(p for p in path.iterdir() if p.is_file())
+    size = sum(f.stat().st_size for f in files)
+    mtime = max((f.stat().st_mtime_ns for f in files), default=0)
+    return f'{path.resolve()}:{size}:{mtime}'
+
+
+def convert(bags: Sequence[str | Path], out: str | Path, cfg: Bag2DatasetConfig, progress: bool = True,
+            allow_duplicates: bool = False) -> list[BagReport]:
+    """Convert `bags` into the store at `out` (created or appended); returns one report per bag."""
+    bags = [Path(b) for b in bags]
+    for b in bags:
+        if not b.exists():
+            raise BagError(f'{b}: no such bag')
+    store = ClipStore.open_or_create(out, resolution=cfg.size, rate_hz=cfg.rate_hz, action_names=ACTION_NAMES,
+                                     action_definition=ACTION_DEFINITION, chunk_frames=cfg.chunk_frames,
+                                     attrs={'converter': 'bag2dataset'})
+    present = Counter((e.get('fingerprint'), e.get('bag_episodes')) for e in store.episodes)
+    complete = {fp for (fp, total), n in present.items() if fp and n == total}
+    reports: list[BagReport] = []
+    todo = []
+    for b in bags:
+        if not allow_duplicates and fingerprint(b) in complete:
+            r = BagReport(source=str(b))
+            r.notes.append('already in the store (same path, size and mtime): skipped')
+            reports.append(r)
+        else:
+            todo.append(b)
+    workers = min(cfg.workers, len(todo)) or 1
+    bar = tqdm(total=len(todo), desc='bags', unit='bag', disable=not progress)
+    try:
+        if workers == 1:
+            results = (_convert_safe(str(b), cfg) for b in todo)
+            _commit_all(store, todo, results, reports, bar)
+        else:
+            with ProcessPoolExecutor(workers, mp_context=get_context('spawn')) as pool:
+                results = pool.map(_convert_safe, [str(b) for b in todo], [cfg] * len(todo))
+                _commit_all(store, todo, results, reports, bar)
+    finally:
+        bar.close()
+    return reports
+
+
+def _commit_all(store: ClipStore, todo: list[Path], results, reports: list[BagReport], bar: tqdm) -> None:
+    for bag, result in zip(todo, results):
+        fp = fingerprint(bag)
+        # An interrupted earlier run may have committed the first episodes of this bag: skip those.
+        have = {e.get('bag_episode') for e in store.episodes if e.get('fingerprint') == fp}
+        for n, ep in enumerate(result.episodes):
+            if n not in have:
+                info = {**ep.info, 'fingerprint': fp, 'bag_episode': n, 'bag_episodes': len(result.episodes)}
+                store.append_episode(ep.arrays, info)
+        reports.append(result.report)
+        bar.set_postfix(frames=store.n_frames, episodes=store.n_episodes)
+        bar.update(1)
+
+
+# -- command line ----------------------------------------------------------------------------------------
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = parser or argparse.ArgumentParser(prog='bag2dataset', description=__doc__.split('\n')[0])
+    p.add_argument('bags', nargs='+', help='rosbag2 folders (mcap or sqlite3) or .mcap files; one bag = one '
+                   'episode unless it has time gaps or clock jumps')
+    p.add_argument('-o', '--out', required=True, help='clip store (.zarr folder); created, or appended to')
+    p.add_argument('--config', default=str(DEFAULT_CONFIG), help='YAML config (default: %(default)s)')
+    p.add_argument('--resolution', type=int, nargs='+', metavar='N',
+                   help='target size: N (square) or W H; overrides the config')
+    p.add_argument('--rate', type=float, help='resampling rate in Hz; overrides the config')
+    p.add_argument('--workers', type=int, help='parallel processes; overrides the config')
+    p.add_argument('--allow-duplicates', action='store_true', help='convert bags already in the store again')
+    p.add_argument('--report-json', help='also write the per-bag reports to this JSON file')
+    p.add_argument('--no-progress', action='store_true', help='no progress bar')
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    overrides: dict[str, Any] = {}
+    if args.resolution:
+        if len(args.resolution) not in (1, 2):
+            raise ConfigError('--resolution takes N or W H')
+        overrides['resolution'] = list(args.resolution) * (2 if len(args.resolution) == 1 else 1)
+    if args.rate is not None:
+        overrides['rate_hz'] = args.rate
+    if args.workers is not None:
+        overrides['workers'] = args.workers
+    cfg = load_config(Bag2DatasetConfig, args.config, overrides)
+    try:
+        reports = convert(args.bags, args.out, cfg, progress=not args.no_progress,
+                          allow_duplicates=args.allow_duplicates)
+    except KeyboardInterrupt:
+        store = ClipStore(args.out, mode='r') if Path(args.out).exists() else None
+        kept = f'{store.n_episodes} complete episode(s)' if store else 'nothing'
+        print(f'\ninterrupted: {args.out} holds {kept}; no partial episode was kept. Run the same command '
+              'again to convert the remaining bags.', file=sys.stderr)
+        return 130
+    for r in reports:
+        print(r.summary())
+    failed = [r for r in reports if r.error]
+    store = ClipStore(args.out, mode='r')
+    print(f'{args.out}: {store.n_episodes} episode(s), {store.n_frames} frame(s) at '
+          f'{store.resolution[0]}x{store.resolution[1]}, {store.attrs["rate_hz"]:g} Hz')
+    if args.report_json:
+        Path(args.report_json).write_text(json.dumps([asdict(r) for r in reports], indent=2))
+    if failed:
+        print(f'{len(failed)} bag(s) failed: ' + ', '.join(r.source for r in failed), file=sys.stderr)
+        return 1
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    logging.basicConfig(level=os.environ.get('RODYN_LOG_LEVEL', 'WARNING'), format='%(levelname)s %(message)s')
+    args = build_parser().parse_args(argv)
+    try:
+        return run(args)
+    except (BagError, ClipStoreError, ConfigError) as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())
