@@ -15,6 +15,7 @@ import argparse
 import json
 import logging
 import os
+import signal
 import sys
 from collections import Counter
 from collections.abc import Sequence
@@ -314,33 +315,47 @@ def _plan(streams: dict[str, Stream], cfg: Bag2DatasetConfig, report: BagReport)
     report.clock_jumps = int(jumps.size)
     recv = np.asarray(color.recv, np.int64)
     bounds = [np.iinfo(np.int64).min, *recv[jumps].tolist(), np.iinfo(np.int64).max]
+    gap = None if cfg.split_gap_s is None else int(cfg.split_gap_s * sync.NS)
     frames: list[PlannedFrame] = []
+    run_id = 0
     for seg in range(len(bounds) - 1):
         lo, hi = bounds[seg], bounds[seg + 1]
         part = {role: _segment(st, lo, hi, report) for role, st in streams.items() if role != 'camera_info'}
-        c = part['color']
-        res = sync.resample(c.stamp, cfg.rate_hz)
-        report.grid_slots += int(res.index.size + res.empty_slots + res.repeats)
-        report.drop('no colour frame near the grid time', res.empty_slots)
-        report.drop('colour stream slower than rate_hz (frame already used)', res.repeats)
-        t = c.stamp[res.index]
-        match = {
-            'depth': sync.nearest(part['depth'].stamp, t, int(s.depth_tolerance_s * sync.NS)),
-            'ee_pose': sync.nearest(part['ee_pose'].stamp, t, int(s.state_tolerance_s * sync.NS)),
-            'gripper': sync.nearest(part['gripper'].stamp, t, int(s.state_tolerance_s * sync.NS)),
-        }
-        masks = {role: sync.nearest(part[role].stamp, t, int(s.mask_tolerance_s * sync.NS))
-                 for role in ('robot_mask', 'object_mask') if role in part}
-        for k, ci in enumerate(res.index):
-            missing = [r for r, m in match.items() if m[k] < 0]
-            if missing:
-                tol = s.depth_tolerance_s if missing[0] == 'depth' else s.state_tolerance_s
-                report.drop(f'no {missing[0]} within {tol * 1e3:.0f} ms')
-                continue
-            frames.append(PlannedFrame(
-                stamp=int(t[k]), color=int(c.ordinal[ci]), depth=int(part['depth'].ordinal[match['depth'][k]]),
-                pose=part['ee_pose'].value[match['ee_pose'][k]], gripper=part['gripper'].value[match['gripper'][k]],
-                masks={r: int(part[r].ordinal[m[k]]) for r, m in masks.items() if m[k] >= 0}, segment=seg))
+        # A pause in the recording starts a new episode before resampling, so it never counts as drops.
+        for a, b in sync.split_on_gaps(part['color'].stamp, gap):
+            frames.extend(_plan_run(part, slice(a, b), run_id, cfg, report))
+            run_id += 1
+    return frames
+
+
+def _plan_run(part: dict[str, Sorted], run: slice, run_id: int, cfg: Bag2DatasetConfig, report: BagReport
+              ) -> list[PlannedFrame]:
+    s = cfg.sync
+    c = part['color']
+    res = sync.resample(c.stamp[run], cfg.rate_hz)
+    res = sync.Resampled(res.index + run.start, res.empty_slots, res.repeats)
+    report.grid_slots += int(res.index.size + res.empty_slots + res.repeats)
+    report.drop('no colour frame near the grid time', res.empty_slots)
+    report.drop('colour stream slower than rate_hz (frame already used)', res.repeats)
+    frames: list[PlannedFrame] = []
+    t = c.stamp[res.index]
+    match = {
+        'depth': sync.nearest(part['depth'].stamp, t, int(s.depth_tolerance_s * sync.NS)),
+        'ee_pose': sync.nearest(part['ee_pose'].stamp, t, int(s.state_tolerance_s * sync.NS)),
+        'gripper': sync.nearest(part['gripper'].stamp, t, int(s.state_tolerance_s * sync.NS)),
+    }
+    masks = {role: sync.nearest(part[role].stamp, t, int(s.mask_tolerance_s * sync.NS))
+             for role in ('robot_mask', 'object_mask') if role in part}
+    for k, ci in enumerate(res.index):
+        missing = [r for r, m in match.items() if m[k] < 0]
+        if missing:
+            tol = s.depth_tolerance_s if missing[0] == 'depth' else s.state_tolerance_s
+            report.drop(f'no {missing[0]} within {tol * 1e3:.0f} ms')
+            continue
+        frames.append(PlannedFrame(
+            stamp=int(t[k]), color=int(c.ordinal[ci]), depth=int(part['depth'].ordinal[match['depth'][k]]),
+            pose=part['ee_pose'].value[match['ee_pose'][k]], gripper=part['gripper'].value[match['gripper'][k]],
+            masks={r: int(part[r].ordinal[m[k]]) for r, m in masks.items() if m[k] >= 0}, segment=run_id))
     return frames
 
 
@@ -556,12 +571,20 @@ def convert(bags: Sequence[str | Path], out: str | Path, cfg: Bag2DatasetConfig,
             results = (_convert_safe(str(b), cfg) for b in todo)
             _commit_all(store, todo, results, reports, bar)
         else:
-            with ProcessPoolExecutor(workers, mp_context=get_context('spawn')) as pool:
+            pool = ProcessPoolExecutor(workers, mp_context=get_context('spawn'), initializer=_ignore_sigint)
+            try:
                 results = pool.map(_convert_safe, [str(b) for b in todo], [cfg] * len(todo))
                 _commit_all(store, todo, results, reports, bar)
+            finally:   # on Ctrl-C: queued bags are cancelled; the store only holds committed episodes
+                pool.shutdown(wait=True, cancel_futures=True)
     finally:
         bar.close()
     return reports
+
+
+def _ignore_sigint() -> None:
+    """Workers leave Ctrl-C to the parent, which owns the store and reports what was committed."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _commit_all(store: ClipStore, todo: list[Path], results, reports: list[BagReport], bar: tqdm) -> None:

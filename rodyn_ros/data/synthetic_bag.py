@@ -44,6 +44,8 @@ class SyntheticSpec:
     drop_color: list[int] = field(default_factory=list)       # colour frame indices not written
     malformed_color: list[int] = field(default_factory=list)  # colour frames written with truncated data
     duplicate_color: list[int] = field(default_factory=list)  # colour frames written twice (same stamp)
+    yuv_color: list[int] = field(default_factory=list)        # colour frames labelled with unsupported 'yuv422'
+    color_encoding: str = 'rgb8'          # rgb8 | bgr8
     clock_jump_at_s: float | None = None  # header clocks jump back by `clock_jump_back_s` from here on
     clock_jump_back_s: float = 30.0
     gap_at_s: float | None = None         # no messages at all for `gap_s` from here (a pause in recording)
@@ -149,9 +151,12 @@ def write_synthetic_bag(path: str | Path, spec: SyntheticSpec | None = None) -> 
             if spec.compressed_color:
                 msg = numpy_to_compressed(rgb, 'jpeg', CImage, hdr)
             else:
-                msg = numpy_to_image(rgb, 'rgb8', Image, hdr)
+                bgr = spec.color_encoding == 'bgr8'
+                msg = numpy_to_image(rgb[:, :, ::-1].copy() if bgr else rgb, spec.color_encoding, Image, hdr)
                 if i in spec.malformed_color:
                     msg.data = msg.data[: msg.data.size // 2]
+                if i in spec.yuv_color:
+                    msg.encoding = 'yuv422'
             events.append((recv_ns(t), 'color', msg))
             if i in spec.duplicate_color:
                 events.append((recv_ns(t) + 1000, 'color', msg))

@@ -1,0 +1,220 @@
+"""bag2dataset on real rosbag2 files written by rosbags: content, sync, report counts and every bad input."""
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from msg_adapters import to_depth_m
+from rodyn_ros.config import load_config
+from rodyn_ros.data.bag2dataset import Bag2DatasetConfig, convert, convert_bag, main
+from rodyn_ros.data.bag_source import BagError, MissingTopicError
+from rodyn_ros.data.clip_dataset import ClipDataset
+from rodyn_ros.data.clip_store import ClipStore
+from rodyn_ros.data.resize import resize_depth, resize_mask, resize_rgb
+from rodyn_ros.data.synthetic_bag import TOPICS, Scene, SyntheticSpec, ee_state, intrinsics_for
+
+SMALL = dict(width=160, height=120, duration_s=4.0)
+
+
+def cfg(**kw) -> Bag2DatasetConfig:
+    return load_config(Bag2DatasetConfig, overrides={'workers': 1, **kw})
+
+
+def assert_report_consistent(report):
+    assert report.frames_kept + sum(report.frames_dropped.values()) == report.grid_slots, report.summary()
+
+
+def ground_truth(spec: SyntheticSpec, stamp_ns: int, size=(64, 64)):
+    """What the converter should store for the colour frame with this stamp (no jitter)."""
+    t = (stamp_ns - spec.start_ns) / 1e9
+    scene = Scene(intrinsics_for(spec), spec.seed)
+    pos, _, grip = ee_state(np.array([t]))
+    rgb, depth, mask = scene.render(pos[0], float(grip[0]))
+    return (resize_rgb(rgb, size), resize_depth(to_depth_m(depth, '16UC1'), size), resize_mask((mask > 0).astype(
+        np.uint8), size))
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_clean_bag_content_is_exact(bag_factory, storage):
+    spec = SyntheticSpec(**SMALL, storage=storage, with_mask=True)
+    result = convert_bag(bag_factory(**SMALL, storage=storage, with_mask=True), cfg())
+    r = result.report
+    assert_report_consistent(r)
+    assert r.frames_kept == 40 and r.episodes == 1 and not r.frames_dropped
+    assert r.messages_read[TOPICS['color']] == 120 and r.messages_read[TOPICS['ee_pose']] == 400
+    ep = result.episodes[0].arrays
+    assert ep['rgb'].shape == (40, 64, 64, 3) and ep['depth'].dtype == np.float32
+    assert np.all(np.diff(ep['timestamp']) == 100_000_000)
+    for k in (0, 17, 39):
+        rgb, depth, mask = ground_truth(spec, int(ep['timestamp'][k]))
+        np.testing.assert_array_equal(ep['rgb'][k], rgb)
+        np.testing.assert_allclose(ep['depth'][k], depth, equal_nan=True)
+        np.testing.assert_array_equal(ep['robot_mask'][k], mask)
+    assert ep['robot_mask_valid'].all() and not ep['object_mask_valid'].any()
+    t = (ep['timestamp'] - spec.start_ns) / 1e9
+    pos, quat, grip = ee_state(np.round(t * 100) / 100)   # nearest 100 Hz pose sample
+    np.testing.assert_allclose(ep['ee_pose'][:, :3], pos, atol=1e-6)
+    np.testing.assert_allclose(ep['ee_pose'][:, 3:], quat, atol=1e-6)
+    np.testing.assert_allclose(ep['gripper'], grip, atol=1e-6)
+    np.testing.assert_allclose(ep['action'][:-1, :7], ep['ee_pose'][1:])
+    np.testing.assert_allclose(ep['action'][:-1, 7], ep['gripper'][1:])
+    np.testing.assert_allclose(ep['action'][-1], np.r_[ep['ee_pose'][-1], ep['gripper'][-1]])
+    expect = intrinsics_for(spec).center_crop_resize(64, 64).as_array()
+    np.testing.assert_allclose(ep['intrinsics'], np.tile(expect, (40, 1)))
+
+
+def test_sqlite3_and_mcap_give_identical_episodes(bag_factory):
+    a = convert_bag(bag_factory(**SMALL, storage='mcap'), cfg()).episodes[0].arrays
+    b = convert_bag(bag_factory(**SMALL, storage='sqlite3'), cfg()).episodes[0].arrays
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_bare_mcap_file_and_256_resolution(bag_factory):
+    bag = bag_factory(**SMALL)
+    mcap_file = next(Path(bag).glob('*.mcap'))
+    result = convert_bag(mcap_file, cfg(resolution=[256, 256]))
+    assert result.report.storage == 'mcap'
+    assert result.episodes[0].arrays['rgb'].shape == (40, 256, 256, 3)
+
+
+def test_jitter_dropped_malformed_duplicate_and_bad_encoding_frames(bag_factory):
+    spec = dict(**SMALL, stamp_jitter_ms=4.0, drop_color=list(range(2, 8)), malformed_color=[20, 50],
+                duplicate_color=[33, 34], yuv_color=[61])
+    result = convert_bag(bag_factory(**spec), cfg())
+    r = result.report
+    assert_report_consistent(r)
+    color = TOPICS['color']
+    assert r.messages_read[color] == 120 - 6 + 2
+    reasons = r.malformed[color]
+    assert sum(n for k, n in reasons.items() if 'len(data)' in k) == 2
+    assert sum(n for k, n in reasons.items() if "unsupported encoding 'yuv422'" in k) == 1
+    assert r.duplicates[color] == 2
+    assert r.frames_dropped == {'no colour frame near the grid time': 2}   # grid 0.1 s and 0.2 s
+    ep = result.episodes[0].arrays
+    # with jitter, every kept colour frame still sits with its own depth frame: the rendered arm
+    # (orange in RGB) is exactly where depth is nearer than the table
+    arm_rgb = (ep['rgb'][..., 0] > 200) & (ep['rgb'][..., 2] < 80)
+    near = ep['depth'] < 0.7
+    agree = (arm_rgb == near).mean()
+    assert agree > 0.97, agree
+
+
+def test_corrupt_tail_keeps_what_precedes_it(bag_factory, tmp_path):
+    src = Path(bag_factory(**SMALL))
+    bag = tmp_path / 'damaged'
+    shutil.copytree(src, bag)
+    mcap = next(bag.glob('*.mcap'))
+    data = mcap.read_bytes()
+    mcap.write_bytes(data[: int(len(data) * 0.7)])
+    result = convert_bag(bag, cfg())
+    r = result.report
+    assert r.damage and 'unreadable from byte' in r.damage
+    assert r.lost_messages[TOPICS['color']] > 0
+    assert 0 < r.frames_kept < 40
+    assert_report_consistent(r)
+    assert 'DAMAGED' in r.summary()
+
+
+def test_garbage_file_is_a_clear_error(tmp_path):
+    bad = tmp_path / 'junk.mcap'
+    bad.write_bytes(b'not an mcap file at all' * 10)
+    with pytest.raises(BagError):
+        convert_bag(bad, cfg())
+
+
+def test_missing_required_topic_names_it_and_lists_present(bag_factory):
+    with pytest.raises(MissingTopicError) as e:
+        convert_bag(bag_factory(**SMALL), cfg(**{'topics.ee_pose': '/a1_ee_pose'}))
+    msg = str(e.value)
+    assert "ee_pose topic '/a1_ee_pose'" in msg and TOPICS['ee_pose'] in msg and 'sensor_msgs/msg/Image' in msg
+
+
+def test_whole_stream_unsupported_encoding_is_an_error(bag_factory):
+    with pytest.raises(BagError, match=r"no usable color message .* 120 malformed"):
+        convert_bag(bag_factory(**SMALL, yuv_color=list(range(120))), cfg())
+
+
+def test_bgr8_and_compressed_colour(bag_factory):
+    ref = convert_bag(bag_factory(**SMALL), cfg()).episodes[0].arrays['rgb']
+    bgr = convert_bag(bag_factory(**SMALL, color_encoding='bgr8'), cfg()).episodes[0].arrays['rgb']
+    np.testing.assert_array_equal(bgr, ref)
+    result = convert_bag(bag_factory(**SMALL, compressed_color=True), cfg())
+    assert any('/compressed' in n for n in result.report.notes)
+    jpeg = result.episodes[0].arrays['rgb']
+    assert np.abs(jpeg.astype(int) - ref).mean() < 3
+
+
+def test_clock_jump_splits_episodes(bag_factory):
+    result = convert_bag(bag_factory(**SMALL, clock_jump_at_s=2.0), cfg())
+    r = result.report
+    assert r.clock_jumps == 1 and r.episodes == 2
+    assert [e.arrays['rgb'].shape[0] for e in result.episodes] == [20, 20]
+    for e in result.episodes:
+        assert np.all(np.diff(e.arrays['timestamp']) > 0)
+    assert_report_consistent(r)
+
+
+def test_time_gap_splits_episodes_without_counting_drops(bag_factory):
+    result = convert_bag(bag_factory(**{**SMALL, 'duration_s': 6.0}, gap_at_s=2.0, gap_s=2.0), cfg())
+    r = result.report
+    assert r.episodes == 2 and not r.frames_dropped
+    assert [e.arrays['rgb'].shape[0] for e in result.episodes] == [20, 20]
+    one = convert_bag(bag_factory(**{**SMALL, 'duration_s': 6.0}, gap_at_s=2.0, gap_s=2.0),
+                      cfg(split_gap_s=None, min_episode_frames=1))
+    assert one.report.episodes == 1
+
+
+def test_all_invalid_depth_is_a_clear_error(bag_factory):
+    with pytest.raises(BagError, match='depth is invalid .* in every frame'):
+        convert_bag(bag_factory(**SMALL, invalid_depth=True), cfg())
+
+
+def test_stale_state_is_dropped_and_counted(bag_factory):
+    result = convert_bag(bag_factory(**SMALL), cfg(**{'sync.state_tolerance_s': 0.0}))
+    r = result.report
+    assert_report_consistent(r)
+    # 100 Hz poses coincide with 30 Hz frames only every 100 ms: t = 0, 0.1, 0.2 ... all do
+    assert r.frames_kept == 40
+    result = convert_bag(bag_factory(**SMALL, pose_hz=7.0), cfg())
+    assert result.report.frames_dropped.get('no ee_pose within 30 ms', 0) > 0
+    assert_report_consistent(result.report)
+
+
+def test_store_append_skip_and_parallel_equivalence(bag_factory, tmp_path):
+    a, b = bag_factory(**SMALL), bag_factory(**SMALL, seed=1)
+    out = tmp_path / 'seq.zarr'
+    convert([a], out, cfg(), progress=False)
+    convert([b], out, cfg(), progress=False)
+    again = convert([a], out, cfg(), progress=False)
+    assert 'skipped' in again[0].notes[0]
+    seq = ClipStore(out)
+    assert seq.n_episodes == 2 and seq.n_frames == 80
+    par_out = tmp_path / 'par.zarr'
+    convert([a, b], par_out, dataclasses.replace(cfg(), workers=2), progress=False)
+    par = ClipStore(par_out)
+    for k in seq.keys:
+        np.testing.assert_array_equal(seq.data[k][:], par.data[k][:])
+    assert par.stats['ee_pose']['count'] == 80
+    ds = ClipDataset(out, context_frames=2, future_frames=8, split='all')
+    assert len(ds) == 2 * (40 - 10 + 1)
+    with pytest.raises(Exception, match='resolution'):
+        convert([a], out, cfg(resolution=[32, 32]), progress=False)
+
+
+def test_cli_reports_and_exit_codes(bag_factory, tmp_path, capsys):
+    good = bag_factory(**SMALL)
+    bad = bag_factory(**SMALL, invalid_depth=True)
+    out = tmp_path / 'cli.zarr'
+    code = main([str(good), str(bad), '-o', str(out), '--no-progress', '--workers', '1',
+                 '--report-json', str(tmp_path / 'r.json')])
+    text = capsys.readouterr()
+    assert code == 1 and 'depth is invalid' in text.out and '1 bag(s) failed' in text.err
+    assert ClipStore(out).n_episodes == 1 and (tmp_path / 'r.json').is_file()
+    assert main([str(tmp_path / 'nope'), '-o', str(out)]) == 2
+    assert 'no such bag' in capsys.readouterr().err
+    assert main([str(good), '-o', str(out), '--config', str(tmp_path / 'missing.yaml')]) == 2
