@@ -43,6 +43,7 @@ from msg_adapters import (
 )
 
 from ..config import ConfigError, load_config
+from ..paths import config_path
 from . import sync
 from .actions import ACTION_DEFINITION, ACTION_NAMES, continuous_quaternions, make_actions
 from .bag_source import BagError, BagSource, MissingTopicError, RawMessage
@@ -50,7 +51,6 @@ from .clip_store import ClipStore, ClipStoreError
 from .resize import resize_depth, resize_mask, resize_rgb
 
 log = logging.getLogger(__name__)
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / 'config' / 'bag2dataset.yaml'
 IMAGE_ROLES = ('color', 'depth', 'robot_mask', 'object_mask')
 REQUIRED_ROLES = ('color', 'depth', 'camera_info', 'ee_pose', 'gripper')
 
@@ -607,7 +607,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('bags', nargs='+', help='rosbag2 folders (mcap or sqlite3) or .mcap files; one bag = one '
                    'episode unless it has time gaps or clock jumps')
     p.add_argument('-o', '--out', required=True, help='clip store (.zarr folder); created, or appended to')
-    p.add_argument('--config', default=str(DEFAULT_CONFIG), help='YAML config (default: %(default)s)')
+    p.add_argument('--config', help='YAML config (default: the packaged config/bag2dataset.yaml)')
     p.add_argument('--resolution', type=int, nargs='+', metavar='N',
                    help='target size: N (square) or W H; overrides the config')
     p.add_argument('--rate', type=float, help='resampling rate in Hz; overrides the config')
@@ -628,7 +628,7 @@ def run(args: argparse.Namespace) -> int:
         overrides['rate_hz'] = args.rate
     if args.workers is not None:
         overrides['workers'] = args.workers
-    cfg = load_config(Bag2DatasetConfig, args.config, overrides)
+    cfg = load_config(Bag2DatasetConfig, args.config or config_path('bag2dataset.yaml'), overrides)
     try:
         reports = convert(args.bags, args.out, cfg, progress=not args.no_progress,
                           allow_duplicates=args.allow_duplicates)

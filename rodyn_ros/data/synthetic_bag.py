@@ -8,6 +8,7 @@ tests can check how the converter reports each of them. This is not a simulator:
 """
 from __future__ import annotations
 
+import heapq
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -134,62 +135,61 @@ def write_synthetic_bag(path: str | Path, spec: SyntheticSpec | None = None) -> 
     def in_gap(t_s: float) -> bool:
         return spec.gap_at_s is not None and spec.gap_at_s <= t_s < spec.gap_at_s + spec.gap_s
 
-    events: list[tuple[int, str, object]] = []
-    n_frames = int(round(spec.duration_s * spec.fps))
     roi = Roi(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
-    for i in range(n_frames):
-        t = i / spec.fps
-        if in_gap(t):
-            continue
-        jitter = rng.uniform(-1, 1) * spec.stamp_jitter_ms * 1e-3
-        pos, _, grip = ee_state(np.array([t + jitter]))
-        rgb, depth, mask = scene.render(pos[0], float(grip[0]))
-        if spec.invalid_depth:
-            depth[:] = 0
-        hdr = make_header(Header, Time, header_ns(t + jitter), 'camera_color_optical_frame')
-        if i not in spec.drop_color:
-            if spec.compressed_color:
-                msg = numpy_to_compressed(rgb, 'jpeg', CImage, hdr)
-            else:
-                bgr = spec.color_encoding == 'bgr8'
-                msg = numpy_to_image(rgb[:, :, ::-1].copy() if bgr else rgb, spec.color_encoding, Image, hdr)
-                if i in spec.malformed_color:
-                    msg.data = msg.data[: msg.data.size // 2]
-                if i in spec.yuv_color:
-                    msg.encoding = 'yuv422'
-            events.append((recv_ns(t), 'color', msg))
-            if i in spec.duplicate_color:
-                events.append((recv_ns(t) + 1000, 'color', msg))
-        events.append((recv_ns(t) + 1, 'depth', numpy_to_image(depth, '16UC1', Image, hdr)))
-        if spec.with_mask:
-            events.append((recv_ns(t) + 2, 'robot_mask', numpy_to_image(mask, 'mono8', Image, hdr)))
-        if i % max(1, int(spec.fps)) == 0:
-            events.append((recv_ns(t) + 3, 'camera_info', intrinsics_to_camera_info(intr, Info, hdr, roi)))
-    n_pose = int(round(spec.duration_s * spec.pose_hz))
-    tp = np.arange(n_pose) / spec.pose_hz
-    pos, quat, grip = ee_state(tp)
-    for j, t in enumerate(tp):
-        if in_gap(float(t)):
-            continue
-        hdr = make_header(Header, Time, header_ns(float(t)), 'base_link')
-        pose = Pose(position=Point(x=pos[j, 0], y=pos[j, 1], z=pos[j, 2]),
-                    orientation=Quat(x=quat[j, 0], y=quat[j, 1], z=quat[j, 2], w=quat[j, 3]))
-        events.append((recv_ns(float(t)) + 5, 'ee_pose', PoseStamped(header=hdr, pose=pose)))
+
+    def frame_events():   # generated lazily, in receive order: memory stays at one frame
+        for i in range(int(round(spec.duration_s * spec.fps))):
+            t = i / spec.fps
+            if in_gap(t):
+                continue
+            jitter = rng.uniform(-1, 1) * spec.stamp_jitter_ms * 1e-3
+            pos, _, grip = ee_state(np.array([t + jitter]))
+            rgb, depth, mask = scene.render(pos[0], float(grip[0]))
+            if spec.invalid_depth:
+                depth[:] = 0
+            hdr = make_header(Header, Time, header_ns(t + jitter), 'camera_color_optical_frame')
+            if i not in spec.drop_color:
+                if spec.compressed_color:
+                    msg = numpy_to_compressed(rgb, 'jpeg', CImage, hdr)
+                else:
+                    bgr = spec.color_encoding == 'bgr8'
+                    msg = numpy_to_image(rgb[:, :, ::-1].copy() if bgr else rgb, spec.color_encoding, Image, hdr)
+                    if i in spec.malformed_color:
+                        msg.data = msg.data[: msg.data.size // 2]
+                    if i in spec.yuv_color:
+                        msg.encoding = 'yuv422'
+                yield recv_ns(t), 'color', msg
+                if i in spec.duplicate_color:
+                    yield recv_ns(t) + 1000, 'color', msg
+            yield recv_ns(t) + 1, 'depth', numpy_to_image(depth, '16UC1', Image, hdr)
+            if spec.with_mask:
+                yield recv_ns(t) + 2, 'robot_mask', numpy_to_image(mask, 'mono8', Image, hdr)
+            if i % max(1, int(spec.fps)) == 0:
+                yield recv_ns(t) + 3, 'camera_info', intrinsics_to_camera_info(intr, Info, hdr, roi)
+
+    def state_events():
+        tp = np.arange(int(round(spec.duration_s * spec.pose_hz))) / spec.pose_hz
+        pos, quat, grip = ee_state(tp)
         names = [f'arm_joint{k}' for k in range(1, 7)] + ['gripper']
-        js = Joint(header=hdr, name=names, position=np.r_[np.zeros(6), grip[j]].astype(np.float64),
-                   velocity=np.zeros(0), effort=np.zeros(0))
-        events.append((recv_ns(float(t)) + 6, 'gripper', js))
-    events.sort(key=lambda e: e[0])
+        for j, t in enumerate(tp.tolist()):
+            if in_gap(t):
+                continue
+            hdr = make_header(Header, Time, header_ns(t), 'base_link')
+            pose = Pose(position=Point(x=pos[j, 0], y=pos[j, 1], z=pos[j, 2]),
+                        orientation=Quat(x=quat[j, 0], y=quat[j, 1], z=quat[j, 2], w=quat[j, 3]))
+            yield recv_ns(t) + 5, 'ee_pose', PoseStamped(header=hdr, pose=pose)
+            js = Joint(header=hdr, name=names, position=np.r_[np.zeros(6), grip[j]].astype(np.float64),
+                       velocity=np.zeros(0), effort=np.zeros(0))
+            yield recv_ns(t) + 6, 'gripper', js
 
     topic_of = dict(TOPICS)
     if spec.compressed_color:
         topic_of['color'] = TOPICS['color'] + '/compressed'
     types = {'color': CImage if spec.compressed_color else Image, 'depth': Image, 'robot_mask': Image,
              'camera_info': Info, 'ee_pose': PoseStamped, 'gripper': Joint}
+    roles = ['color', 'depth', 'camera_info', 'ee_pose', 'gripper'] + (['robot_mask'] if spec.with_mask else [])
     with Writer(path, version=9, storage_plugin=storage) as writer:
-        conns = {}
-        for role in sorted({e[1] for e in events}):
-            conns[role] = writer.add_connection(topic_of[role], types[role].__msgtype__, typestore=ts)
-        for stamp, role, msg in events:
+        conns = {role: writer.add_connection(topic_of[role], types[role].__msgtype__, typestore=ts) for role in roles}
+        for stamp, role, msg in heapq.merge(frame_events(), state_events(), key=lambda e: e[0]):
             writer.write(conns[role], stamp, ts.serialize_cdr(msg, types[role].__msgtype__))
     return path
