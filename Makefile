@@ -8,15 +8,31 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat setup.py | sha1sum | cut -c1-12)
 DEMO_OUT ?= out/demo
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup system-deps demo test lint bench samples clean
 
-setup: $(STAMP)
+# Offscreen OpenGL for MuJoCo (rodyn sim): EGL on Mesa, OSMesa as the alternative backend.
+APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
+
+setup: system-deps $(STAMP)
+
+system-deps:
+	@missing=$$(for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ]; then SUDO=; elif command -v sudo >/dev/null; then SUDO=sudo; else SUDO=none; fi; \
+	  if [ "$$SUDO" = none ]; then \
+	    echo "warning: cannot apt-get install$$missing (not root): simulator rendering tests will skip"; \
+	  else \
+	    echo "installing system packages:" $$missing; \
+	    $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq \
+	      --no-install-recommends $$missing >/dev/null; \
+	  fi; \
+	fi
 
 $(STAMP): setup.py
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	# torch first and exactly pinned: it resolves to the CPU build on local disk, not a multi-GB CUDA build.
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[ros,test]'
+	$(PY) -m pip install --quiet -e '.[ros,sim,test]'
 	@rm -f $(VENV)/.installed-*
 	@touch $@
 
@@ -32,6 +48,15 @@ demo: setup
 
 bench: setup
 	$(PY) bench/bag2dataset.py
+	$(PY) bench/sim.py
+
+# Regenerates the small sample data shipped in samples/ (see samples/README.md).
+samples: setup
+	rm -rf samples/metaworld_64.zarr samples/metaworld_push_bag out/samples
+	$(PY) -m rodyn_ros.cli sim --episodes 2 --val-episodes 1 --seed 0 --out samples/metaworld_64.zarr
+	$(PY) -m rodyn_ros.cli sim --tasks push --episodes 1 --val-episodes 0 --seed 0 \
+	  --out out/samples/push.zarr --bag out/samples/bags
+	mv out/samples/bags/push_train_00000_seed0 samples/metaworld_push_bag
 
 clean:
 	rm -rf $(VENV) out build *.egg-info .pytest_cache .ruff_cache

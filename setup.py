@@ -26,7 +26,9 @@ ROS = [
     'ros-jazzy-rclpy[fastrtps]==7.1.6',
     'ros-jazzy-common-interfaces==5.3.6',
 ]
-TEST = ['pytest==9.2.0', 'pytest-timeout==2.4.0', 'ruff==0.17.7']
+# Meta-World demonstrations (`rodyn sim`); rendering also needs an offscreen GL (see Makefile: system-deps).
+SIM = ['metaworld==3.1.1', 'mujoco==3.3.0', 'packaging==26.4']
+TEST = ['pytest==9.2.0', 'pytest-timeout==2.4.0', 'ruff==0.17.7', 'scipy==1.17.1']
 
 setup(
     name=PACKAGE,
@@ -39,7 +41,7 @@ setup(
     ],
     python_requires='>=3.10',
     install_requires=CORE,
-    extras_require={'ros': ROS, 'test': TEST},
+    extras_require={'ros': ROS, 'sim': SIM, 'test': TEST},
     zip_safe=True,
     maintainer='rodyn_ros maintainers',
     maintainer_email='maintainers@rodyn-ros.dev',

@@ -14,6 +14,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .data import bag2dataset
     from .data.bag_source import BagError
     from .data.clip_store import ClipStoreError
+    from .sim import cli as sim_cli
 
     logging.basicConfig(level=os.environ.get('RODYN_LOG_LEVEL', 'WARNING'), format='%(levelname)s %(message)s')
     parser = argparse.ArgumentParser(prog='rodyn', description='RoDyn world model tools')
@@ -21,6 +22,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     commands = {
         'bag2dataset': (bag2dataset.build_parser, bag2dataset.run,
                         'convert rosbag2 / mcap demos into a clip store'),
+        'sim': (sim_cli.build_parser, sim_cli.run, 'scripted Meta-World demonstrations into a clip store'),
     }
     for name, (build, _, help_text) in commands.items():
         build(sub.add_parser(name, help=help_text, description=help_text))

@@ -47,7 +47,7 @@ from ..paths import config_path
 from . import sync
 from .actions import ACTION_DEFINITION, ACTION_NAMES, continuous_quaternions, make_actions
 from .bag_source import BagError, BagSource, MissingTopicError, RawMessage
-from .clip_store import ClipStore, ClipStoreError
+from .clip_store import ClipStore, ClipStoreError, EpisodeData
 from .resize import resize_depth, resize_mask, resize_rgb
 
 log = logging.getLogger(__name__)
@@ -159,12 +159,6 @@ class BagReport:
             lines.append(f'    dropped {n:6d}  {reason}')
         lines.extend(f'  note: {n}' for n in self.notes)
         return '\n'.join(lines)
-
-
-@dataclass
-class EpisodeData:
-    arrays: dict[str, np.ndarray]
-    info: dict[str, Any]
 
 
 @dataclass

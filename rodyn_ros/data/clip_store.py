@@ -13,6 +13,7 @@ See docs/dataset_format.md.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,14 @@ KEY_DOCS = {
 }
 LOW_DIM_STATS_KEYS = ('ee_pose', 'gripper', 'action')
 _COMPRESSOR = numcodecs.Blosc(cname='zstd', clevel=3, shuffle=numcodecs.Blosc.BITSHUFFLE)
+
+
+@dataclass
+class EpisodeData:
+    """One episode ready to append: per-frame arrays (same length) and its info (provenance, report)."""
+
+    arrays: dict[str, np.ndarray]
+    info: dict[str, Any]
 
 
 class ClipStoreError(RuntimeError):

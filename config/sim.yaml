@@ -1,0 +1,25 @@
+# rodyn sim: scripted Meta-World demonstrations. Every key is optional; these are the defaults.
+tasks: [push, pick-place, hammer, drawer-open]   # tasks with a scripted policy in metaworld.policies
+episodes: 10          # training episodes per task (even seeds)
+val_episodes: 2       # validation episodes per task (odd seeds: never the same layout as a training episode)
+seed: 0               # base seed; the same seed gives bit-identical episodes
+resolution: 64        # square frame size of the dataset (256 for GPU training)
+rate_hz: 20.0         # dataset frame rate; the policy acts at the 80 Hz control rate, which this must divide
+max_steps: 200        # control steps per episode at most (Meta-World allows 500)
+tail_steps: 40        # keep recording this many control steps after the task is first solved
+camera:               # fixed third-person MuJoCo free camera
+  lookat: [0.0, 0.62, 0.1]   # world point the camera looks at (m)
+  distance: 1.05             # from the lookat point (m)
+  azimuth: 145.0             # degrees
+  elevation: -35.0           # degrees (negative: looking down)
+  fovy: 45.0                 # vertical field of view (degrees)
+max_depth_m: 10.0     # depth beyond this (background) is invalid (NaN), as on a D435i
+bag:                  # --bag: one rosbag2 (mcap) per episode with the real robot's topics
+  width: 320                 # colour / aligned depth size (a D435i 4:3 mode)
+  height: 240
+  camera_rate_hz: 40.0       # camera rate; must divide 80 Hz
+  plan_horizon: 8            # future EE poses per /arm_target_trajectory message (at rate_hz)
+  with_masks: false          # also publish /rodyn/robot_mask (mono8); a real robot has no such topic
+  compress: true             # zstd-compressed mcap chunks
+chunk_frames: 16      # zarr chunk length (frames) of image arrays
+workers: 2            # episodes recorded in parallel processes

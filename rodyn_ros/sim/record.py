@@ -1,0 +1,214 @@
+"""One scripted Meta-World demonstration -> one clip-store episode (and, optionally, a rosbag2).
+
+The policy acts at every 12.5 ms control step; frames are kept every `stride` steps (`rate_hz`). Frame
+t's extra keys follow the RL convention: `mw_action[t]` is the mean 4-D Meta-World action applied between
+frame t and t+1, `reward[t]` the summed reward over those steps, `success[t]` whether the task is solved at
+frame t; the last frame gets a zero action and reward.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from importlib.metadata import version
+from pathlib import Path
+
+import numpy as np
+
+from ..data.actions import continuous_quaternions, make_actions
+from ..data.clip_store import EpisodeData
+from .camera import CameraConfig, rotation_to_quat_xyzw
+from .scene import SIM_DT_S, SceneRenderer, make_env, make_policy
+
+START_NS = 1_700_000_000 * 1_000_000_000
+
+
+@dataclass
+class BagConfig:
+    width: int = 320               # D435i colour mode 320x240 (4:3)
+    height: int = 240
+    camera_rate_hz: float = 40.0   # must divide the 80 Hz control rate
+    plan_horizon: int = 8          # poses in each /arm_target_trajectory message (at the dataset rate)
+    with_masks: bool = False       # also write /rodyn/robot_mask (a real robot has no such topic)
+    compress: bool = True          # zstd-compressed mcap chunks
+
+
+@dataclass
+class SimConfig:
+    tasks: list[str] = field(default_factory=lambda: ['push', 'pick-place', 'hammer', 'drawer-open'])
+    episodes: int = 10
+    val_episodes: int = 2
+    seed: int = 0
+    resolution: int = 64
+    rate_hz: float = 20.0
+    max_steps: int = 200
+    tail_steps: int = 40
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    max_depth_m: float = 10.0
+    bag: BagConfig = field(default_factory=BagConfig)
+    chunk_frames: int = 16
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        for name, rate in (('rate_hz', self.rate_hz), ('bag.camera_rate_hz', self.bag.camera_rate_hz)):
+            stride = 1 / (rate * SIM_DT_S)
+            if rate <= 0 or abs(stride - round(stride)) > 1e-6:
+                raise ValueError(f'{name}={rate} must divide the 80 Hz control rate (80, 40, 20, 16, 10, 8, ...)')
+        if not 1 <= self.max_steps <= 500:
+            raise ValueError(f'max_steps must be in [1, 500] (Meta-World max_path_length), got {self.max_steps}')
+        if self.episodes < 0 or self.val_episodes < 0 or self.episodes + self.val_episodes == 0:
+            raise ValueError('need at least one episode')
+        if self.episodes >= 100_000 or self.val_episodes >= 100_000:
+            raise ValueError('at most 99999 episodes per task and split')
+        if self.resolution < 8:
+            raise ValueError(f'resolution must be >= 8, got {self.resolution}')
+
+    @property
+    def stride(self) -> int:
+        return round(1 / (self.rate_hz * SIM_DT_S))
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    task: str
+    index: int      # within (task, split)
+    split: str      # train | val
+
+    def seed(self, base_seed: int) -> int:
+        """Training seeds are even, validation seeds odd: the two never share an object layout."""
+        return 2 * (base_seed * 100_000 + self.index) + (self.split == 'val')
+
+
+@dataclass
+class Recording:
+    episode: EpisodeData
+    bag_samples: dict | None   # high-rate samples for the bag writer
+
+
+def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False) -> Recording:
+    seed = spec.seed(cfg.seed)
+    env = make_env(spec.task, seed)
+    policy = make_policy(spec.task)
+    obs, _ = env.reset()
+    res = cfg.resolution
+    renderer = SceneRenderer(env, res, res, cfg.camera, cfg.max_depth_m)
+    bag_renderer = (SceneRenderer(env, cfg.bag.width, cfg.bag.height, cfg.camera, cfg.max_depth_m)
+                    if with_bag else None)
+    bag_stride = round(1 / (cfg.bag.camera_rate_hz * SIM_DT_S))
+    joint_names = [f'right_j{i}' for i in range(7)]
+    frames, steps, poses, grippers, success = [], [], [], [], []
+    mw_action, reward = [], []
+    bag = {'frames': [], 'frame_steps': [], 'state_steps': [], 'ee': [], 'gripper': [], 'joints': []} \
+        if with_bag else None
+
+    def ee_state():
+        hand = env.data.body('hand')
+        q = np.asarray(hand.xquat, dtype=np.float64)          # MuJoCo: w, x, y, z
+        return np.r_[np.asarray(hand.xpos, dtype=np.float64), q[1:], q[:1]], float(obs[3])
+
+    def keep_frame(k: int, solved: bool):
+        frames.append(renderer.render())
+        pose, grip = ee_state()
+        poses.append(pose)
+        grippers.append(grip)
+        steps.append(k)
+        success.append(solved)
+
+    def keep_bag(k: int):
+        pose, grip = ee_state()
+        bag['state_steps'].append(k)
+        bag['ee'].append(pose)
+        bag['gripper'].append(grip)
+        bag['joints'].append([float(env.data.joint(n).qpos[0]) for n in joint_names])
+        if k % bag_stride == 0:
+            bag['frames'].append(bag_renderer.render())
+            bag['frame_steps'].append(k)
+
+    try:
+        keep_frame(0, False)
+        if with_bag:
+            keep_bag(0)
+        k, solved_at, acc_a, acc_r = 0, None, [], 0.0
+        while True:
+            a = np.clip(policy.get_action(obs), -1.0, 1.0).astype(np.float32)
+            obs, r, _, _, info = env.step(a)
+            k += 1
+            acc_a.append(a)
+            acc_r += float(r)
+            solved = bool(info['success'])
+            if solved and solved_at is None:
+                solved_at = k
+            if with_bag:
+                keep_bag(k)
+            if k % cfg.stride == 0:
+                mw_action.append(np.mean(acc_a, axis=0))
+                reward.append(acc_r)
+                acc_a, acc_r = [], 0.0
+                keep_frame(k, solved)
+                done_tail = solved_at is not None and k >= solved_at + cfg.tail_steps
+                if k + cfg.stride > cfg.max_steps or done_tail:
+                    break
+        cam_pos, cam_rot = renderer.camera_pose()
+        bag_intr = bag_renderer.intrinsics if with_bag else None
+    finally:
+        renderer.close()
+        if bag_renderer is not None:
+            bag_renderer.close()
+        env.close()
+    mw_action.append(np.zeros(4, np.float32))
+    reward.append(0.0)
+
+    n = len(frames)
+    pose = np.stack(poses)
+    pose[:, 3:] = continuous_quaternions(pose[:, 3:])
+    pose = pose.astype(np.float32)
+    gripper = np.asarray(grippers, np.float32)
+    start_ns = START_NS + seed * 10 * 1_000_000_000   # a distinct, reproducible time base per episode
+    step_ns = int(round(SIM_DT_S * 1e9))
+    cam = np.r_[cam_pos, rotation_to_quat_xyzw(cam_rot)].astype(np.float32)
+    arrays = {
+        'rgb': np.stack([f.rgb for f in frames]),
+        'depth': np.stack([f.depth for f in frames]),
+        'robot_mask': np.stack([f.robot_mask for f in frames]),
+        'robot_mask_valid': np.ones(n, bool),
+        'object_mask': np.stack([f.object_mask for f in frames]),
+        'object_mask_valid': np.ones(n, bool),
+        'ee_pose': pose,
+        'gripper': gripper,
+        'action': make_actions(pose, gripper),
+        'timestamp': start_ns + np.asarray(steps, np.int64) * step_ns,
+        'intrinsics': np.tile(renderer.intrinsics.as_array(), (n, 1)),
+        'camera_pose': np.tile(cam, (n, 1)),
+        'mw_action': np.stack(mw_action).astype(np.float32),
+        'reward': np.asarray(reward, np.float32),
+        'success': np.asarray(success, bool),
+    }
+    info = {
+        'uid': f'metaworld:{spec.task}:{seed}',
+        'source': f'metaworld {spec.task}-v3 (scripted policy {type(policy).__name__})',
+        'source_kind': 'sim',
+        'task': spec.task,
+        'seed': seed,
+        'split': spec.split,
+        'success_step': solved_at,
+        'solved': solved_at is not None,
+        'sim_dt_s': SIM_DT_S,
+        'stride': cfg.stride,
+        'camera': {'lookat': list(cfg.camera.lookat), 'distance': cfg.camera.distance,
+                   'azimuth': cfg.camera.azimuth, 'elevation': cfg.camera.elevation, 'fovy': cfg.camera.fovy},
+        'versions': {p: version(p) for p in ('metaworld', 'mujoco')},
+        'distortion_model': 'plumb_bob',
+        'distortion': [0.0] * 5,
+        'start_ns': int(arrays['timestamp'][0]),
+        'end_ns': int(arrays['timestamp'][-1]),
+    }
+    if with_bag:
+        bag.update(start_ns=start_ns, step_ns=step_ns, intrinsics=bag_intr, plan=pose, plan_gripper=gripper,
+                   plan_steps=np.asarray(steps))
+    return Recording(EpisodeData(arrays, info), bag)
+
+
+def bag_name(spec: EpisodeSpec, base_seed: int) -> str:
+    return f'{spec.task}_{spec.split}_{spec.index:05d}_seed{spec.seed(base_seed)}'
+
+
+def episode_path(root: Path, spec: EpisodeSpec, base_seed: int) -> Path:
+    return Path(root) / bag_name(spec, base_seed)
