@@ -28,7 +28,8 @@ ROS = [
 ]
 # Meta-World demonstrations (`rodyn sim`); rendering also needs an offscreen GL (see Makefile: system-deps).
 SIM = ['metaworld==3.1.1', 'mujoco==3.3.0', 'packaging==26.4']
-TEST = ['pytest==9.2.0', 'pytest-timeout==2.4.0', 'ruff==0.17.7', 'scipy==1.17.1']
+TEST = ['pytest==9.2.0', 'pytest-timeout==2.4.0', 'ruff==0.17.7', 'scipy==1.17.1',
+        'scikit-image==0.26.0']  # the reference SSIM the tests compare against
 
 setup(
     name=PACKAGE,

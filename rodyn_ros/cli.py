@@ -14,7 +14,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .data import bag2dataset
     from .data.bag_source import BagError
     from .data.clip_store import ClipStoreError
+    from .eval import tokenizer as eval_tokenizer
+    from .model.checkpoint import CheckpointError
     from .sim import cli as sim_cli
+    from .train import tokenizer as train_tokenizer
 
     logging.basicConfig(level=os.environ.get('RODYN_LOG_LEVEL', 'WARNING'), format='%(levelname)s %(message)s')
     parser = argparse.ArgumentParser(prog='rodyn', description='RoDyn world model tools')
@@ -23,13 +26,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         'bag2dataset': (bag2dataset.build_parser, bag2dataset.run,
                         'convert rosbag2 / mcap demos into a clip store'),
         'sim': (sim_cli.build_parser, sim_cli.run, 'scripted Meta-World demonstrations into a clip store'),
+        'train-tokenizer': (train_tokenizer.build_parser, train_tokenizer.run,
+                            'train the Robot-Dynamic tokenizer (DDP under torchrun)'),
+        'eval-tokenizer': (eval_tokenizer.build_parser, eval_tokenizer.run,
+                           'reconstruction metrics of a tokenizer checkpoint'),
     }
     for name, (build, _, help_text) in commands.items():
         build(sub.add_parser(name, help=help_text, description=help_text))
     args = parser.parse_args(argv)
     try:
         return commands[args.command][1](args)
-    except (BagError, ClipStoreError, ConfigError) as exc:
+    except (BagError, ClipStoreError, ConfigError, CheckpointError) as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2
 

@@ -1,0 +1,49 @@
+# Robot-Dynamic tokenizer sized for the 2-core CPU machine (64x64). `rodyn train-tokenizer --config ...`
+model:
+  resolution: 64
+  modalities: [rgb, depth, mask]   # [rgb] = the 2D baseline
+  fusion: rd                       # rd (paper) | naive_concat (each modality tokenized alone: 3x the tokens)
+  patch: 8                         # context grid = 64 / 8 = 8x8 tokens per context frame
+  dynamics_grid: 4                 # 4x4 tokens per future frame
+  width: 128                       # channels of every transformer
+  heads: 4
+  stem_depth: 1                    # modality-specific blocks before the fusion
+  encoder_depth: 2
+  decoder_depth: 2
+  mlp_ratio: 2.0                   # SwiGLU hidden = width * mlp_ratio
+  code_dim: 32                     # codebook vector size
+  context_codebook: 1024
+  dynamics_codebook: 1024
+  commit_beta: 0.25                # commitment weight inside the quantizer
+  restart_every: 200               # dead-code restart period in steps (0: off)
+  refine_channels: 32              # 3x3 conv refinement of the un-patchified outputs (0: off)
+loss:
+  rgb_l1: 1.0
+  depth_l1: 1.0                    # L1 on valid depth, normalized by the dataset's depth mean / std
+  depth_valid_bce: 0.1             # depth-validity logit (the decoder marks holes / background invalid)
+  mask_bce: 1.0
+  mask_dice: 0.5
+  vq: 1.0
+  robot_weight: 1.0                # robot pixels weigh 1 + robot_weight in the reconstruction terms
+  perceptual: 0.0                  # > 0 needs perceptual_weights (torchvision vgg16 .pth / .safetensors)
+  perceptual_weights: null
+  adversarial: 0.0                 # PatchGAN hinge loss; off at 64x64
+  adversarial_start: 2000
+train:
+  context_frames: 2                # T0
+  future_frames: 2                 # future frames per training window
+  batch_size: 16                   # per process
+  lr: 4.0e-4
+  weight_decay: 0.01
+  warmup_steps: 100
+  steps: 2000
+  grad_clip: 1.0
+  val_every: 250
+  val_batches: 4
+  ckpt_every: 250
+  log_every: 10
+  num_workers: 0                   # data loader processes
+  seed: 0
+  val_fraction: 0.1                # episodes without an explicit split go to val below this hash score
+  device: auto                     # auto | cpu | cuda
+  disc_lr: 1.0e-4

@@ -1,0 +1,50 @@
+# Robot-Dynamic tokenizer for one or more GPUs at 64x64 (bf16 autocast). Same keys as tokenizer_cpu.yaml.
+# For 256x256 data use resolution: 256, patch: 16 (16x16 context tokens) and dynamics_grid: 4 or 8.
+model:
+  resolution: 64
+  modalities: [rgb, depth, mask]
+  fusion: rd
+  patch: 4                         # 16x16 context tokens, as iVideoGPT at 64x64
+  dynamics_grid: 4
+  width: 256
+  heads: 8
+  stem_depth: 2
+  encoder_depth: 6
+  decoder_depth: 6
+  mlp_ratio: 2.67
+  code_dim: 32
+  context_codebook: 8192
+  dynamics_codebook: 8192
+  commit_beta: 0.25
+  restart_every: 500
+  refine_channels: 64
+loss:
+  rgb_l1: 1.0
+  depth_l1: 1.0
+  depth_valid_bce: 0.1
+  mask_bce: 1.0
+  mask_dice: 0.5
+  vq: 1.0
+  robot_weight: 1.0
+  perceptual: 0.0                  # set 0.1 with perceptual_weights: /path/to/vgg16.pth
+  perceptual_weights: null
+  adversarial: 0.0
+  adversarial_start: 20000
+train:
+  context_frames: 2
+  future_frames: 4
+  batch_size: 64
+  lr: 3.0e-4
+  weight_decay: 0.01
+  warmup_steps: 1000
+  steps: 50000
+  grad_clip: 1.0
+  val_every: 2000
+  val_batches: 16
+  ckpt_every: 2000
+  log_every: 50
+  num_workers: 4
+  seed: 0
+  val_fraction: 0.1
+  device: auto
+  disc_lr: 1.0e-4

@@ -1,0 +1,1 @@
+"""Metrics and evaluation commands. Pure torch / numpy; LPIPS and FVD only with user-provided weights."""

@@ -1,0 +1,164 @@
+"""`rodyn eval-tokenizer`: reconstruction quality of a tokenizer checkpoint on held-out windows.
+
+Context frames go through (E_c, D_c), future frames through (E_p, D_p); metrics are reported for both:
+PSNR, SSIM (see metrics.py), depth AbsRel / RMSE / delta<1.25 on valid pixels, robot-mask IoU, and LPIPS only
+when backbone and LPIPS weights are given by path (otherwise reported as skipped, never estimated).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..data.clip_dataset import ClipDataset
+from ..model.checkpoint import CheckpointError
+from ..viz import frame_tile, grid, save_png
+from . import metrics
+
+KEYS = ['rgb', 'depth', 'robot_mask', 'robot_mask_valid']
+
+
+@torch.no_grad()
+def reconstruct(model, batch: dict[str, torch.Tensor], context_frames: int) -> dict[str, dict[str, torch.Tensor]]:
+    """{'context': physical outputs (B, T0, ...), 'dynamics': (B, K, ...)} for one batch."""
+    out = model(model.prepare(batch), context_frames)
+    res = {'context': model.to_physical(out['context'])}
+    if 'dynamics' in out:
+        res['dynamics'] = model.to_physical(out['dynamics'])
+    return res
+
+
+def frame_metrics(phys: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], sl: slice,
+                  lpips_fn=None) -> dict[str, list[float]]:
+    """Per-frame metric values for one part (context or dynamics) of a batch."""
+    real_rgb = batch['rgb'][:, sl].flatten(0, 1)
+    fake_rgb = phys['rgb'].flatten(0, 1).cpu()
+    vals: dict[str, list[float]] = {'psnr': metrics.psnr(fake_rgb, real_rgb).tolist(),
+                                    'ssim': metrics.ssim(fake_rgb, real_rgb).tolist()}
+    if 'depth' in phys:
+        de = metrics.depth_errors(phys['depth'].flatten(0, 1).cpu(), batch['depth'][:, sl].flatten(0, 1))
+        vals.update({f'depth_{k}': v.tolist() for k, v in de.items()})
+    present = batch['robot_mask_valid'][:, sl].flatten(0, 1)
+    if 'mask' in phys and present.any():
+        iou = metrics.mask_iou(phys['mask'].flatten(0, 1).cpu()[present],
+                               batch['robot_mask'][:, sl].flatten(0, 1)[present])
+        vals['mask_iou'] = iou.tolist()
+    if present.any():
+        robot = batch['robot_mask'][:, sl].flatten(0, 1) > 0
+        vals['psnr_robot'] = [v for v in metrics.masked_psnr(fake_rgb, real_rgb, robot)[present].tolist()
+                              if np.isfinite(v)]
+    if lpips_fn is not None:
+        vals['lpips'] = lpips_fn(fake_rgb, real_rgb).tolist()
+    return vals
+
+
+def summarize(values: dict[str, list[float]]) -> dict[str, float]:
+    return {k: float(np.nanmean(v)) if len(v) else float('nan') for k, v in values.items()}
+
+
+@torch.no_grad()
+def evaluate(model, loader, context_frames: int, device: torch.device, max_batches: int | None = None,
+             lpips_fn=None) -> dict[str, dict[str, float]]:
+    model.eval()
+    acc: dict[str, dict[str, list[float]]] = {'context': defaultdict(list), 'dynamics': defaultdict(list)}
+    for i, batch in enumerate(loader):
+        if max_batches is not None and i >= max_batches:
+            break
+        rec = reconstruct(model, {k: v.to(device) for k, v in batch.items()}, context_frames)
+        for part, sl in (('context', slice(0, context_frames)), ('dynamics', slice(context_frames, None))):
+            if part in rec:
+                for k, v in frame_metrics(rec[part], batch, sl, lpips_fn).items():
+                    acc[part][k].extend(v)
+    return {part: summarize(v) for part, v in acc.items() if v}
+
+
+@torch.no_grad()
+def save_grid(model, batch: dict[str, torch.Tensor], context_frames: int, path: Path, rows: int = 4) -> Path:
+    """PNG: per sample, [real | reconstructed] (RGB | depth | mask) for the first context and last future frame.
+    `batch` is on the CPU; the model runs on its own device."""
+    device = next(model.parameters()).device
+    rec = reconstruct(model, {k: v.to(device) for k, v in batch.items()}, context_frames)
+    lines = []
+    for b in range(min(rows, batch['rgb'].shape[0])):
+        tiles = []
+        for part, t_real, t_rec in (('context', 0, 0), ('dynamics', batch['rgb'].shape[1] - 1, -1)):
+            if part not in rec:
+                continue
+            d_real = batch['depth'][b, t_real].numpy()
+            vals = d_real[np.isfinite(d_real)]
+            rng = (float(vals.min()), float(vals.max())) if vals.size else (0.0, 1.0)
+            real = frame_tile(batch['rgb'][b, t_real].numpy(), d_real, batch['robot_mask'][b, t_real].numpy(), rng)
+            p = rec[part]
+            dep = p['depth'][b, t_rec].cpu().numpy() if 'depth' in p else np.full(d_real.shape, np.nan)
+            msk = (p['mask'][b, t_rec].cpu().numpy() > 0.5) if 'mask' in p else None
+            fake = frame_tile(p['rgb'][b, t_rec].cpu().numpy(), dep, msk, rng)
+            tiles += [real, np.full((real.shape[0], 2, 3), 255, np.uint8), fake,
+                      np.full((real.shape[0], 6, 3), 255, np.uint8)]
+        lines.append(np.concatenate(tiles[:-1], axis=1))
+    return save_png(path, grid(lines), scale=2)
+
+
+def format_table(results: dict[str, dict[str, float]]) -> str:
+    keys = sorted({k for r in results.values() for k in r})
+    lines = ['| frames | ' + ' | '.join(keys) + ' |', '|' + ' --- |' * (len(keys) + 1)]
+    for part, r in results.items():
+        lines.append(f'| {part} | ' + ' | '.join(f'{r[k]:.4f}' if k in r else '-' for k in keys) + ' |')
+    return '\n'.join(lines)
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = parser or argparse.ArgumentParser(prog='rodyn eval-tokenizer', description=__doc__.split('\n')[0])
+    p.add_argument('--checkpoint', required=True, help='tokenizer checkpoint prefix (e.g. runs/tok/tokenizer)')
+    p.add_argument('--data', required=True, help='clip store (.zarr)')
+    p.add_argument('--split', default='val', choices=['train', 'val', 'all'])
+    p.add_argument('--context-frames', type=int, default=2)
+    p.add_argument('--future-frames', type=int, default=2)
+    p.add_argument('--batch-size', type=int, default=16)
+    p.add_argument('--max-batches', type=int, help='evaluate at most this many batches')
+    p.add_argument('--lpips-vgg', help='torchvision vgg16 weights (.pth / .safetensors) for LPIPS')
+    p.add_argument('--lpips-lin', help="LPIPS linear-layer weights (the lpips package's weights/v0.1/vgg.pth)")
+    p.add_argument('--device', default='auto')
+    p.add_argument('--out', help='write the results as JSON here (and a PNG grid beside it)')
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..train.engine import loader, setup_distributed
+    from ..train.tokenizer import load_tokenizer
+
+    d = setup_distributed(args.device)
+    try:
+        model = load_tokenizer(args.checkpoint, d.device)
+    except CheckpointError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+    lpips_fn = None
+    if args.lpips_vgg or args.lpips_lin:
+        if not (args.lpips_vgg and args.lpips_lin):
+            print('error: LPIPS needs both --lpips-vgg and --lpips-lin', file=sys.stderr)
+            return 2
+        from .lpips import LPIPS
+        lpips_fn = LPIPS(args.lpips_vgg, args.lpips_lin)
+    ds = ClipDataset(args.data, args.context_frames, args.future_frames, split=args.split, keys=KEYS,
+                     stride=args.context_frames + args.future_frames)
+    dl = loader(ds, args.batch_size, d, seed=0, shuffle=False, drop_last=False)
+    results = evaluate(model, dl, args.context_frames, d.device, args.max_batches, lpips_fn)
+    print(f'{args.checkpoint} on {args.data} [{args.split}]: {len(ds)} windows')
+    print(format_table(results))
+    if lpips_fn is None:
+        print('LPIPS: skipped (needs --lpips-vgg and --lpips-lin weights; none are downloaded)')
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        payload: dict[str, Any] = {'checkpoint': args.checkpoint, 'data': args.data, 'split': args.split,
+                                   'windows': len(ds), 'results': results,
+                                   'lpips': 'computed' if lpips_fn else 'skipped'}
+        out.write_text(json.dumps(payload, indent=2))
+        save_grid(model, next(iter(dl)), args.context_frames, out.with_suffix('.png'))
+    return 0

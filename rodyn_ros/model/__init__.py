@@ -1,0 +1,1 @@
+"""The RoDyn model: the Robot-Dynamic tokenizer and (later) the mask-guided autoregressive transformer."""

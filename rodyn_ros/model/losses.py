@@ -1,0 +1,105 @@
+"""Tokenizer training objective: L1 RGB, L1 on valid depth, BCE + dice mask, VQ commitment, and the optional
+perceptual (VGG16 features, weights by path) and adversarial (PatchGAN, hinge) terms.
+
+Pixels inside the robot mask weigh `1 + robot_weight` in the reconstruction terms: with the mask-driven
+fusion this makes the tokenizer spend its capacity where the dynamics are.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+@dataclass
+class LossConfig:
+    rgb_l1: float = 1.0
+    depth_l1: float = 1.0           # on valid pixels, in normalized depth units
+    depth_valid_bce: float = 0.1    # the decoder's depth-validity logit
+    mask_bce: float = 1.0           # frames with a robot mask only
+    mask_dice: float = 0.5
+    vq: float = 1.0                 # codebook + commitment (beta inside the quantizer)
+    robot_weight: float = 1.0       # extra weight of robot pixels in the reconstruction terms
+    perceptual: float = 0.0         # VGG16 feature loss; needs perceptual_weights
+    perceptual_weights: str | None = None   # path to torchvision vgg16 weights (.pth / .safetensors)
+    adversarial: float = 0.0        # PatchGAN hinge loss on RGB; off by default at 64x64
+    adversarial_start: int = 2000   # step at which the discriminator starts
+
+    def __post_init__(self) -> None:
+        if self.perceptual > 0 and not self.perceptual_weights:
+            raise ValueError('loss.perceptual > 0 needs loss.perceptual_weights (path to torchvision vgg16 weights)')
+
+
+def _wmean(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    return (x * w).sum() / w.sum().clamp(min=1e-6)
+
+
+def dice_loss(logits: torch.Tensor, target: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
+    """Soft dice over each frame with a mask (present: per-pixel 0/1, constant per frame)."""
+    p = torch.sigmoid(logits) * present
+    t = target * present
+    inter = (p * t).flatten(1).sum(1)
+    denom = (p + t).flatten(1).sum(1)
+    frames = present.flatten(1).amax(1)
+    dice = 1 - (2 * inter + 1) / (denom + 1)
+    return (dice * frames).sum() / frames.sum().clamp(min=1)
+
+
+def reconstruction_losses(pred: dict[str, torch.Tensor], target: dict[str, torch.Tensor], robot: torch.Tensor,
+                          cfg: LossConfig) -> dict[str, torch.Tensor]:
+    """Per-term losses; tensors are (N, C, H, W) with N = frames; `robot` is the (N, 1, H, W) robot mask."""
+    w = 1.0 + cfg.robot_weight * robot
+    terms = {'rgb_l1': _wmean((pred['rgb'] - target['rgb']).abs(), w.expand_as(pred['rgb']))}
+    if 'depth' in pred:
+        valid = target['depth'][:, 1:2]
+        terms['depth_l1'] = _wmean((pred['depth'][:, :1] - target['depth'][:, :1]).abs(), w * valid)
+        terms['depth_valid_bce'] = F.binary_cross_entropy_with_logits(pred['depth'][:, 1:2], valid)
+    if 'mask' in pred:
+        present = target['mask'][:, 1:2]
+        bce = F.binary_cross_entropy_with_logits(pred['mask'], target['mask'][:, :1], reduction='none')
+        terms['mask_bce'] = _wmean(bce, present)
+        terms['mask_dice'] = dice_loss(pred['mask'], target['mask'][:, :1], present)
+    return terms
+
+
+class PerceptualLoss(nn.Module):
+    """Feature reconstruction loss (Johnson et al.) on VGG16 relu1_2 .. relu4_3, channel-normalized."""
+
+    def __init__(self, weights: str):
+        super().__init__()
+        from .vgg import VGG16Features
+
+        self.vgg = VGG16Features(weights)
+
+    def forward(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        loss = pred.new_zeros(())
+        for a, b in zip(self.vgg(pred), self.vgg(target)):
+            loss = loss + F.mse_loss(F.normalize(a, dim=1), F.normalize(b, dim=1))
+        return loss
+
+
+class PatchDiscriminator(nn.Module):
+    """A small PatchGAN on RGB (N, 3, H, W) in [-1, 1]: one logit per overlapping patch."""
+
+    def __init__(self, channels: int = 64, layers: int = 3):
+        super().__init__()
+        mods: list[nn.Module] = [nn.Conv2d(3, channels, 4, 2, 1), nn.LeakyReLU(0.2)]
+        ch = channels
+        for _ in range(layers - 1):
+            mods += [nn.Conv2d(ch, ch * 2, 4, 2, 1), nn.GroupNorm(8, ch * 2), nn.LeakyReLU(0.2)]
+            ch *= 2
+        mods.append(nn.Conv2d(ch, 1, 3, 1, 1))
+        self.net = nn.Sequential(*mods)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+def hinge_d_loss(real: torch.Tensor, fake: torch.Tensor) -> torch.Tensor:
+    return 0.5 * (F.relu(1 - real).mean() + F.relu(1 + fake).mean())
+
+
+def hinge_g_loss(fake: torch.Tensor) -> torch.Tensor:
+    return -fake.mean()

@@ -1,0 +1,366 @@
+"""The Robot-Dynamic tokenizer (paper section III-A): RGB + metric depth + robot mask -> discrete tokens.
+
+Two encoder/decoder pairs: the context pair (E_c, D_c) tokenizes frames 1..T0 into a context_grid^2 token
+grid each; the dynamics pair (E_p, D_p) tokenizes later frames into a small dynamics_grid^2 grid, both sides
+cross-attending to the context features (the `memory`), so future tokens only carry what changed.
+
+`fusion: rd` (the paper): modality-specific patch stems; depth and mask features query the RGB features
+(RGB-dominated cross-attention) and modulate them (FiLM); a mask-driven gate weights the fused features
+toward the robot / interaction region; one fused token grid per frame. `fusion: naive_concat` (ablation):
+every modality is tokenized on its own, giving len(modalities) times the tokens. `modalities: [rgb]` is
+the 2D baseline. Read top to bottom: config, stems, fusion, encoder, decoder, tokenizer.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from torch import nn
+
+from .layers import Block, CrossAttention, RMSNorm
+from .vq import VectorQuantizer
+
+MODALITIES = ('rgb', 'depth', 'mask')
+IN_CHANNELS = {'rgb': 3, 'depth': 2, 'mask': 2}     # depth: value + valid flag; mask: mask + mask-present flag
+OUT_CHANNELS = {'rgb': 3, 'depth': 2, 'mask': 1}    # depth: value + valid logit; mask: logit
+
+
+@dataclass
+class TokenizerConfig:
+    resolution: int = 64
+    modalities: list[str] = field(default_factory=lambda: ['rgb', 'depth', 'mask'])
+    fusion: Literal['rd', 'naive_concat'] = 'rd'
+    patch: int = 8                 # context token grid = resolution / patch per side
+    dynamics_grid: int = 4         # future-frame token grid per side
+    width: int = 128
+    heads: int = 4
+    stem_depth: int = 1            # modality-specific blocks
+    encoder_depth: int = 2
+    decoder_depth: int = 2
+    mlp_ratio: float = 2.0
+    code_dim: int = 32
+    context_codebook: int = 1024
+    dynamics_codebook: int = 1024
+    commit_beta: float = 0.25
+    restart_every: int = 200       # dead-code restart period (training steps); 0 disables
+    refine_channels: int = 32      # 3x3 conv refinement after un-patchifying; 0 disables
+    depth_mean: float = 1.0        # metres; set from the dataset statistics when training starts
+    depth_std: float = 0.5
+
+    def __post_init__(self) -> None:
+        bad = [m for m in self.modalities if m not in MODALITIES]
+        if bad or not self.modalities or 'rgb' not in self.modalities or len(set(self.modalities)) != len(
+                self.modalities):
+            raise ValueError(f'modalities must include rgb and be a subset of {MODALITIES}, got {self.modalities}')
+        if self.resolution % self.patch:
+            raise ValueError(f'resolution {self.resolution} is not divisible by patch {self.patch}')
+        if self.context_grid % self.dynamics_grid:
+            raise ValueError(f'context grid {self.context_grid} is not a multiple of dynamics_grid '
+                             f'{self.dynamics_grid}')
+        if self.width % self.heads:
+            raise ValueError(f'width {self.width} is not divisible by heads {self.heads}')
+
+    @property
+    def context_grid(self) -> int:
+        return self.resolution // self.patch
+
+    @property
+    def fused(self) -> bool:
+        """One fused grid per frame (rd with depth or mask); otherwise one grid per modality."""
+        return self.fusion == 'rd' and len(self.modalities) > 1
+
+    @property
+    def streams(self) -> int:
+        return 1 if self.fused else len(self.modalities)
+
+    @property
+    def context_tokens(self) -> int:
+        return self.streams * self.context_grid ** 2
+
+    @property
+    def dynamics_tokens(self) -> int:
+        return self.streams * self.dynamics_grid ** 2
+
+
+class PatchStem(nn.Module):
+    """Patchify (conv k=s=patch) + learned 2-D positions + modality-specific blocks."""
+
+    def __init__(self, cfg: TokenizerConfig, in_ch: int):
+        super().__init__()
+        self.proj = nn.Conv2d(in_ch, cfg.width, cfg.patch, stride=cfg.patch)
+        self.pos = nn.Parameter(torch.zeros(1, cfg.context_grid ** 2, cfg.width))
+        nn.init.trunc_normal_(self.pos, std=0.02)
+        self.blocks = nn.ModuleList(Block(cfg.width, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.stem_depth))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.proj(x).flatten(2).transpose(1, 2) + self.pos
+        for blk in self.blocks:
+            x = blk(x)
+        return x
+
+
+class RDFusion(nn.Module):
+    """RGB-dominated cross-attention and mask-driven fusion into one grid.
+
+    depth / mask tokens query the RGB tokens; together they modulate RGB (scale and shift); a gate computed
+    from the mask features scales the fused tokens up where the robot / interaction is (g in (0, 1),
+    fused * (1 + g)), so the quantizer spends its capacity there.
+    """
+
+    def __init__(self, cfg: TokenizerConfig):
+        super().__init__()
+        c = cfg.width
+        self.aux = [m for m in cfg.modalities if m != 'rgb']
+        self.query = nn.ModuleDict({m: CrossAttention(c, cfg.heads) for m in self.aux})
+        self.film = nn.Linear(c * len(self.aux), 2 * c)
+        self.mix = nn.Linear(c * len(self.aux), c)
+        nn.init.zeros_(self.film.weight)
+        nn.init.zeros_(self.film.bias)
+        self.has_mask = 'mask' in self.aux
+        if self.has_mask:
+            self.gate = nn.Sequential(RMSNorm(c), nn.Linear(c, 1))
+        self.norm = RMSNorm(c)
+
+    def forward(self, feats: dict[str, torch.Tensor]) -> torch.Tensor:
+        rgb = feats['rgb']
+        aux = torch.cat([self.query[m](feats[m], rgb) for m in self.aux], dim=-1)
+        scale, shift = self.film(aux).chunk(2, dim=-1)
+        fused = rgb * (1 + scale) + shift + self.mix(aux)
+        if self.has_mask:
+            fused = fused * (1 + torch.sigmoid(self.gate(feats['mask'])))
+        return self.norm(fused)
+
+
+def merge(x: torch.Tensor, grid: int, f: int) -> torch.Tensor:
+    """(B, grid^2, C) -> (B, (grid/f)^2, f*f*C): f x f neighbouring tokens become one."""
+    b, _, c = x.shape
+    g = grid // f
+    x = x.view(b, g, f, g, f, c).permute(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, g * g, f * f * c)
+
+
+def unmerge(x: torch.Tensor, grid: int, f: int) -> torch.Tensor:
+    """Inverse of `merge`: (B, (grid/f)^2, f*f*C) -> (B, grid^2, C)."""
+    b, _, fc = x.shape
+    g, c = grid // f, fc // (f * f)
+    x = x.view(b, g, g, f, f, c).permute(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, grid * grid, c)
+
+
+class Encoder(nn.Module):
+    """Stems -> (fusion) -> trunk -> (merge to the dynamics grid) -> pre-quantization projection."""
+
+    def __init__(self, cfg: TokenizerConfig, dynamics: bool):
+        super().__init__()
+        self.cfg, self.dynamics = cfg, dynamics
+        self.stems = nn.ModuleDict({m: PatchStem(cfg, IN_CHANNELS[m]) for m in cfg.modalities})
+        self.fusion = RDFusion(cfg) if cfg.fused else None
+        if not cfg.fused:
+            self.stream_embed = nn.Parameter(torch.zeros(cfg.streams, 1, cfg.width))
+        self.blocks = nn.ModuleList(Block(cfg.width, cfg.heads, cfg.mlp_ratio, cross=dynamics)
+                                    for _ in range(cfg.encoder_depth))
+        self.f = cfg.context_grid // cfg.dynamics_grid
+        in_dim = cfg.width * (self.f ** 2 if dynamics else 1)
+        self.pre_quant = nn.Sequential(RMSNorm(in_dim), nn.Linear(in_dim, cfg.code_dim))
+
+    def features(self, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B', N, C) token features: B' = B for a fused grid, B * streams otherwise."""
+        feats = {m: self.stems[m](inputs[m]) for m in self.cfg.modalities}
+        if self.fusion is not None:
+            return self.fusion(feats)
+        x = torch.stack([feats[m] for m in self.cfg.modalities], dim=1) + self.stream_embed.unsqueeze(0)
+        return x.flatten(0, 1)
+
+    def forward(self, inputs: dict[str, torch.Tensor], memory: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(z_e (B', n_tokens, code_dim), trunk features (B', N, C))."""
+        x = self.features(inputs)
+        for blk in self.blocks:
+            x = blk(x, memory)
+        feats = x
+        if self.dynamics:
+            x = merge(x, self.cfg.context_grid, self.f)
+        return self.pre_quant(x), feats
+
+
+class Decoder(nn.Module):
+    """Post-quantization projection -> (unmerge) -> trunk -> per-modality pixel heads."""
+
+    def __init__(self, cfg: TokenizerConfig, dynamics: bool):
+        super().__init__()
+        self.cfg, self.dynamics = cfg, dynamics
+        self.f = cfg.context_grid // cfg.dynamics_grid
+        out_dim = cfg.width * (self.f ** 2 if dynamics else 1)
+        self.post_quant = nn.Linear(cfg.code_dim, out_dim)
+        self.pos = nn.Parameter(torch.zeros(1, cfg.context_grid ** 2, cfg.width))
+        nn.init.trunc_normal_(self.pos, std=0.02)
+        if not cfg.fused:
+            self.stream_embed = nn.Parameter(torch.zeros(cfg.streams, 1, cfg.width))
+        self.blocks = nn.ModuleList(Block(cfg.width, cfg.heads, cfg.mlp_ratio, cross=dynamics)
+                                    for _ in range(cfg.decoder_depth))
+        self.norm = RMSNorm(cfg.width)
+        p2 = cfg.patch ** 2
+        self.heads = nn.ModuleDict({m: nn.Linear(cfg.width, OUT_CHANNELS[m] * p2) for m in cfg.modalities})
+        r = cfg.refine_channels
+        self.refine = nn.ModuleDict({m: nn.Sequential(
+            nn.Conv2d(OUT_CHANNELS[m], r, 3, padding=1), nn.SiLU(), nn.Conv2d(r, OUT_CHANNELS[m], 3, padding=1))
+            for m in cfg.modalities}) if r else None
+
+    def _unpatchify(self, x: torch.Tensor, ch: int) -> torch.Tensor:
+        b, g, p = x.shape[0], self.cfg.context_grid, self.cfg.patch
+        x = x.view(b, g, g, ch, p, p).permute(0, 3, 1, 4, 2, 5)
+        return x.reshape(b, ch, g * p, g * p)
+
+    def forward(self, z_q: torch.Tensor, memory: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        x = self.post_quant(z_q)
+        if self.dynamics:
+            x = unmerge(x, cfg.context_grid, self.f)
+        x = x + self.pos
+        if not cfg.fused:
+            b = x.shape[0] // cfg.streams
+            x = (x.view(b, cfg.streams, *x.shape[1:]) + self.stream_embed.unsqueeze(0)).flatten(0, 1)
+        for blk in self.blocks:
+            x = blk(x, memory)
+        x = self.norm(x)
+        if not cfg.fused:   # stream i decodes only its own modality
+            x = x.view(-1, cfg.streams, *x.shape[1:])
+            chunks = {m: x[:, i] for i, m in enumerate(cfg.modalities)}
+        else:
+            chunks = {m: x for m in cfg.modalities}
+        out = {}
+        for m, xm in chunks.items():
+            img = self._unpatchify(self.heads[m](xm), OUT_CHANNELS[m])
+            out[m] = img + self.refine[m](img) if self.refine is not None else img
+        return out
+
+
+@dataclass
+class Encoded:
+    ids: torch.Tensor      # (B, T, n_tokens) int64
+    z_q: torch.Tensor      # (B, T, n_tokens, code_dim)
+    vq_loss: torch.Tensor
+    perplexity: torch.Tensor
+
+
+class Tokenizer(nn.Module):
+    """E_c, D_c, E_p, D_p and the two codebooks. Inputs are the normalized tensors from `prepare`."""
+
+    def __init__(self, cfg: TokenizerConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.context_encoder = Encoder(cfg, dynamics=False)
+        self.context_decoder = Decoder(cfg, dynamics=False)
+        self.dynamics_encoder = Encoder(cfg, dynamics=True)
+        self.dynamics_decoder = Decoder(cfg, dynamics=True)
+        self.context_vq = VectorQuantizer(cfg.context_codebook, cfg.code_dim, cfg.commit_beta,
+                                          restart_every=cfg.restart_every)
+        self.dynamics_vq = VectorQuantizer(cfg.dynamics_codebook, cfg.code_dim, cfg.commit_beta,
+                                           restart_every=cfg.restart_every)
+
+    # -- inputs ----------------------------------------------------------------------------------------
+    def prepare(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Dataset tensors (B, T, ...) -> normalized model inputs (B, T, C, H, W) per modality."""
+        cfg = self.cfg
+        out = {'rgb': batch['rgb'].permute(0, 1, 4, 2, 3).float() / 127.5 - 1.0}
+        if 'depth' in cfg.modalities:
+            d = batch['depth'].float()
+            valid = torch.isfinite(d)
+            norm = torch.where(valid, (d - cfg.depth_mean) / cfg.depth_std, torch.zeros_like(d))
+            out['depth'] = torch.stack([norm, valid.float()], dim=2)
+        if 'mask' in cfg.modalities:
+            m = batch['robot_mask'].float()
+            present = batch['robot_mask_valid'].float()[:, :, None, None].expand_as(m)
+            out['mask'] = torch.stack([m * present, present], dim=2)
+        return out
+
+    @staticmethod
+    def _frames(inputs: dict[str, torch.Tensor], sl: slice) -> tuple[dict[str, torch.Tensor], int, int]:
+        any_x = next(iter(inputs.values()))[:, sl]
+        b, t = any_x.shape[:2]
+        return {m: x[:, sl].flatten(0, 1) for m, x in inputs.items()}, b, t
+
+    # -- context pair ----------------------------------------------------------------------------------
+    def encode_context(self, inputs: dict[str, torch.Tensor]) -> tuple[Encoded, torch.Tensor]:
+        """Context frames (B, T0, ...) -> tokens, and the memory (B, S, T0 * N, C) the dynamics pair attends to
+        (S streams: 1 for a fused grid, one per modality otherwise; each stream attends to its own context)."""
+        x, b, t = self._frames(inputs, slice(None))
+        z_e, feats = self.context_encoder(x)
+        q = self.context_vq(z_e)
+        memory = feats.view(b, t, self.cfg.streams, *feats.shape[1:]).transpose(1, 2).flatten(2, 3)
+        return self._encoded(q, b, t), memory
+
+    def _expand_memory(self, memory: torch.Tensor, k: int) -> torch.Tensor:
+        """(B, S, L, C) -> (B * k * S, L, C), the batch order of the K future frames' streams."""
+        b, s, length, c = memory.shape
+        return memory[:, None].expand(b, k, s, length, c).reshape(b * k * s, length, c)
+
+    def decode_context(self, z_q: torch.Tensor) -> dict[str, torch.Tensor]:
+        b, t = z_q.shape[:2]
+        out = self.context_decoder(self._streams(z_q))
+        return {m: v.view(b, t, *v.shape[1:]) for m, v in out.items()}
+
+    # -- dynamics pair ---------------------------------------------------------------------------------
+    def encode_dynamics(self, inputs: dict[str, torch.Tensor], memory: torch.Tensor) -> Encoded:
+        """Future frames (B, K, ...) -> few tokens each, conditioned on the context memory."""
+        x, b, k = self._frames(inputs, slice(None))
+        z_e, _ = self.dynamics_encoder(x, self._expand_memory(memory, k))
+        return self._encoded(self.dynamics_vq(z_e), b, k)
+
+    def decode_dynamics(self, z_q: torch.Tensor, memory: torch.Tensor) -> dict[str, torch.Tensor]:
+        b, k = z_q.shape[:2]
+        out = self.dynamics_decoder(self._streams(z_q), self._expand_memory(memory, k))
+        return {m: v.view(b, k, *v.shape[1:]) for m, v in out.items()}
+
+    # -- token ids (what the world model predicts) -----------------------------------------------------
+    def context_embed(self, ids: torch.Tensor) -> torch.Tensor:
+        return self.context_vq.lookup(ids)
+
+    def dynamics_embed(self, ids: torch.Tensor) -> torch.Tensor:
+        return self.dynamics_vq.lookup(ids)
+
+    # -- helpers ---------------------------------------------------------------------------------------
+    def _encoded(self, q, b: int, t: int) -> Encoded:
+        """Per-stream (B * T * S, n, D) quantizer output -> (B, T, S * n) token layout."""
+        s = self.cfg.streams
+        n, d = q.z_q.shape[-2:]
+        z = q.z_q.view(b * t, s, n, d).flatten(1, 2).view(b, t, s * n, d)
+        ids = q.ids.view(b * t, s * n).view(b, t, s * n)
+        return Encoded(ids, z, q.loss, q.perplexity)
+
+    def _streams(self, z_q: torch.Tensor) -> torch.Tensor:
+        """(B, T, S * n, D) -> (B * T * S, n, D)."""
+        b, t, sn, d = z_q.shape
+        s = self.cfg.streams
+        return z_q.reshape(b * t * s, sn // s, d)
+
+    def forward(self, inputs: dict[str, torch.Tensor], context_frames: int) -> dict[str, object]:
+        """Reconstruct context frames [:T0] with (E_c, D_c) and the rest with (E_p, D_p)."""
+        ctx = {m: x[:, :context_frames] for m, x in inputs.items()}
+        fut = {m: x[:, context_frames:] for m, x in inputs.items()}
+        enc_c, memory = self.encode_context(ctx)
+        rec_c = self.decode_context(enc_c.z_q)
+        out = {'context': rec_c, 'context_enc': enc_c}
+        if next(iter(fut.values())).shape[1] > 0:
+            enc_d = self.encode_dynamics(fut, memory)
+            out['dynamics'] = self.decode_dynamics(enc_d.z_q, memory)
+            out['dynamics_enc'] = enc_d
+        return out
+
+    def to_physical(self, out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Decoder outputs -> rgb uint8 (B,T,H,W,3), depth metres NaN invalid (B,T,H,W), mask prob (B,T,H,W)."""
+        cfg = self.cfg
+        res = {'rgb': ((out['rgb'].clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).permute(0, 1, 3, 4, 2)}
+        if 'depth' in out:
+            d = out['depth'][:, :, 0].float() * cfg.depth_std + cfg.depth_mean
+            valid = out['depth'][:, :, 1] > 0
+            res['depth'] = torch.where(valid & (d > 0), d, torch.full_like(d, float('nan')))
+        if 'mask' in out:
+            res['mask'] = torch.sigmoid(out['mask'][:, :, 0].float())
+        return res
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+

@@ -1,0 +1,281 @@
+"""`rodyn train-tokenizer`: train the Robot-Dynamic tokenizer on a clip store.
+
+Each sample is a window of T0 context + K future frames: the context pair reconstructs frames [:T0], the
+dynamics pair frames [T0:] conditioned on the context. Writes to --out:
+  last.{safetensors,json}       model + optimizer + step, for resuming (rewritten every ckpt_every steps)
+  tokenizer.{safetensors,json}  the model alone, what eval-tokenizer / train-ar / the node load
+  log.jsonl, val_<step>.png     training and validation records, real vs reconstructed grids
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch.nn.parallel import DistributedDataParallel as DDP
+from tqdm import tqdm
+
+from ..config import ConfigError, from_dict, load_config, to_dict
+from ..data.clip_dataset import ClipDataset
+from ..eval.tokenizer import KEYS, evaluate, save_grid
+from ..model import checkpoint as ckpt
+from ..model.losses import (
+    LossConfig,
+    PatchDiscriminator,
+    PerceptualLoss,
+    hinge_d_loss,
+    hinge_g_loss,
+    reconstruction_losses,
+)
+from ..model.tokenizer import Tokenizer, TokenizerConfig, count_parameters
+from ..paths import config_path
+from . import engine
+
+KIND = 'tokenizer'
+
+
+@dataclass
+class TrainConfig:
+    context_frames: int = 2
+    future_frames: int = 2          # future frames per window (the dynamics pair's training frames)
+    batch_size: int = 16
+    lr: float = 4e-4
+    weight_decay: float = 0.01
+    warmup_steps: int = 100
+    steps: int = 2000
+    grad_clip: float = 1.0
+    val_every: int = 250
+    val_batches: int = 4
+    ckpt_every: int = 250
+    log_every: int = 10
+    num_workers: int = 0
+    seed: int = 0
+    val_fraction: float = 0.1
+    device: str = 'auto'
+    disc_lr: float = 1e-4
+
+
+@dataclass
+class TokenizerRunConfig:
+    model: TokenizerConfig = field(default_factory=TokenizerConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+def load_tokenizer(prefix: str | Path, device: torch.device | str = 'cpu') -> Tokenizer:
+    """A trained tokenizer from `tokenizer` (or `last`) checkpoint files, in eval mode."""
+    meta, tensors = ckpt.load(prefix, KIND)
+    try:
+        cfg = from_dict(TokenizerConfig, meta['config']['model'], where=f'{prefix} model config')
+    except (ConfigError, KeyError) as exc:
+        raise ckpt.CheckpointError(f'{prefix}: model config does not fit this code: {exc}') from exc
+    model = Tokenizer(cfg)
+    ckpt.load_into(model, tensors, prefix='model.')
+    return model.to(device).eval()
+
+
+def _frames(x: dict[str, torch.Tensor], sl: slice) -> dict[str, torch.Tensor]:
+    return {m: v[:, sl].flatten(0, 1) for m, v in x.items()}
+
+
+def compute_loss(model: Tokenizer, out: dict, inputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
+                 cfg: TokenizerRunConfig, perceptual=None, disc=None, adversarial_on: bool = False
+                 ) -> tuple[torch.Tensor, dict[str, float]]:
+    t0 = cfg.train.context_frames
+    lc = cfg.loss
+    robot = (batch['robot_mask'].float() * batch['robot_mask_valid'].float()[:, :, None, None]).unsqueeze(2)
+    total = inputs['rgb'].new_zeros(())
+    logs: dict[str, float] = {}
+    for part, sl in (('context', slice(0, t0)), ('dynamics', slice(t0, None))):
+        if part not in out:
+            continue
+        pred = {m: v.flatten(0, 1).float() for m, v in out[part].items()}
+        target = _frames(inputs, sl)
+        terms = reconstruction_losses(pred, target, robot[:, sl].flatten(0, 1), lc)
+        enc = out[f'{part}_enc']
+        terms['vq'] = enc.vq_loss
+        if perceptual is not None:
+            terms['perceptual'] = perceptual(pred['rgb'], target['rgb'])
+        if adversarial_on and disc is not None:
+            terms['adversarial'] = hinge_g_loss(disc(pred['rgb']))
+        for name, value in terms.items():
+            weight = getattr(lc, name)
+            total = total + weight * value
+            logs[f'{part}/{name}'] = float(value.detach())
+        logs[f'{part}/perplexity'] = float(enc.perplexity)
+    logs['loss'] = float(total.detach())
+    return total, logs
+
+
+def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: bool = True) -> dict[str, Any]:
+    """Train (or resume) into `out`; returns the final validation results and paths."""
+    tc = cfg.train
+    d = engine.setup_distributed(tc.device)
+    out = Path(out)
+    torch.manual_seed(tc.seed + d.rank)
+    train_ds = ClipDataset(data, tc.context_frames, tc.future_frames, 'train', tc.val_fraction, tc.seed, keys=KEYS)
+    val_ds = ClipDataset(data, tc.context_frames, tc.future_frames, 'val', tc.val_fraction, tc.seed, keys=KEYS,
+                         stride=tc.context_frames + tc.future_frames)
+    start_step, start_epoch = 0, 0
+    last = out / 'last'
+    resume = ckpt.paths(last)[1].is_file()
+    if resume:
+        meta, tensors = ckpt.load(last, KIND, device='cpu')
+        saved = from_dict(TokenizerRunConfig, meta['config'], where=f'{last} config')
+        mine = dataclasses.replace(cfg.model, depth_mean=saved.model.depth_mean, depth_std=saved.model.depth_std)
+        if to_dict(mine) != to_dict(saved.model):
+            diff = {k: (v, to_dict(saved.model)[k]) for k, v in to_dict(mine).items() if to_dict(saved.model)[k] != v}
+            raise ckpt.CheckpointError(f'{out} holds a run with another model config (yours vs saved: {diff}); '
+                                       'use a new --out or the same config')
+        cfg = dataclasses.replace(cfg, model=saved.model)
+        start_step, start_epoch = int(meta['extra']['step']), int(meta['extra'].get('epoch', 0))
+    else:
+        stats = train_ds.stats.get('depth')
+        if stats and 'depth' in cfg.model.modalities:
+            cfg = dataclasses.replace(cfg, model=dataclasses.replace(
+                cfg.model, depth_mean=float(stats['mean'][0]), depth_std=max(float(stats['std'][0]), 1e-3)))
+    if d.main:
+        out.mkdir(parents=True, exist_ok=True)
+    model = Tokenizer(cfg.model).to(d.device)
+    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, betas=(0.9, 0.95))
+    perceptual = PerceptualLoss(cfg.loss.perceptual_weights).to(d.device) if cfg.loss.perceptual > 0 else None
+    disc = PatchDiscriminator().to(d.device) if cfg.loss.adversarial > 0 else None
+    disc_opt = torch.optim.AdamW(disc.parameters(), lr=tc.disc_lr, betas=(0.5, 0.9)) if disc is not None else None
+    if resume:
+        ckpt.load_into(model, tensors, 'model.')
+        ckpt.load_optimizer(opt, tensors, meta['extra']['optim'], 'optim.')
+        if disc is not None and 'disc_optim' in meta['extra']:
+            ckpt.load_into(disc, tensors, 'disc.')
+            ckpt.load_optimizer(disc_opt, tensors, meta['extra']['disc_optim'], 'disc_optim.')
+    ddp = DDP(model) if d.enabled else model     # under torchrun, even with one process
+    ddp_disc = DDP(disc) if disc is not None and d.enabled else disc
+    train_dl = engine.loader(train_ds, tc.batch_size, d, tc.seed, tc.num_workers)
+    val_dl = engine.loader(val_ds, tc.batch_size, d, tc.seed, 0, shuffle=False, drop_last=False) \
+        if len(val_ds) else None
+    log = engine.JsonlLog(out / 'log.jsonl', d.main)
+    if d.main and not resume:
+        log.write(event='start', params=count_parameters(model), config=to_dict(cfg), train_windows=len(train_ds),
+                  val_windows=len(val_ds), world=d.world)
+    frames_per_step = train_dl.batch_size * (tc.context_frames + tc.future_frames) * d.world
+    bar = tqdm(total=tc.steps, initial=start_step, desc='tokenizer', unit='step', disable=not (progress and d.main))
+    speed = engine.Throughput()
+    results: dict[str, Any] = {}
+    batches = engine.infinite(train_dl, start_epoch)
+    step, epoch = start_step, start_epoch
+
+    def save_all() -> None:
+        if not d.main:
+            return
+        model_t = {f'model.{k}': v for k, v in model.state_dict().items()}
+        opt_t, opt_meta = ckpt.optimizer_tensors(opt, 'optim.')
+        extra: dict[str, Any] = {'step': step, 'epoch': epoch, 'optim': opt_meta, 'data': str(data)}
+        tensors = {**model_t, **opt_t}
+        if disc is not None:
+            dt, dmeta = ckpt.optimizer_tensors(disc_opt, 'disc_optim.')
+            tensors.update({f'disc.{k}': v for k, v in disc.state_dict().items()}, **dt)
+            extra['disc_optim'] = dmeta
+        ckpt.save(last, KIND, to_dict(cfg), tensors, extra)
+        ckpt.save(out / 'tokenizer', KIND, to_dict(cfg), model_t, {'step': step, 'data': str(data),
+                                                                     'results': results})
+
+    try:
+        while step < tc.steps:
+            epoch, batch = next(batches)
+            batch = engine.to_device(batch, d.device)
+            lr = engine.lr_at(step, tc.lr, tc.warmup_steps, tc.steps)
+            for g in opt.param_groups:
+                g['lr'] = lr
+            model.train()
+            adversarial_on = disc is not None and step >= cfg.loss.adversarial_start
+            with engine.autocast(d.device):
+                inputs = model.prepare(batch)
+                out_m = ddp(inputs, tc.context_frames)
+                loss, logs = compute_loss(model, out_m, inputs, batch, cfg, perceptual, ddp_disc, adversarial_on)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            logs['grad_norm'] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip))
+            opt.step()
+            if adversarial_on:
+                with engine.autocast(d.device):
+                    real = inputs['rgb'].flatten(0, 1)
+                    fake = torch.cat([out_m[p]['rgb'].flatten(0, 1) for p in ('context', 'dynamics') if p in out_m])
+                    d_loss = hinge_d_loss(ddp_disc(real), ddp_disc(fake.detach().float()))
+                disc_opt.zero_grad(set_to_none=True)
+                d_loss.backward()
+                disc_opt.step()
+                logs['disc'] = float(d_loss.detach())
+            step += 1
+            speed.add(frames_per_step)
+            if step % tc.log_every == 0 or step == tc.steps:
+                logs = engine.all_reduce_mean(logs, d)
+                rate = speed.rate()
+                usage = {'context': model.context_vq.active_fraction(), 'dynamics': model.dynamics_vq.active_fraction()}
+                bar.set_postfix(loss=f'{logs["loss"]:.4f}', img_s=f'{rate:.0f}', codes=f'{usage["context"]:.2f}')
+                log.write(event='train', step=step, lr=lr, images_per_s=rate, code_usage=usage, **logs)
+            bar.update(1)
+            if val_dl is not None and (step % tc.val_every == 0 or step == tc.steps):
+                results = evaluate(model, val_dl, tc.context_frames, d.device, tc.val_batches)
+                log.write(event='val', step=step, **{f'{p}/{k}': v for p, r in results.items() for k, v in r.items()})
+                if d.main:
+                    save_grid(model, next(iter(val_dl)), tc.context_frames, out / f'val_{step:06d}.png')
+            if step % tc.ckpt_every == 0 or step == tc.steps:
+                save_all()
+    except KeyboardInterrupt:
+        save_all()
+        raise
+    finally:
+        bar.close()
+        engine.teardown(d)
+    return {'step': step, 'results': results, 'checkpoint': str(out / 'tokenizer')}
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = parser or argparse.ArgumentParser(prog='rodyn train-tokenizer', description=__doc__.split('\n')[0])
+    p.add_argument('--config', help='YAML (model / loss / train); default: config/tokenizer_cpu.yaml')
+    p.add_argument('--data', required=True, help='clip store (.zarr)')
+    p.add_argument('--out', required=True, help='run folder; an existing run there is resumed')
+    p.add_argument('--steps', type=int, help='override train.steps')
+    p.add_argument('--batch-size', type=int, help='override train.batch_size (per process)')
+    p.add_argument('--device', help='auto | cpu | cuda (override train.device)')
+    p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                   help='override any config key, e.g. --set model.width=256 --set loss.robot_weight=2')
+    p.add_argument('--no-progress', action='store_true')
+    return p
+
+
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    import yaml
+
+    out = {}
+    for pair in pairs:
+        if '=' not in pair:
+            raise ConfigError(f'--set expects KEY=VALUE, got {pair!r}')
+        k, v = pair.split('=', 1)
+        out[k.strip()] = yaml.safe_load(v)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    overrides = parse_overrides(args.set)
+    for key, value in (('train.steps', args.steps), ('train.batch_size', args.batch_size),
+                       ('train.device', args.device)):
+        if value is not None:
+            overrides[key] = value
+    cfg = load_config(TokenizerRunConfig, args.config or config_path('tokenizer_cpu.yaml'), overrides)
+    try:
+        summary = train(cfg, args.data, args.out, progress=not args.no_progress)
+    except ckpt.CheckpointError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f'\ninterrupted: the last checkpoint is in {args.out}; run the same command to resume.',
+              file=sys.stderr)
+        return 130
+    print(f'trained to step {summary["step"]}: {summary["checkpoint"]}')
+    for part, r in summary['results'].items():
+        print(f'  val {part}: ' + ', '.join(f'{k}={v:.4f}' for k, v in sorted(r.items())))
+    return 0

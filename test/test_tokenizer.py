@@ -1,0 +1,202 @@
+"""The Robot-Dynamic tokenizer: shapes and token counts per variant, learning, checkpoints, DDP, CLI."""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from sample_paths import SAMPLE_DATASET
+
+from rodyn_ros.data.clip_dataset import ClipDataset
+from rodyn_ros.eval.tokenizer import KEYS
+from rodyn_ros.model import checkpoint as ckpt
+from rodyn_ros.model.losses import LossConfig
+from rodyn_ros.model.tokenizer import Tokenizer, TokenizerConfig
+from rodyn_ros.train.engine import collate
+from rodyn_ros.train.tokenizer import TokenizerRunConfig, TrainConfig, compute_loss, load_tokenizer
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = dict(width=32, heads=2, stem_depth=1, encoder_depth=1, decoder_depth=1, code_dim=8, context_codebook=64,
+            dynamics_codebook=64, refine_channels=8, restart_every=0)
+
+
+def sample_batch(n=2, t0=2, k=2):
+    ds = ClipDataset(SAMPLE_DATASET, t0, k, split='all', keys=KEYS, stride=7)
+    return collate([ds[i] for i in range(n)])
+
+
+@pytest.mark.parametrize('variant, streams', [
+    ({}, 1), ({'fusion': 'naive_concat'}, 3), ({'modalities': ['rgb']}, 1), ({'modalities': ['rgb', 'depth']}, 1),
+    ({'modalities': ['rgb', 'mask'], 'fusion': 'naive_concat'}, 2), ({'patch': 4, 'dynamics_grid': 8}, 1)])
+def test_shapes_and_token_counts(variant, streams):
+    cfg = TokenizerConfig(**{**TINY, **variant})
+    model = Tokenizer(cfg)
+    batch = sample_batch()
+    out = model(model.prepare(batch), context_frames=2)
+    grid, dyn = cfg.resolution // cfg.patch, cfg.dynamics_grid
+    assert cfg.context_tokens == streams * grid ** 2 and cfg.dynamics_tokens == streams * dyn ** 2
+    assert out['context_enc'].ids.shape == (2, 2, cfg.context_tokens)
+    assert out['dynamics_enc'].ids.shape == (2, 2, cfg.dynamics_tokens)
+    assert int(out['context_enc'].ids.max()) < cfg.context_codebook
+    for part in ('context', 'dynamics'):
+        assert set(out[part]) == set(cfg.modalities)
+        assert out[part]['rgb'].shape == (2, 2, 3, 64, 64)
+    phys = model.to_physical(out['dynamics'])
+    assert phys['rgb'].dtype == torch.uint8 and phys['rgb'].shape == (2, 2, 64, 64, 3)
+    if 'depth' in cfg.modalities:
+        assert phys['depth'].shape == (2, 2, 64, 64)
+
+
+def test_naive_concat_has_exactly_three_times_the_tokens():
+    rd, naive = TokenizerConfig(), TokenizerConfig(fusion='naive_concat')
+    assert naive.context_tokens == 3 * rd.context_tokens == 3 * 64
+    assert naive.dynamics_tokens == 3 * rd.dynamics_tokens == 3 * 16
+
+
+def test_decoding_ids_equals_decoding_the_quantized_vectors():
+    model = Tokenizer(TokenizerConfig(**TINY)).eval()
+    batch = sample_batch()
+    inputs = model.prepare(batch)
+    ctx = {m: v[:, :2] for m, v in inputs.items()}
+    enc, memory = model.encode_context(ctx)
+    a = model.decode_context(enc.z_q)
+    b = model.decode_context(model.context_embed(enc.ids))
+    torch.testing.assert_close(a['rgb'], b['rgb'], atol=1e-5, rtol=1e-5)
+    fut = {m: v[:, 2:] for m, v in inputs.items()}
+    dyn = model.encode_dynamics(fut, memory)
+    c = model.decode_dynamics(model.dynamics_embed(dyn.ids), memory)
+    torch.testing.assert_close(c['rgb'], model.decode_dynamics(dyn.z_q, memory)['rgb'], atol=1e-5, rtol=1e-5)
+
+
+def test_tiny_model_overfits_a_small_batch():
+    torch.manual_seed(0)
+    cfg = TokenizerRunConfig(model=TokenizerConfig(**{**TINY, 'context_codebook': 128, 'dynamics_codebook': 128}),
+                             loss=LossConfig(), train=TrainConfig(context_frames=2, future_frames=2))
+    model = Tokenizer(cfg.model)
+    batch = sample_batch(n=2)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+
+    def rgb_error():
+        model.eval()
+        with torch.no_grad():
+            out = model(model.prepare(batch), 2)
+            phys = {p: model.to_physical(out[p])['rgb'].float() for p in ('context', 'dynamics')}
+        real = batch['rgb'].float()
+        return ((phys['context'] - real[:, :2]).abs().mean() + (phys['dynamics'] - real[:, 2:]).abs().mean()) / 2
+
+    before = float(rgb_error())
+    for _ in range(80):
+        model.train()
+        inputs = model.prepare(batch)
+        loss, _ = compute_loss(model, model(inputs, 2), inputs, batch, cfg)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = float(rgb_error())
+    assert after < before / 3, (before, after)   # mean absolute RGB error (0..255) falls 3x in 80 steps
+
+
+def test_checkpoint_round_trip_is_bit_exact(tmp_path):
+    cfg = TokenizerRunConfig(model=TokenizerConfig(**TINY))
+    model = Tokenizer(cfg.model).eval()
+    from rodyn_ros.config import to_dict
+
+    tensors = {f'model.{k}': v for k, v in model.state_dict().items()}
+    ckpt.save(tmp_path / 'tokenizer', 'tokenizer', to_dict(cfg), tensors)
+    loaded = load_tokenizer(tmp_path / 'tokenizer')
+    for (k, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(a, b), k
+    batch = sample_batch()
+    with torch.no_grad():
+        o1 = model(model.prepare(batch), 2)
+        o2 = loaded(loaded.prepare(batch), 2)
+    assert torch.equal(o1['dynamics_enc'].ids, o2['dynamics_enc'].ids)
+    assert torch.equal(o1['dynamics']['rgb'], o2['dynamics']['rgb'])
+
+
+def test_corrupt_or_mismatched_checkpoints_are_refused(tmp_path):
+    from rodyn_ros.config import to_dict
+
+    cfg = TokenizerRunConfig(model=TokenizerConfig(**TINY))
+    model = Tokenizer(cfg.model)
+    tensors = {f'model.{k}': v for k, v in model.state_dict().items()}
+    ckpt.save(tmp_path / 'tok', 'tokenizer', to_dict(cfg), tensors)
+    st = tmp_path / 'tok.safetensors'
+    raw = bytearray(st.read_bytes())
+    raw[-100] ^= 0xFF
+    st.write_bytes(bytes(raw))
+    with pytest.raises(ckpt.CheckpointError, match='checksum'):
+        load_tokenizer(tmp_path / 'tok')
+    ckpt.save(tmp_path / 'tok', 'tokenizer', to_dict(cfg), tensors)
+    (tmp_path / 'tok.json').write_text('{"format": "rodyn_checkpoint", "format_vers')
+    with pytest.raises(ckpt.CheckpointError, match='not valid JSON'):
+        load_tokenizer(tmp_path / 'tok')
+    ckpt.save(tmp_path / 'tok', 'world_model', to_dict(cfg), tensors)
+    with pytest.raises(ckpt.CheckpointError, match="a 'world_model' checkpoint, expected 'tokenizer'"):
+        load_tokenizer(tmp_path / 'tok')
+    wider = TokenizerRunConfig(model=TokenizerConfig(**{**TINY, 'width': 64}))
+    ckpt.save(tmp_path / 'tok', 'tokenizer', to_dict(wider), tensors)   # config says 64, tensors are 32 wide
+    with pytest.raises(ckpt.CheckpointError, match='shape differs'):
+        load_tokenizer(tmp_path / 'tok')
+    meta = json.loads((tmp_path / 'tok.json').read_text())
+    meta['format_version'] = 7
+    (tmp_path / 'tok.json').write_text(json.dumps(meta))
+    with pytest.raises(ckpt.CheckpointError, match='format_version 7'):
+        load_tokenizer(tmp_path / 'tok')
+    with pytest.raises(ckpt.CheckpointError, match='expected'):
+        load_tokenizer(tmp_path / 'nothing_here')
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+def _tiny_yaml(path: Path, steps: int) -> Path:
+    lines = ['model:'] + [f'  {k}: {v}' for k, v in TINY.items()] + [
+        'train:', f'  steps: {steps}', '  batch_size: 2', '  val_every: 2', '  ckpt_every: 2', '  log_every: 1',
+        '  val_batches: 1', '  warmup_steps: 1', '  device: cpu']
+    path.write_text('\n'.join(lines) + '\n')
+    return path
+
+
+def test_ddp_world_size_one_trains_resumes_and_evaluates(tmp_path):
+    """torchrun with one gloo process: trains, writes checkpoints, resumes, then eval-tokenizer reads it."""
+    out = tmp_path / 'run'
+    env = {**os.environ, 'PYTHONPATH': str(REPO), 'OMP_NUM_THREADS': '1'}
+    base = [sys.executable, '-m', 'torch.distributed.run', '--nproc_per_node=1', '--master_addr=127.0.0.1',
+            f'--master_port={_free_port()}', '-m', 'rodyn_ros.cli', 'train-tokenizer', '--data', str(SAMPLE_DATASET),
+            '--out', str(out), '--no-progress']
+    first = subprocess.run([*base, '--config', str(_tiny_yaml(tmp_path / 'a.yaml', 2))], env=env, capture_output=True,
+                           text=True, timeout=300)
+    assert first.returncode == 0, first.stderr[-3000:]
+    log = [json.loads(line) for line in (out / 'log.jsonl').read_text().splitlines()]
+    assert log[0]['event'] == 'start' and log[0]['world'] == 1
+    meta = ckpt.read_meta(out / 'last', 'tokenizer')
+    assert meta['extra']['step'] == 2
+    base[base.index(f'--master_port={base[5].split("=")[1]}')] = f'--master_port={_free_port()}'
+    second = subprocess.run([*base, '--config', str(_tiny_yaml(tmp_path / 'b.yaml', 4))], env=env,
+                            capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0, second.stderr[-3000:]
+    steps = [r['step'] for r in map(json.loads, (out / 'log.jsonl').read_text().splitlines()) if r['event'] == 'train']
+    assert steps == [1, 2, 3, 4]                                   # resumed at 3, not restarted
+    assert ckpt.read_meta(out / 'last', 'tokenizer')['extra']['step'] == 4
+    assert (out / 'val_000004.png').is_file()
+    ev = subprocess.run([sys.executable, '-m', 'rodyn_ros.cli', 'eval-tokenizer', '--checkpoint',
+                         str(out / 'tokenizer'), '--data', str(SAMPLE_DATASET), '--max-batches', '1',
+                         '--out', str(tmp_path / 'eval.json')],
+                        env=env, capture_output=True, text=True, timeout=300)
+    assert ev.returncode == 0, ev.stderr[-3000:]
+    assert 'LPIPS: skipped' in ev.stdout and '| dynamics |' in ev.stdout
+    res = json.loads((tmp_path / 'eval.json').read_text())['results']
+    assert np.isfinite(res['dynamics']['psnr']) and 'mask_iou' in res['context']
+    other = subprocess.run([*base, '--config', str(_tiny_yaml(tmp_path / 'b.yaml', 6)), '--set', 'model.width=16'],
+                           env=env, capture_output=True, text=True, timeout=300)
+    assert other.returncode != 0 and 'another model config' in other.stderr
