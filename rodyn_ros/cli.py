@@ -15,9 +15,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .data.bag_source import BagError
     from .data.clip_store import ClipStoreError
     from .eval import tokenizer as eval_tokenizer
+    from .eval import world_model as eval_world_model
     from .model.checkpoint import CheckpointError
     from .sim import cli as sim_cli
     from .train import tokenizer as train_tokenizer
+    from .train import world_model as train_ar
 
     logging.basicConfig(level=os.environ.get('RODYN_LOG_LEVEL', 'WARNING'), format='%(levelname)s %(message)s')
     parser = argparse.ArgumentParser(prog='rodyn', description='RoDyn world model tools')
@@ -30,6 +32,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                             'train the Robot-Dynamic tokenizer (DDP under torchrun)'),
         'eval-tokenizer': (eval_tokenizer.build_parser, eval_tokenizer.run,
                            'reconstruction metrics of a tokenizer checkpoint'),
+        'train-ar': (train_ar.build_parser, train_ar.run,
+                     'train the mask-guided autoregressive world model on a frozen tokenizer'),
+        'evaluate': (eval_world_model.build_parser, eval_world_model.run,
+                     'imagined vs real futures on held-out windows, with baselines and ablations'),
     }
     for name, (build, _, help_text) in commands.items():
         build(sub.add_parser(name, help=help_text, description=help_text))

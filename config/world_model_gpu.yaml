@@ -1,0 +1,31 @@
+# Mask-guided autoregressive transformer for GPUs (bf16 autocast; DDP under torchrun). Same keys as the CPU file.
+model:
+  width: 512
+  depth: 12
+  heads: 8
+  mlp_ratio: 2.67
+  dropout: 0.1
+  mask_guidance: true
+  mask_size: 16
+  reward_head: true
+  rope_base: 10000.0
+  max_future_frames: 16
+train:
+  tokenizer: ''
+  context_frames: 2
+  future_frames: 8
+  batch_size: 64
+  lr: 3.0e-4
+  weight_decay: 0.1
+  warmup_steps: 1000
+  steps: 50000
+  grad_clip: 1.0
+  reward_weight: 1.0
+  val_every: 2000
+  val_batches: 16
+  ckpt_every: 2000
+  log_every: 50
+  seed: 0
+  val_fraction: 0.1
+  device: auto
+  encode_batch: 128

@@ -1,0 +1,237 @@
+"""`rodyn evaluate`: the paper's table on held-out windows — imagined futures vs the real ones.
+
+For every window: T0 real context frames and the recorded actions -> N stochastic rollouts of K frames.
+Reported per model: the mean over the N samples, and the best of N (for each window and metric, the best
+sample: max PSNR / SSIM / IoU, min AbsRel / LPIPS), for PSNR, SSIM, depth AbsRel, mask IoU and PSNR inside
+the real robot mask (where the dynamics are). Baselines in the same run: copy-last-frame, the tokenizer's own
+reconstruction of the real future (the ceiling the world model can reach), and any ablation checkpoints.
+LPIPS only with weight files; FVD is not implemented here (it needs an I3D network) and is reported as such.
+Writes results.json, table.md, grid.png and rollout.gif into --out.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..data.clip_dataset import ClipDataset
+from ..model.checkpoint import CheckpointError
+from ..viz import frame_tile, grid, save_png
+from . import metrics
+
+KEYS = ['rgb', 'depth', 'robot_mask', 'robot_mask_valid', 'ee_pose', 'gripper', 'action']
+HIGHER_IS_BETTER = {'psnr': True, 'ssim': True, 'psnr_robot': True, 'mask_iou': True, 'depth_absrel': False,
+                    'lpips': False}
+
+
+def frame_scores(pred: dict[str, torch.Tensor], real: dict[str, torch.Tensor], lpips_fn=None) -> dict[str, float]:
+    """Mean over the K frames of one predicted clip; tensors (K, ...) on the CPU."""
+    out = {'psnr': float(metrics.psnr(pred['rgb'], real['rgb']).mean()),
+           'ssim': float(metrics.ssim(pred['rgb'], real['rgb']).mean())}
+    robot = real['robot_mask'] > 0
+    if bool(real['robot_mask_valid'].all()) and robot.any():
+        out['psnr_robot'] = float(np.nanmean(metrics.masked_psnr(pred['rgb'], real['rgb'], robot).numpy()))
+    if pred.get('depth') is not None:
+        out['depth_absrel'] = float(np.nanmean(metrics.depth_errors(pred['depth'], real['depth'])['absrel'].numpy()))
+    if pred.get('mask') is not None and bool(real['robot_mask_valid'].all()):
+        out['mask_iou'] = float(metrics.mask_iou(pred['mask'], real['robot_mask']).mean())
+    if lpips_fn is not None:
+        out['lpips'] = float(lpips_fn(pred['rgb'], real['rgb']).mean())
+    return out
+
+
+def aggregate(per_window: list[list[dict[str, float]]]) -> dict[str, dict[str, float]]:
+    """per_window[i][s] = scores of sample s of window i -> {'mean': ..., 'best': ...} over windows."""
+    mean, best = defaultdict(list), defaultdict(list)
+    for samples in per_window:
+        for key in samples[0]:
+            vals = [s[key] for s in samples if key in s and np.isfinite(s[key])]
+            if not vals:
+                continue
+            mean[key].append(np.mean(vals))
+            best[key].append(max(vals) if HIGHER_IS_BETTER[key] else min(vals))
+    return {'mean': {k: float(np.mean(v)) for k, v in mean.items()},
+            'best': {k: float(np.mean(v)) for k, v in best.items()}}
+
+
+@torch.no_grad()
+def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horizon: int = 8, samples: int = 4,
+             temperature: float = 1.0, top_k: int | None = None, seed: int = 0, max_windows: int | None = None,
+             stride: int | None = None, lpips_fn=None, progress: bool = True) -> dict[str, Any]:
+    """Scores of every model (name -> WorldModel) and of the baselines on the windows of `split`."""
+    first = next(iter(models.values()))
+    t0 = first.context_frames
+    for name, m in models.items():
+        if m.context_frames != t0:
+            raise ValueError(f'{name}: {m.context_frames} context frames, the others {t0}')
+    ds = ClipDataset(data, t0, horizon, split=split, keys=KEYS, stride=stride or (t0 + horizon))
+    if len(ds) == 0:
+        raise ValueError(f'no window of {t0 + horizon} frames in the {split} split of {data}')
+    idx = list(range(len(ds)))
+    if max_windows is not None and len(idx) > max_windows:
+        idx = [idx[round(i * (len(idx) - 1) / max(1, max_windows - 1))] for i in range(max_windows)]
+    scores: dict[str, list[list[dict[str, float]]]] = defaultdict(list)
+    latency: dict[str, list[float]] = defaultdict(list)
+    examples = []
+    from tqdm import tqdm
+    for n, i in enumerate(tqdm(idx, desc='evaluate', unit='win', disable=not progress)):
+        item = ds[i]
+        batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in item.items() if k in KEYS}
+        ctx = {k: v[:, :t0] for k, v in batch.items() if k != 'action'}
+        plan = batch['action'][:, t0 - 1:t0 - 1 + horizon]
+        real = {k: v[0, t0:] for k, v in batch.items()}
+        last = {'rgb': batch['rgb'][0, t0 - 1].expand_as(real['rgb']),
+                'depth': batch['depth'][0, t0 - 1].expand_as(real['depth']),
+                'mask': batch['robot_mask'][0, t0 - 1].float().expand_as(real['depth'])}
+        scores['copy-last-frame'].append([frame_scores(last, real, lpips_fn)])
+        shown = {'real': real}
+        for name, model in models.items():
+            t = time.perf_counter()
+            r = model.rollout(ctx, plan, n_samples=samples, temperature=temperature, top_k=top_k, seed=seed + n)
+            latency[name].append(time.perf_counter() - t)
+            per = []
+            for s in range(samples):
+                pred = {'rgb': r.rgb[0, s].cpu(), 'depth': None if r.depth is None else r.depth[0, s].cpu(),
+                        'mask': None if r.mask is None else r.mask[0, s].cpu()}
+                per.append(frame_scores(pred, real, lpips_fn))
+                if s == 0:
+                    shown[name] = pred
+            scores[name].append(per)
+        rec = reconstruct_future(first, batch, t0)
+        scores['tokenizer reconstruction'].append([frame_scores(rec, real, lpips_fn)])
+        if len(examples) < 4:
+            examples.append(shown)
+    table = {name: aggregate(s) for name, s in scores.items()}
+    return {'windows': len(idx), 'context_frames': t0, 'horizon': horizon, 'samples': samples,
+            'temperature': temperature, 'top_k': top_k, 'results': table,
+            'rollout_seconds': {k: {'mean': float(np.mean(v)), 'p95': float(np.percentile(v, 95))}
+                                for k, v in latency.items()},
+            'examples': examples, 'fvd': 'not implemented (needs an I3D network)',
+            'lpips': 'computed' if lpips_fn is not None else 'skipped (no weights given)'}
+
+
+@torch.no_grad()
+def reconstruct_future(model, batch: dict[str, torch.Tensor], t0: int) -> dict[str, torch.Tensor]:
+    """The real future frames through the model's own tokenizer (dynamics pair): the ceiling of a rollout."""
+    tok = model.tokenizer
+    device = next(tok.parameters()).device
+    inputs = tok.prepare({k: v.to(device) for k, v in batch.items()})
+    enc, memory = tok.encode_context({m: v[:, :t0] for m, v in inputs.items()})
+    dyn = tok.encode_dynamics({m: v[:, t0:] for m, v in inputs.items()}, memory)
+    phys = tok.to_physical(tok.decode_dynamics(dyn.z_q, memory))
+    return {'rgb': phys['rgb'][0].cpu(), 'depth': phys['depth'][0].cpu() if 'depth' in phys else None,
+            'mask': phys['mask'][0].cpu() if 'mask' in phys else None}
+
+
+def markdown(report: dict[str, Any]) -> str:
+    cols = ['psnr', 'ssim', 'depth_absrel', 'mask_iou', 'psnr_robot', 'lpips']
+    cols = [c for c in cols if any(c in r['mean'] for r in report['results'].values())]
+    head = {'psnr': 'PSNR ↑', 'ssim': 'SSIM ↑', 'depth_absrel': 'depth AbsRel ↓', 'mask_iou': 'mask IoU ↑',
+            'psnr_robot': 'PSNR in robot mask ↑', 'lpips': 'LPIPS ↓'}
+    lines = [f'{report["windows"]} held-out windows, T0 = {report["context_frames"]} context frames, '
+             f'{report["horizon"]} imagined frames, N = {report["samples"]} samples '
+             f'(temperature {report["temperature"]}, top-k {report["top_k"]}). FVD: {report["fvd"]}; '
+             f'LPIPS: {report["lpips"]}.', '',
+             '| model | ' + ' | '.join(head[c] for c in cols) + ' |', '|' + ' --- |' * (len(cols) + 1)]
+    for name, r in report['results'].items():
+        kinds = [('mean', r['mean'])] if name in ('copy-last-frame', 'tokenizer reconstruction') else [
+            (f'mean of {report["samples"]}', r['mean']), (f'best of {report["samples"]}', r['best'])]
+        for label, vals in kinds:
+            row = name if label == 'mean' else f'{name} ({label})'
+            lines.append(f'| {row} | ' + ' | '.join(f'{vals[c]:.4f}' if c in vals else '-' for c in cols) + ' |')
+    return '\n'.join(lines)
+
+
+def save_visuals(report: dict[str, Any], out: Path) -> tuple[Path, Path | None]:
+    """grid.png: per example, rows real / each model (RGB | depth | mask per frame); rollout.gif: frame by frame."""
+    rows, gif_frames = [], []
+    for ex in report['examples']:
+        real = ex['real']
+        vals = real['depth'][torch.isfinite(real['depth'])]
+        rng = (float(vals.min()), float(vals.max())) if vals.numel() else (0.0, 1.0)
+        k = real['rgb'].shape[0]
+        for name, clip in ex.items():
+            mask = clip['robot_mask'] if name == 'real' else clip.get('mask')
+            depth = clip['depth'] if clip.get('depth') is not None else torch.full(real['depth'].shape, float('nan'))
+            tiles = [frame_tile(clip['rgb'][t].numpy(), depth[t].numpy(),
+                                None if mask is None else (mask[t].numpy() > 0.5), rng) for t in range(k)]
+            rows.append(np.concatenate(tiles, axis=1))
+        depths = {n: c['depth'] if c.get('depth') is not None else real['depth'] for n, c in ex.items()}
+        gif_frames.append([np.concatenate([frame_tile(c['rgb'][t].numpy(), depths[n][t].numpy(), None, rng)
+                                           for n, c in ex.items()], axis=0) for t in range(k)])
+    png = save_png(out / 'grid.png', grid(rows), scale=1)
+    gif = None
+    if gif_frames:
+        from PIL import Image
+
+        frames = [Image.fromarray(np.concatenate([g[t] for g in gif_frames], axis=1))
+                  for t in range(len(gif_frames[0]))]
+        gif = out / 'rollout.gif'
+        frames[0].save(gif, save_all=True, append_images=frames[1:], duration=300, loop=0)
+    return png, gif
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = parser or argparse.ArgumentParser(prog='rodyn evaluate', description=__doc__.split('\n')[0])
+    p.add_argument('--checkpoint', required=True, help='world-model checkpoint prefix (runs/ar/world_model)')
+    p.add_argument('--ablation', action='append', default=[], metavar='NAME=CHECKPOINT',
+                   help='another world-model checkpoint to evaluate in the same run (repeatable)')
+    p.add_argument('--data', required=True)
+    p.add_argument('--split', default='val', choices=['train', 'val', 'all'])
+    p.add_argument('--horizon', type=int, default=8)
+    p.add_argument('--samples', type=int, default=4, help='stochastic rollouts per window (N)')
+    p.add_argument('--temperature', type=float, default=1.0)
+    p.add_argument('--top-k', type=int, default=100)
+    p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--max-windows', type=int, help='evaluate at most this many windows (evenly spread)')
+    p.add_argument('--lpips-vgg')
+    p.add_argument('--lpips-lin')
+    p.add_argument('--device', default='auto')
+    p.add_argument('--out', required=True, help='folder for results.json, table.md, grid.png, rollout.gif')
+    p.add_argument('--no-progress', action='store_true')
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..train.engine import setup_distributed
+    from ..train.world_model import load_world_model
+
+    d = setup_distributed(args.device)
+    try:
+        models = {'RoDyn': load_world_model(args.checkpoint, d.device)}
+        for spec in args.ablation:
+            if '=' not in spec:
+                print(f'error: --ablation expects NAME=CHECKPOINT, got {spec!r}', file=sys.stderr)
+                return 2
+            name, path = spec.split('=', 1)
+            models[name] = load_world_model(path, d.device)
+    except CheckpointError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+    lpips_fn = None
+    if args.lpips_vgg and args.lpips_lin:
+        from .lpips import LPIPS
+        lpips_fn = LPIPS(args.lpips_vgg, args.lpips_lin)
+    report = evaluate(models, args.data, args.split, args.horizon, args.samples, args.temperature, args.top_k,
+                      args.seed, args.max_windows, lpips_fn=lpips_fn, progress=not args.no_progress)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    png, gif = save_visuals(report, out)
+    table = markdown(report)
+    (out / 'table.md').write_text(table + '\n')
+    payload = {k: v for k, v in report.items() if k != 'examples'}
+    payload['checkpoints'] = {'RoDyn': args.checkpoint, **dict(s.split('=', 1) for s in args.ablation)}
+    (out / 'results.json').write_text(json.dumps(payload, indent=2))
+    print(table)
+    for name, lat in report['rollout_seconds'].items():
+        print(f'{name}: {lat["mean"]:.3f} s per rollout of {args.samples} x {args.horizon} frames '
+              f'(p95 {lat["p95"]:.3f})')
+    print(f'wrote {out / "results.json"}, {out / "table.md"}, {png}' + (f', {gif}' if gif else ''))
+    return 0

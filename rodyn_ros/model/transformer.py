@@ -1,0 +1,279 @@
+"""The mask-guided autoregressive transformer (paper section III-B), LLaMA style, with a persistent KV cache.
+
+Sequence for T0 context and K future frames (T = T0 + K):
+
+    Z_1^c [S_1] Z_2^c [S_2] ... Z_T0^c [S_T0] Z_{T0+1}^d [S_{T0+1}] ... Z_T^d
+
+[S_t] = S_base + P_act(a_t) + P_mask(m_t): the transition from frame t to t+1, carrying the action taken at t
+(normalized with the dataset statistics) and the robot mask of frame t. Cross-entropy is applied to the
+dynamic tokens only; context tokens are a read-only prompt. `[E]` pads sequences with fewer future frames.
+An optional reward head reads the hidden state at each [S_t] (reward of the transition t -> t+1).
+Read top to bottom: config, RoPE, attention with cache, block, mask encoder, model (forward, then the
+incremental `step` the rollout uses).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .layers import RMSNorm, SwiGLU
+
+
+@dataclass
+class TransformerConfig:
+    width: int = 256
+    depth: int = 6
+    heads: int = 8
+    mlp_ratio: float = 2.67
+    dropout: float = 0.0
+    mask_guidance: bool = True     # P_mask on (the paper) or off (ablation)
+    mask_size: int = 16            # P_mask reads the mask pooled to mask_size x mask_size
+    reward_head: bool = True     # used only when the store has rewards
+    rope_base: float = 10000.0
+    max_future_frames: int = 8
+    # Set from the tokenizer and the dataset when training starts:
+    context_frames: int = 2
+    context_tokens: int = 64
+    dynamics_tokens: int = 16
+    context_vocab: int = 1024
+    dynamics_vocab: int = 1024
+    action_dim: int = 8
+    action_mean: list[float] = field(default_factory=lambda: [0.0] * 8)
+    action_std: list[float] = field(default_factory=lambda: [1.0] * 8)
+
+    def __post_init__(self) -> None:
+        if self.width % self.heads or (self.width // self.heads) % 2:
+            raise ValueError(f'width {self.width} / heads {self.heads} must give an even head size')
+        if len(self.action_mean) != self.action_dim or len(self.action_std) != self.action_dim:
+            raise ValueError(f'action_mean / action_std need {self.action_dim} values')
+
+    @property
+    def pad_id(self) -> int:
+        return self.context_vocab + self.dynamics_vocab
+
+    @property
+    def max_len(self) -> int:
+        return self.context_frames * (self.context_tokens + 1) + self.max_future_frames * (self.dynamics_tokens + 1)
+
+
+def rope_tables(length: int, head_dim: int, base: float, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    inv = 1.0 / (base ** (torch.arange(0, head_dim, 2, device=device).float() / head_dim))
+    ang = torch.outer(torch.arange(length, device=device).float(), inv)
+    return ang.cos(), ang.sin()
+
+
+def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """x (B, H, L, D) with tables (L, D/2): rotate pairs (x[2i], x[2i+1])."""
+    x1, x2 = x[..., 0::2], x[..., 1::2]
+    out = torch.stack([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
+    return out.flatten(-2).type_as(x)
+
+
+class KVCache:
+    """Per-layer keys and values of everything fed so far (B, H, max_len, D), written in place."""
+
+    def __init__(self, layers: int, batch: int, heads: int, max_len: int, head_dim: int, device, dtype):
+        self.k = torch.zeros(layers, batch, heads, max_len, head_dim, device=device, dtype=dtype)
+        self.v = torch.zeros_like(self.k)
+        self.length = 0
+
+    def reset(self) -> None:
+        self.length = 0
+
+
+class CausalAttention(nn.Module):
+    def __init__(self, cfg: TransformerConfig):
+        super().__init__()
+        self.heads = cfg.heads
+        self.qkv = nn.Linear(cfg.width, 3 * cfg.width, bias=False)
+        self.out = nn.Linear(cfg.width, cfg.width, bias=False)
+        self.dropout = cfg.dropout
+
+    def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, cache: KVCache | None = None,
+                layer: int = 0) -> torch.Tensor:
+        b, n, c = x.shape
+        q, k, v = self.qkv(x).view(b, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
+        q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        if cache is None:
+            y = F.scaled_dot_product_attention(q, k, v, is_causal=True,
+                                               dropout_p=self.dropout if self.training else 0.0)
+        else:
+            start = cache.length
+            cache.k[layer, :, :, start:start + n] = k
+            cache.v[layer, :, :, start:start + n] = v
+            keys, values = cache.k[layer, :, :, :start + n], cache.v[layer, :, :, :start + n]
+            if n == 1:
+                y = F.scaled_dot_product_attention(q, keys, values)
+            else:   # a chunk after a cached prefix: causal within the chunk, full view of the prefix
+                mask = torch.ones(n, start + n, dtype=torch.bool, device=x.device).tril(diagonal=start)
+                y = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)
+        return self.out(y.transpose(1, 2).reshape(b, n, c))
+
+
+class Block(nn.Module):
+    def __init__(self, cfg: TransformerConfig):
+        super().__init__()
+        self.norm1 = RMSNorm(cfg.width)
+        self.attn = CausalAttention(cfg)
+        self.norm2 = RMSNorm(cfg.width)
+        self.mlp = SwiGLU(cfg.width, int(cfg.width * cfg.mlp_ratio))
+
+    def forward(self, x, cos, sin, cache=None, layer=0):
+        x = x + self.attn(self.norm1(x), cos, sin, cache, layer)
+        return x + self.mlp(self.norm2(x))
+
+
+class MaskEncoder(nn.Module):
+    """P_mask: a (mask_size x mask_size) robot mask -> one width-d vector (small conv net)."""
+
+    def __init__(self, cfg: TransformerConfig):
+        super().__init__()
+        ch = 32
+        layers: list[nn.Module] = [nn.Conv2d(1, ch, 3, padding=1), nn.SiLU()]
+        size = cfg.mask_size
+        while size > 4:
+            layers += [nn.Conv2d(ch, ch, 4, stride=2, padding=1), nn.SiLU()]
+            size //= 2
+        self.conv = nn.Sequential(*layers)
+        self.proj = nn.Linear(ch * size * size, cfg.width)
+
+    def forward(self, mask: torch.Tensor) -> torch.Tensor:
+        """(..., S, S) in [0, 1] -> (..., width)."""
+        lead = mask.shape[:-2]
+        x = self.conv(mask.reshape(-1, 1, *mask.shape[-2:]).float())
+        return self.proj(x.flatten(1)).view(*lead, -1)
+
+
+class WorldTransformer(nn.Module):
+    def __init__(self, cfg: TransformerConfig):
+        super().__init__()
+        self.cfg = cfg
+        c = cfg.width
+        self.token_embed = nn.Embedding(cfg.context_vocab + cfg.dynamics_vocab + 1, c)   # + [E]
+        self.context_slot = nn.Parameter(torch.zeros(cfg.context_tokens, c))   # position inside a frame
+        self.dynamics_slot = nn.Parameter(torch.zeros(cfg.dynamics_tokens, c))
+        self.s_base = nn.Parameter(torch.zeros(c))
+        self.p_act = nn.Sequential(nn.Linear(cfg.action_dim, c), nn.SiLU(), nn.Linear(c, c))
+        self.p_mask = MaskEncoder(cfg) if cfg.mask_guidance else None
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.depth))
+        self.norm = RMSNorm(c)
+        self.head = nn.Linear(c, cfg.dynamics_vocab, bias=False)
+        self.reward = nn.Sequential(RMSNorm(c), nn.Linear(c, 1)) if cfg.reward_head else None
+        self.register_buffer('action_mean', torch.tensor(cfg.action_mean, dtype=torch.float32))
+        self.register_buffer('action_std', torch.tensor(cfg.action_std, dtype=torch.float32).clamp(min=1e-6))
+        cos, sin = rope_tables(cfg.max_len, c // cfg.heads, cfg.rope_base)
+        self.register_buffer('rope_cos', cos, persistent=False)
+        self.register_buffer('rope_sin', sin, persistent=False)
+        self.apply(self._init)
+        for name, p in self.named_parameters():   # nanoGPT: scaled init of residual projections
+            if name.endswith('out.weight') or name.endswith('w2.weight'):
+                nn.init.normal_(p, std=0.02 / math.sqrt(2 * cfg.depth))
+        nn.init.normal_(self.context_slot, std=0.02)
+        nn.init.normal_(self.dynamics_slot, std=0.02)
+
+    @staticmethod
+    def _init(m: nn.Module) -> None:
+        if isinstance(m, nn.Linear):
+            nn.init.normal_(m.weight, std=0.02)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.Embedding):
+            nn.init.normal_(m.weight, std=0.02)
+
+    # -- embeddings --------------------------------------------------------------------------------------
+    def embed_context(self, ids: torch.Tensor) -> torch.Tensor:
+        """(B, Nc) context ids -> (B, Nc, C)."""
+        return self.token_embed(ids) + self.context_slot
+
+    def embed_dynamics(self, ids: torch.Tensor, start: int = 0) -> torch.Tensor:
+        """(B, n) dynamics ids (or pad_id) for slots start..start+n-1 -> (B, n, C)."""
+        tok = torch.where(ids == self.cfg.pad_id, ids, ids + self.cfg.context_vocab)
+        return self.token_embed(tok) + self.dynamics_slot[start:start + ids.shape[1]]
+
+    def transition(self, action: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """[S_t] = S_base + P_act(a_t) + P_mask(m_t); action (B, A) raw, mask (B, S, S) -> (B, 1, C)."""
+        s = self.s_base + self.p_act((action.float() - self.action_mean) / self.action_std)
+        if self.p_mask is not None:
+            s = s + self.p_mask(mask)
+        return s[:, None]
+
+    def sequence(self, ctx_ids: torch.Tensor, dyn_ids: torch.Tensor, actions: torch.Tensor,
+                 masks: torch.Tensor | None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Embedded training sequence and the positions of interest.
+
+        ctx_ids (B, T0, Nc), dyn_ids (B, K, Nd), actions (B, T-1, A), masks (B, T-1, S, S) -> (B, L, C),
+        {'predict': positions whose output predicts each dynamic token (K*Nd,), 'transitions': [S_t] positions}
+        """
+        cfg = self.cfg
+        t0, k = ctx_ids.shape[1], dyn_ids.shape[1]
+        parts, predict, transitions = [], [], []
+        pos = 0
+        for t in range(t0 + k):
+            if t < t0:
+                parts.append(self.embed_context(ctx_ids[:, t]))
+                pos += cfg.context_tokens
+            else:
+                predict.extend(range(pos - 1, pos - 1 + cfg.dynamics_tokens))   # the previous position predicts
+                parts.append(self.embed_dynamics(dyn_ids[:, t - t0]))
+                pos += cfg.dynamics_tokens
+            if t < t0 + k - 1:
+                parts.append(self.transition(actions[:, t], None if masks is None else masks[:, t]))
+                transitions.append(pos)
+                pos += 1
+        dev = ctx_ids.device
+        return torch.cat(parts, dim=1), {'predict': torch.tensor(predict, device=dev),
+                                         'transitions': torch.tensor(transitions, device=dev)}
+
+    # -- full forward (training) -------------------------------------------------------------------------
+    def hidden(self, x: torch.Tensor, cache: KVCache | None = None) -> torch.Tensor:
+        start = cache.length if cache is not None else 0
+        n = x.shape[1]
+        if start + n > self.rope_cos.shape[0]:
+            raise ValueError(f'sequence of {start + n} tokens exceeds max_len {self.rope_cos.shape[0]} '
+                             f'(max_future_frames={self.cfg.max_future_frames})')
+        cos, sin = self.rope_cos[start:start + n], self.rope_sin[start:start + n]
+        for i, blk in enumerate(self.blocks):
+            x = blk(x, cos, sin, cache, i)
+        if cache is not None:
+            cache.length += n
+        return self.norm(x)
+
+    def forward(self, ctx_ids, dyn_ids, actions, masks=None, rewards=None, frame_valid=None
+                ) -> dict[str, torch.Tensor]:
+        """Losses: `ce` over dynamic tokens of valid future frames (frame_valid (B, K); padded frames carry
+        pad_id and are ignored) and `reward` (MSE at [S_t]) when a reward head and rewards are given."""
+        x, where = self.sequence(ctx_ids, dyn_ids, actions, masks if self.cfg.mask_guidance else None)
+        h = self.hidden(x)
+        logits = self.head(h[:, where['predict']])                        # (B, K*Nd, V_d)
+        target = dyn_ids.flatten(1).clone()
+        ignore = target == self.cfg.pad_id
+        if frame_valid is not None:
+            ignore |= ~frame_valid.repeat_interleave(self.cfg.dynamics_tokens, dim=1)
+        target[ignore] = -100
+        out = {'ce': F.cross_entropy(logits.flatten(0, 1).float(), target.flatten(), ignore_index=-100),
+               'logits': logits}
+        if self.reward is not None and rewards is not None:
+            r = self.reward(h[:, where['transitions']]).squeeze(-1)        # (B, T-1)
+            out['reward'] = F.mse_loss(r.float(), rewards.float())
+            out['reward_pred'] = r
+        return out
+
+    # -- incremental (serving) ---------------------------------------------------------------------------
+    def new_cache(self, batch: int, device=None, dtype=None) -> KVCache:
+        p = next(self.parameters())
+        return KVCache(self.cfg.depth, batch, self.cfg.heads, self.cfg.max_len, self.cfg.width // self.cfg.heads,
+                       device or p.device, dtype or p.dtype)
+
+    def step(self, x: torch.Tensor, cache: KVCache) -> torch.Tensor:
+        """Feed embedded tokens (B, n, C) after what the cache holds; returns the last hidden state (B, C)."""
+        return self.hidden(x, cache)[:, -1]
+
+    def logits(self, h: torch.Tensor) -> torch.Tensor:
+        return self.head(h)
+
+    def predict_reward(self, h: torch.Tensor) -> torch.Tensor | None:
+        return None if self.reward is None else self.reward(h).squeeze(-1)

@@ -1,0 +1,316 @@
+"""`rodyn train-ar`: train the mask-guided transformer on a frozen tokenizer's tokens.
+
+Tokens are computed once per window (T0 + K frames, stride 1) and cached in `--out` (`tokens_<split>.npz`,
+keyed by the tokenizer checksum and the window settings), so training epochs cost only the transformer.
+The cache also holds what each transition token needs: actions, the pooled robot masks (observed for the
+context frames, the tokenizer's reconstruction for future frames, which is what a rollout feeds back) and
+rewards when the store has them. Writes `last.*` (resume) and `world_model.*` (tokenizer + transformer in one
+self-contained checkpoint) like train-tokenizer.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.nn.parallel import DistributedDataParallel as DDP
+from tqdm import tqdm
+
+from ..config import ConfigError, from_dict, load_config, to_dict
+from ..data.clip_dataset import ClipDataset
+from ..model import checkpoint as ckpt
+from ..model.tokenizer import Tokenizer, TokenizerConfig, count_parameters
+from ..model.transformer import TransformerConfig, WorldTransformer
+from ..model.world_model import WorldModel, pooled_mask
+from ..paths import config_path
+from . import engine
+from .tokenizer import load_tokenizer, parse_overrides
+
+KIND = 'world_model'
+CACHE_VERSION = 1
+
+
+@dataclass
+class ARTrainConfig:
+    tokenizer: str = ''              # tokenizer checkpoint prefix (required; --tokenizer)
+    context_frames: int = 2
+    future_frames: int = 8
+    batch_size: int = 16
+    lr: float = 6e-4
+    weight_decay: float = 0.1
+    warmup_steps: int = 100
+    steps: int = 3000
+    grad_clip: float = 1.0
+    reward_weight: float = 1.0
+    val_every: int = 250
+    val_batches: int = 8
+    ckpt_every: int = 250
+    log_every: int = 10
+    seed: int = 0
+    val_fraction: float = 0.1
+    device: str = 'auto'
+    encode_batch: int = 32           # windows per tokenizer batch when building the token cache
+
+
+@dataclass
+class ARRunConfig:
+    model: TransformerConfig = field(default_factory=TransformerConfig)
+    train: ARTrainConfig = field(default_factory=ARTrainConfig)
+
+
+def load_world_model(prefix: str | Path, device: torch.device | str = 'cpu') -> WorldModel:
+    """A self-contained world-model checkpoint (tokenizer + transformer), in eval mode."""
+    meta, tensors = ckpt.load(prefix, KIND)
+    try:
+        tcfg = from_dict(TokenizerConfig, meta['config']['tokenizer'], where=f'{prefix} tokenizer config')
+        wcfg = from_dict(TransformerConfig, meta['config']['model'], where=f'{prefix} transformer config')
+    except (ConfigError, KeyError) as exc:
+        raise ckpt.CheckpointError(f'{prefix}: config does not fit this code: {exc}') from exc
+    tok, tr = Tokenizer(tcfg), WorldTransformer(wcfg)
+    ckpt.load_into(tok, tensors, 'tokenizer.')
+    ckpt.load_into(tr, tensors, 'transformer.')
+    return WorldModel(tok, tr).to(device).eval()
+
+
+# -- token cache -------------------------------------------------------------------------------------------
+CACHE_KEYS = ['rgb', 'depth', 'robot_mask', 'robot_mask_valid', 'ee_pose', 'gripper', 'action']
+
+
+def token_cache(tok: Tokenizer, tok_sha: str, data: str | Path, split: str, tc: ARTrainConfig, mask_size: int,
+                out: Path, device, progress: bool, main: bool) -> dict[str, np.ndarray]:
+    """Load the cached tokens of a split, or build and save them."""
+    key = {'version': CACHE_VERSION, 'tokenizer': tok_sha, 'data': str(Path(data).resolve()), 'split': split,
+           't0': tc.context_frames, 'k': tc.future_frames, 'val_fraction': tc.val_fraction, 'seed': tc.seed,
+           'mask_size': mask_size}
+    path = out / f'tokens_{split}.npz'
+    if path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            if str(z['key']) == repr(key):
+                return {k: z[k] for k in z.files if k != 'key'}
+    ds = ClipDataset(data, tc.context_frames, tc.future_frames, split, tc.val_fraction, tc.seed, keys=CACHE_KEYS)
+    if 'reward' in ds.store.keys:
+        ds = ClipDataset(data, tc.context_frames, tc.future_frames, split, tc.val_fraction, tc.seed,
+                         keys=[*CACHE_KEYS, 'reward'])
+    arrays = _encode(tok, ds, mask_size, tc.encode_batch, device, progress and main, f'tokens ({split})')
+    if main:
+        tmp = path.with_name(path.stem + '.tmp.npz')
+        np.savez(tmp, key=np.array(repr(key)), **arrays)
+        tmp.replace(path)
+    return arrays
+
+
+@torch.no_grad()
+def _encode(tok: Tokenizer, ds: ClipDataset, mask_size: int, batch: int, device, progress: bool, desc: str
+            ) -> dict[str, np.ndarray]:
+    t0 = ds.context_frames
+    has_reward = 'reward' in ds.keys
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ('ctx', 'dyn', 'actions', 'masks', 'rewards')}
+    bar = tqdm(total=len(ds), desc=desc, unit='win', disable=not progress)
+    for start in range(0, len(ds), batch):
+        items = [ds[i] for i in range(start, min(start + batch, len(ds)))]
+        b = engine.to_device(engine.collate(items), device)
+        inputs = tok.prepare(b)
+        enc, memory = tok.encode_context({m: v[:, :t0] for m, v in inputs.items()})
+        dyn = tok.encode_dynamics({m: v[:, t0:] for m, v in inputs.items()}, memory)
+        rec = tok.to_physical(tok.decode_dynamics(dyn.z_q, memory))
+        ctx_masks = pooled_mask(b['robot_mask'][:, :t0], b['robot_mask_valid'][:, :t0], mask_size)
+        fut_masks = (pooled_mask(rec['mask'], None, mask_size) if 'mask' in rec else
+                     pooled_mask(b['robot_mask'][:, t0:], b['robot_mask_valid'][:, t0:], mask_size))
+        masks = torch.cat([ctx_masks, fut_masks], 1)[:, :-1]           # m_t of frames 0..T-2
+        out['ctx'].append(enc.ids.cpu().numpy().astype(np.int16))
+        out['dyn'].append(dyn.ids.cpu().numpy().astype(np.int16))
+        out['actions'].append(b['action'][:, :-1].cpu().numpy().astype(np.float32))   # a_t, t = 0..T-2
+        out['masks'].append((masks.cpu().numpy() * 255).round().astype(np.uint8))
+        if has_reward:
+            out['rewards'].append(b['reward'][:, :-1].cpu().numpy().astype(np.float32))
+        bar.update(len(items))
+    bar.close()
+    if not out['ctx']:
+        raise ValueError(f'no windows of {ds.window} frames in the {desc} split')
+    return {k: np.concatenate(v) for k, v in out.items() if v}
+
+
+def batch_from(arrays: dict[str, np.ndarray], idx: np.ndarray, device) -> dict[str, torch.Tensor]:
+    b = {'ctx_ids': torch.from_numpy(arrays['ctx'][idx].astype(np.int64)),
+         'dyn_ids': torch.from_numpy(arrays['dyn'][idx].astype(np.int64)),
+         'actions': torch.from_numpy(arrays['actions'][idx]),
+         'masks': torch.from_numpy(arrays['masks'][idx].astype(np.float32) / 255.0)}
+    if 'rewards' in arrays:
+        b['rewards'] = torch.from_numpy(arrays['rewards'][idx])
+    return engine.to_device(b, device)
+
+
+# -- training ----------------------------------------------------------------------------------------------
+def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = True) -> dict[str, Any]:
+    tc = cfg.train
+    if not tc.tokenizer:
+        raise ConfigError('train.tokenizer (--tokenizer) is required: the tokenizer checkpoint to train on')
+    d = engine.setup_distributed(tc.device)
+    out = Path(out)
+    if d.main:
+        out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(tc.seed + d.rank)
+    tok = load_tokenizer(tc.tokenizer, d.device).requires_grad_(False)
+    tok_meta = ckpt.read_meta(tc.tokenizer, 'tokenizer')
+    last = out / 'last'
+    resume = ckpt.paths(last)[1].is_file()
+    if resume:
+        meta, tensors = ckpt.load(last, KIND)
+        saved = from_dict(ARRunConfig, meta['config']['run'], where=f'{last} config')
+        if meta['config']['tokenizer_sha256'] != tok_meta['sha256']:
+            raise ckpt.CheckpointError(f'{out} was trained on another tokenizer checkpoint; use a new --out')
+        cfg = dataclasses.replace(cfg, model=saved.model)
+    train_tok = token_cache(tok, tok_meta['sha256'], data, 'train', tc, cfg.model.mask_size, out, d.device,
+                            progress, d.main)
+    val_tok = None
+    try:
+        val_tok = token_cache(tok, tok_meta['sha256'], data, 'val', tc, cfg.model.mask_size, out, d.device,
+                              progress, d.main)
+    except ValueError:
+        pass
+    if not resume:
+        stats = ClipDataset(data, tc.context_frames, tc.future_frames, 'train', tc.val_fraction, tc.seed).stats
+        a = stats.get('action', {})
+        tcfg = tok.cfg
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(
+            cfg.model, context_frames=tc.context_frames, max_future_frames=max(cfg.model.max_future_frames,
+                                                                               tc.future_frames),
+            context_tokens=tcfg.context_tokens, dynamics_tokens=tcfg.dynamics_tokens,
+            context_vocab=tcfg.context_codebook, dynamics_vocab=tcfg.dynamics_codebook,
+            action_dim=train_tok['actions'].shape[-1],
+            action_mean=[float(v) for v in a.get('mean', [0.0] * 8)],
+            action_std=[max(float(v), 1e-3) for v in a.get('std', [1.0] * 8)],
+            reward_head=cfg.model.reward_head and 'rewards' in train_tok))
+    model = WorldTransformer(cfg.model).to(d.device)
+    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, betas=(0.9, 0.95))
+    step = 0
+    if resume:
+        ckpt.load_into(model, tensors, 'transformer.')
+        ckpt.load_optimizer(opt, tensors, meta['extra']['optim'], 'optim.')
+        step = int(meta['extra']['step'])
+    ddp = DDP(model) if d.enabled else model
+    log = engine.JsonlLog(out / 'log.jsonl', d.main)
+    n_train = train_tok['ctx'].shape[0]
+    if d.main and not resume:
+        log.write(event='start', params=count_parameters(model), config=to_dict(cfg), train_windows=n_train,
+                  val_windows=0 if val_tok is None else val_tok['ctx'].shape[0], world=d.world)
+    rng = np.random.default_rng(tc.seed * 1000 + d.rank + step)
+    bs = min(tc.batch_size, n_train)
+    bar = tqdm(total=tc.steps, initial=step, desc='world model', unit='step', disable=not (progress and d.main))
+    speed = engine.Throughput()
+    tokens_per_step = bs * cfg.model.max_len * d.world
+    results: dict[str, float] = {}
+
+    def save_all() -> None:
+        if not d.main:
+            return
+        mt = {f'transformer.{k}': v for k, v in model.state_dict().items()}
+        ot, ometa = ckpt.optimizer_tensors(opt)
+        config = {'run': to_dict(cfg), 'model': to_dict(cfg.model), 'tokenizer': tok_meta['config']['model'],
+                  'tokenizer_sha256': tok_meta['sha256']}
+        ckpt.save(last, KIND, config, {**mt, **ot}, {'step': step, 'optim': ometa, 'data': str(data)})
+        tt = {f'tokenizer.{k}': v for k, v in tok.state_dict().items()}
+        ckpt.save(out / 'world_model', KIND, config, {**mt, **tt}, {'step': step, 'data': str(data),
+                                                                       'results': results})
+
+    try:
+        while step < tc.steps:
+            idx = rng.integers(0, n_train, size=bs)
+            b = batch_from(train_tok, idx, d.device)
+            lr = engine.lr_at(step, tc.lr, tc.warmup_steps, tc.steps)
+            for g in opt.param_groups:
+                g['lr'] = lr
+            model.train()
+            with engine.autocast(d.device):
+                res = ddp(b['ctx_ids'], b['dyn_ids'], b['actions'], b['masks'], b.get('rewards'))
+                loss = res['ce'] + (tc.reward_weight * res['reward'] if 'reward' in res else 0.0)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gn = float(torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip))
+            opt.step()
+            step += 1
+            speed.add(tokens_per_step)
+            if step % tc.log_every == 0 or step == tc.steps:
+                logs = {'ce': float(res['ce'].detach()), 'grad_norm': gn}
+                if 'reward' in res:
+                    logs['reward'] = float(res['reward'].detach())
+                logs = engine.all_reduce_mean(logs, d)
+                rate = speed.rate()
+                bar.set_postfix(ce=f'{logs["ce"]:.3f}', tok_s=f'{rate:.0f}')
+                log.write(event='train', step=step, lr=lr, tokens_per_s=rate, **logs)
+            bar.update(1)
+            if val_tok is not None and (step % tc.val_every == 0 or step == tc.steps):
+                results = validate(model, val_tok, tc, d.device)
+                log.write(event='val', step=step, **results)
+            if step % tc.ckpt_every == 0 or step == tc.steps:
+                save_all()
+    except KeyboardInterrupt:
+        save_all()
+        raise
+    finally:
+        bar.close()
+        engine.teardown(d)
+    return {'step': step, 'results': results, 'checkpoint': str(out / 'world_model')}
+
+
+@torch.no_grad()
+def validate(model: WorldTransformer, arrays: dict[str, np.ndarray], tc: ARTrainConfig, device) -> dict[str, float]:
+    """Teacher-forced cross-entropy and next-token accuracy on held-out windows."""
+    model.eval()
+    n = arrays['ctx'].shape[0]
+    idx_all = np.arange(n)[:: max(1, n // (tc.val_batches * tc.batch_size))][: tc.val_batches * tc.batch_size]
+    ce, acc, count, reward = 0.0, 0.0, 0, 0.0
+    for start in range(0, len(idx_all), tc.batch_size):
+        idx = idx_all[start:start + tc.batch_size]
+        b = batch_from(arrays, idx, device)
+        res = model(b['ctx_ids'], b['dyn_ids'], b['actions'], b['masks'], b.get('rewards'))
+        pred = res['logits'].argmax(-1)
+        acc += float((pred == b['dyn_ids'].flatten(1)).float().mean()) * len(idx)
+        ce += float(res['ce']) * len(idx)
+        reward += float(res.get('reward', torch.tensor(0.0))) * len(idx)
+        count += len(idx)
+    out = {'val_ce': ce / count, 'val_token_acc': acc / count}
+    if model.reward is not None and 'rewards' in arrays:
+        out['val_reward_mse'] = reward / count
+    return out
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = parser or argparse.ArgumentParser(prog='rodyn train-ar', description=__doc__.split('\n')[0])
+    p.add_argument('--config', help='YAML (model / train); default: config/world_model_cpu.yaml')
+    p.add_argument('--data', required=True, help='clip store (.zarr)')
+    p.add_argument('--tokenizer', help='tokenizer checkpoint prefix (overrides train.tokenizer)')
+    p.add_argument('--out', required=True, help='run folder; an existing run there is resumed')
+    p.add_argument('--steps', type=int)
+    p.add_argument('--batch-size', type=int)
+    p.add_argument('--device')
+    p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE')
+    p.add_argument('--no-progress', action='store_true')
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    overrides = parse_overrides(args.set)
+    for key, value in (('train.steps', args.steps), ('train.batch_size', args.batch_size),
+                       ('train.device', args.device), ('train.tokenizer', args.tokenizer)):
+        if value is not None:
+            overrides[key] = value
+    cfg = load_config(ARRunConfig, args.config or config_path('world_model_cpu.yaml'), overrides)
+    try:
+        summary = train(cfg, args.data, args.out, progress=not args.no_progress)
+    except ckpt.CheckpointError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f'\ninterrupted: the last checkpoint is in {args.out}; run the same command to resume.',
+              file=sys.stderr)
+        return 130
+    print(f'trained to step {summary["step"]}: {summary["checkpoint"]}')
+    print('  ' + ', '.join(f'{k}={v:.4f}' for k, v in sorted(summary['results'].items())))
+    return 0
+

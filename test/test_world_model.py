@@ -1,0 +1,223 @@
+"""The mask-guided transformer and the world model: causality, loss placement, KV cache, action
+conditioning, overfitting, train-ar / evaluate end to end on the shipped sample."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from sample_paths import SAMPLE_DATASET
+
+from rodyn_ros.config import load_config, to_dict
+from rodyn_ros.model import checkpoint as ckpt
+from rodyn_ros.model.tokenizer import Tokenizer, TokenizerConfig
+from rodyn_ros.model.transformer import TransformerConfig, WorldTransformer
+from rodyn_ros.model.world_model import WorldModel
+from rodyn_ros.train.tokenizer import TokenizerRunConfig
+from rodyn_ros.train.world_model import ARRunConfig, load_world_model, train
+
+TINY_TOK = dict(width=32, heads=2, stem_depth=1, encoder_depth=1, decoder_depth=1, code_dim=8,
+                context_codebook=32, dynamics_codebook=32, refine_channels=0, restart_every=0)
+NC, ND, V = 6, 3, 20
+
+
+def tiny_transformer(**kw) -> WorldTransformer:
+    torch.manual_seed(0)
+    cfg = TransformerConfig(width=32, depth=2, heads=2, context_frames=2, context_tokens=NC, dynamics_tokens=ND,
+                            context_vocab=V, dynamics_vocab=V, max_future_frames=4, **kw)
+    return WorldTransformer(cfg).eval()
+
+
+def random_batch(b=2, k=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randint(0, V, (b, 2, NC), generator=g), torch.randint(0, V, (b, k, ND), generator=g),
+            torch.randn(b, 2 + k - 1, 8, generator=g), torch.rand(b, 2 + k - 1, 16, 16, generator=g))
+
+
+def test_causality_later_tokens_never_change_earlier_logits():
+    model = tiny_transformer()
+    ctx, dyn, act, masks = random_batch()
+    with torch.no_grad():
+        base = model(ctx, dyn, act, masks)['logits']
+        for frame, tok in ((0, 2), (1, 0), (2, 1)):
+            changed = dyn.clone()
+            changed[:, frame, tok] = (changed[:, frame, tok] + 1) % V
+            act2 = act.clone()
+            act2[:, 2 + frame:] += 1.0                    # and every later action
+            out = model(ctx, changed, act2, masks)['logits']
+            first = frame * ND + tok + 1                  # the first prediction that may see the change
+            torch.testing.assert_close(out[:, :first], base[:, :first], rtol=0, atol=1e-6)
+            assert not torch.allclose(out[:, first:], base[:, first:])
+
+
+def test_loss_is_cross_entropy_on_dynamic_tokens_only():
+    model = tiny_transformer()
+    ctx, dyn, act, masks = random_batch()
+    res = model(ctx, dyn, act, masks)
+    assert res['logits'].shape == (2, 3 * ND, V)             # one prediction per dynamic token, none for context
+    manual = F.cross_entropy(res['logits'].flatten(0, 1), dyn.flatten())
+    torch.testing.assert_close(res['ce'], manual)
+    valid = torch.tensor([[True, True, False], [True, True, False]])   # last future frame padded
+    dyn_pad = dyn.clone()
+    dyn_pad[:, 2] = model.cfg.pad_id
+    padded = model(ctx, dyn_pad, act, masks, frame_valid=valid)
+    short = model(ctx, dyn[:, :2], act[:, :3], masks[:, :3])
+    torch.testing.assert_close(padded['ce'], short['ce'], atol=1e-5, rtol=1e-5)
+    x, where = model.sequence(ctx, dyn, act, masks)
+    assert x.shape[1] == 2 * (NC + 1) + 3 * ND + 2
+    assert where['predict'][0] == 2 * (NC + 1) - 1           # the last context [S] predicts the first token
+
+
+def test_action_and_mask_enter_the_transition_token():
+    on, off = tiny_transformer(), tiny_transformer(mask_guidance=False)
+    ctx, dyn, act, masks = random_batch()
+    with torch.no_grad():
+        a = on(ctx, dyn, act, masks)['logits']
+        b = on(ctx, dyn, act + 0.5, masks)['logits']
+        c = on(ctx, dyn, act, 1 - masks)['logits']
+        d = off(ctx, dyn, act, masks)['logits']
+        e = off(ctx, dyn, act, 1 - masks)['logits']
+    assert not torch.allclose(a, b) and not torch.allclose(a, c)
+    torch.testing.assert_close(d, e)                          # P_mask off: the mask is ignored
+
+
+def test_tiny_transformer_overfits():
+    model = tiny_transformer().train()
+    ctx, dyn, act, masks = random_batch(b=4)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(150):
+        loss = model(ctx, dyn, act, masks)['ce']
+        first = first if first is not None else float(loss.detach())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert first > 2.5 and float(loss.detach()) < 0.1, (first, float(loss.detach()))
+
+
+def tiny_world_model(mask_guidance=True, reward_head=False) -> WorldModel:
+    torch.manual_seed(0)
+    tc = TokenizerConfig(**TINY_TOK)
+    wc = TransformerConfig(width=32, depth=2, heads=2, context_frames=2, context_tokens=tc.context_tokens,
+                           dynamics_tokens=tc.dynamics_tokens, context_vocab=32, dynamics_vocab=32,
+                           max_future_frames=4, mask_guidance=mask_guidance, reward_head=reward_head)
+    return WorldModel(Tokenizer(tc), WorldTransformer(wc)).eval()
+
+
+def sample_context():
+    from rodyn_ros.data.clip_dataset import ClipDataset
+    from rodyn_ros.train.engine import collate
+
+    ds = ClipDataset(SAMPLE_DATASET, 2, 4, split='all', stride=9,
+                     keys=['rgb', 'depth', 'robot_mask', 'robot_mask_valid', 'ee_pose', 'gripper', 'action'])
+    b = collate([ds[0], ds[3]])
+    ctx = {k: v[:, :2] for k, v in b.items() if k not in ('action', 'episode', 'start')}
+    return ctx, b['action'][:, 1:5]
+
+
+@pytest.mark.parametrize('mask_guidance', [True, False])
+def test_kv_cache_rollout_equals_no_cache_rollout(mask_guidance):
+    wm = tiny_world_model(mask_guidance, reward_head=True)
+    ctx, plan = sample_context()
+    runs = {mode: wm.rollout(ctx, plan, n_samples=2, temperature=0, cache_mode=mode)
+            for mode in ('persistent', 'reprefill', 'none')}
+    for mode in ('reprefill', 'none'):
+        assert torch.equal(runs['persistent'].tokens, runs[mode].tokens), mode
+        torch.testing.assert_close(runs['persistent'].reward, runs[mode].reward, atol=1e-4, rtol=1e-4)
+    sampled = [wm.rollout(ctx, plan, n_samples=3, temperature=1.0, top_k=10, seed=7, cache_mode=m).tokens
+               for m in ('persistent', 'none')]
+    assert torch.equal(sampled[0], sampled[1])                 # same seed, same samples, with or without cache
+    r = runs['persistent']
+    assert r.rgb.shape == (2, 2, 4, 64, 64, 3) and r.depth.shape == (2, 2, 4, 64, 64) and r.reward.shape == (2, 2, 4)
+
+
+def test_rollout_is_deterministic_per_seed_and_checks_its_inputs():
+    wm = tiny_world_model()
+    ctx, plan = sample_context()
+    a = wm.rollout(ctx, plan, n_samples=2, seed=3).tokens
+    assert torch.equal(a, wm.rollout(ctx, plan, n_samples=2, seed=3).tokens)
+    assert not torch.equal(a, wm.rollout(ctx, plan, n_samples=2, seed=4).tokens)
+    with pytest.raises(ValueError, match='horizon 5 outside 1..4'):
+        wm.rollout(ctx, torch.cat([plan, plan[:, :1]], 1))
+    with pytest.raises(ValueError, match='2 context frames, got 1'):
+        wm.rollout({k: v[:, :1] for k, v in ctx.items()}, plan)
+
+
+def test_actions_condition_the_rollout():
+    """Train for a few steps on a tiny set whose future tokens depend on the action only: rollouts of the same
+    context under different plans must then differ, and follow the plan."""
+    wm = tiny_world_model()
+    tr = wm.transformer.train()
+    ctx, _ = sample_context()
+    with torch.no_grad():
+        enc, _ = wm.tokenizer.encode_context(wm.tokenizer.prepare(ctx))
+    g = torch.Generator().manual_seed(0)
+    opt = torch.optim.AdamW(tr.parameters(), lr=3e-3)
+    nd = tr.cfg.dynamics_tokens
+    for _ in range(120):
+        act = torch.rand(8, 5, 8, generator=g) * 2 - 1
+        bucket = ((act[:, 1:, 0] + 1) * 2).long().clamp(0, 3)           # 4 bins of the planned x
+        dyn = bucket[:, :, None].expand(8, 4, nd)
+        loss = tr(enc.ids[:1].expand(8, -1, -1), dyn, act, torch.rand(8, 5, 16, 16, generator=g))['ce']
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    tr.eval()
+    plans = {x: torch.full((2, 4, 8), x) for x in (-0.9, 0.9)}
+    toks = {x: wm.rollout(ctx, p, temperature=0).tokens for x, p in plans.items()}
+    assert not torch.equal(toks[-0.9], toks[0.9])
+    assert (toks[-0.9] == 0).float().mean() > 0.9 and (toks[0.9] == 3).float().mean() > 0.9
+
+
+@pytest.fixture(scope='module')
+def trained(tmp_path_factory):
+    """A tiny tokenizer checkpoint (random init) and a tiny world model trained on its tokens for a few steps."""
+    root = tmp_path_factory.mktemp('ar')
+    tcfg = TokenizerRunConfig(model=TokenizerConfig(**TINY_TOK))
+    tcfg.model.depth_mean, tcfg.model.depth_std = 1.2, 0.3
+    tok = Tokenizer(tcfg.model)
+    tensors = {f'model.{k}': v for k, v in tok.state_dict().items()}
+    ckpt.save(root / 'tok' / 'tokenizer', 'tokenizer', to_dict(tcfg), tensors)
+    cfg = load_config(ARRunConfig, overrides={
+        'model.width': 32, 'model.depth': 2, 'model.heads': 2, 'model.max_future_frames': 4,
+        'train.tokenizer': str(root / 'tok' / 'tokenizer'), 'train.future_frames': 4, 'train.steps': 60,
+        'train.batch_size': 8, 'train.lr': 3e-3, 'train.warmup_steps': 5, 'train.val_every': 30,
+        'train.ckpt_every': 30, 'train.device': 'cpu', 'train.val_batches': 2})
+    summary = train(cfg, SAMPLE_DATASET, root / 'ar', progress=False)
+    return root, summary
+
+
+def test_train_ar_writes_a_self_contained_checkpoint_that_learned(trained):
+    root, summary = trained
+    assert summary['step'] == 60
+    log = [json.loads(x) for x in (root / 'ar' / 'log.jsonl').read_text().splitlines()]
+    ce = [r['ce'] for r in log if r['event'] == 'train']
+    assert ce[-1] < ce[0] * 0.7, ce                            # the teacher-forced loss falls
+    assert (root / 'ar' / 'tokens_train.npz').is_file()
+    wm = load_world_model(root / 'ar' / 'world_model')
+    assert wm.transformer.cfg.reward_head and wm.transformer.cfg.action_std != [1.0] * 8   # stats from the data
+    ctx, plan = sample_context()
+    r = wm.rollout(ctx, plan, n_samples=2, temperature=1.0, seed=1)
+    assert r.rgb.shape == (2, 2, 4, 64, 64, 3) and r.reward.shape == (2, 2, 4)
+    meta = ckpt.read_meta(root / 'ar' / 'last', 'world_model')
+    assert meta['extra']['step'] == 60
+
+
+def test_evaluate_reports_models_and_baselines(trained, tmp_path):
+    from rodyn_ros.cli import main
+
+    root, _ = trained
+    code = main(['evaluate', '--checkpoint', str(root / 'ar' / 'world_model'), '--ablation',
+                 f'again={root / "ar" / "world_model"}', '--data', str(SAMPLE_DATASET), '--horizon', '4',
+                 '--samples', '2', '--max-windows', '2', '--out', str(tmp_path), '--no-progress'])
+    assert code == 0
+    res = json.loads((tmp_path / 'results.json').read_text())
+    assert set(res['results']) == {'RoDyn', 'again', 'copy-last-frame', 'tokenizer reconstruction'}
+    r = res['results']['RoDyn']
+    assert r['best']['psnr'] >= r['mean']['psnr'] and r['best']['depth_absrel'] <= r['mean']['depth_absrel']
+    assert np.isfinite(r['mean']['psnr_robot']) and 'mask_iou' in r['mean']
+    table = (tmp_path / 'table.md').read_text()
+    assert 'RoDyn (best of 2)' in table and 'copy-last-frame' in table and 'FVD: not implemented' in table
+    assert (tmp_path / 'grid.png').is_file() and (tmp_path / 'rollout.gif').is_file()
