@@ -40,6 +40,7 @@ setup(
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),
         (f'share/{PACKAGE}/config', glob('config/*.yaml')),
+        (f'share/{PACKAGE}/models/default', glob('models/default/*.json') + glob('models/default/*.safetensors')),
     ],
     python_requires='>=3.10',
     install_requires=CORE,
@@ -53,6 +54,8 @@ setup(
         'console_scripts': [
             'rodyn = rodyn_ros.cli:main',
             'bag2dataset = rodyn_ros.data.bag2dataset:main',
+            'predictor = rodyn_ros.nodes.predictor:main',
+            'player = rodyn_ros.nodes.player:main',
         ],
     },
 )

@@ -18,6 +18,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .eval import world_model as eval_world_model
     from .model.checkpoint import CheckpointError
     from .sim import cli as sim_cli
+    from .train import mask_net as train_mask
     from .train import tokenizer as train_tokenizer
     from .train import world_model as train_ar
 
@@ -34,6 +35,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                            'reconstruction metrics of a tokenizer checkpoint'),
         'train-ar': (train_ar.build_parser, train_ar.run,
                      'train the mask-guided autoregressive world model on a frozen tokenizer'),
+        'train-mask': (train_mask.build_parser, train_mask.run,
+                       'train the learned robot-mask extractor the predictor node uses'),
         'evaluate': (eval_world_model.build_parser, eval_world_model.run,
                      'imagined vs real futures on held-out windows, with baselines and ablations'),
     }

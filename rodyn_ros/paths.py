@@ -35,3 +35,13 @@ def config_path(name: str) -> Path:
         if p.is_file():
             return p
     raise FileNotFoundError(f'config/{name} not found; looked in: ' + ', '.join(str(p) for p in tried))
+
+
+def model_path(name: str) -> Path:
+    """A bundled checkpoint prefix `models/<name>` (e.g. 'default/world_model'); FileNotFoundError if absent."""
+    tried = [d / 'models' / name for d in share_dirs()]
+    for p in tried:
+        if p.with_name(p.name + '.json').is_file():
+            return p
+    raise FileNotFoundError(f'bundled checkpoint models/{name} not found; looked in: '
+                            + ', '.join(str(p) for p in tried))

@@ -32,14 +32,9 @@ from msg_adapters import (
     MessageFormatError,
     camera_info_to_intrinsics,
     check_image,
-    compressed_to_numpy,
-    image_to_numpy,
     joint_value,
     pose_to_numpy,
     stamp_to_ns,
-    to_depth_m,
-    to_mask,
-    to_rgb,
 )
 
 from ..config import ConfigError, load_config
@@ -48,7 +43,7 @@ from . import sync
 from .actions import ACTION_DEFINITION, ACTION_NAMES, continuous_quaternions, make_actions
 from .bag_source import BagError, BagSource, MissingTopicError, RawMessage
 from .clip_store import ClipStore, ClipStoreError, EpisodeData
-from .resize import resize_depth, resize_mask, resize_rgb
+from .decode import decode_image
 
 log = logging.getLogger(__name__)
 IMAGE_ROLES = ('color', 'depth', 'robot_mask', 'object_mask')
@@ -354,21 +349,6 @@ def _plan_run(part: dict[str, Sorted], run: slice, run_id: int, cfg: Bag2Dataset
 
 
 # -- pass 2: decode the kept frames ----------------------------------------------------------------------
-def _decode_image(role: str, msg: Any, cfg: Bag2DatasetConfig) -> tuple[np.ndarray, tuple[int, int]]:
-    """(resized array, source (width, height)) for one image role."""
-    if hasattr(msg, 'encoding'):
-        arr, enc = image_to_numpy(msg), str(msg.encoding)
-    else:
-        arr, enc = compressed_to_numpy(msg)
-    src_size = (arr.shape[1], arr.shape[0])
-    if role == 'color':
-        return resize_rgb(to_rgb(arr, enc), cfg.size), src_size
-    if role == 'depth':
-        depth = to_depth_m(arr, enc, cfg.depth_scale_m)
-        return resize_depth(depth, cfg.size, cfg.depth_min_valid_fraction), src_size
-    return resize_mask(to_mask(arr, enc), cfg.size), src_size
-
-
 def _decode(src: BagSource, streams: dict[str, Stream], frames: list[PlannedFrame], cfg: Bag2DatasetConfig
             ) -> dict[str, dict[int, tuple[np.ndarray, tuple[int, int]] | str]]:
     wanted: dict[str, set[int]] = {'color': {f.color for f in frames}, 'depth': {f.depth for f in frames}}
@@ -386,7 +366,8 @@ def _decode(src: BagSource, streams: dict[str, Stream], frames: list[PlannedFram
         for role in topic_roles[raw.topic]:
             if n in wanted[role]:
                 try:
-                    out[role][n] = _decode_image(role, src.deserialize(raw), cfg)
+                    out[role][n] = decode_image(role, src.deserialize(raw), cfg.size, cfg.depth_scale_m,
+                                                cfg.depth_min_valid_fraction)
                 except Exception as exc:  # noqa: BLE001 - undecodable payloads become a counted drop
                     out[role][n] = f'{type(exc).__name__}: {exc}'
     return out

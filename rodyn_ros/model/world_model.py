@@ -49,6 +49,7 @@ class WorldModel(nn.Module):
     def __init__(self, tokenizer: Tokenizer, transformer: WorldTransformer):
         super().__init__()
         self.tokenizer, self.transformer = tokenizer, transformer
+        self.data_info: dict = {}   # filled by the loader: rate_hz, resolution, action names of the training data
         tc, wc = tokenizer.cfg, transformer.cfg
         if (tc.context_tokens, tc.dynamics_tokens, tc.context_codebook, tc.dynamics_codebook) != (
                 wc.context_tokens, wc.dynamics_tokens, wc.context_vocab, wc.dynamics_vocab):

@@ -74,7 +74,9 @@ def load_world_model(prefix: str | Path, device: torch.device | str = 'cpu') -> 
     tok, tr = Tokenizer(tcfg), WorldTransformer(wcfg)
     ckpt.load_into(tok, tensors, 'tokenizer.')
     ckpt.load_into(tr, tensors, 'transformer.')
-    return WorldModel(tok, tr).to(device).eval()
+    wm = WorldModel(tok, tr).to(device).eval()
+    wm.data_info = dict(meta['config'].get('data', {}))   # rate_hz, resolution, action space of the training data
+    return wm
 
 
 # -- token cache -------------------------------------------------------------------------------------------
@@ -186,6 +188,10 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
             action_mean=[float(v) for v in a.get('mean', [0.0] * 8)],
             action_std=[max(float(v), 1e-3) for v in a.get('std', [1.0] * 8)],
             reward_head=cfg.model.reward_head and 'rewards' in train_tok))
+    store_attrs = ClipDataset(data, 1, 0, 'all').store.attrs
+    data_info = {'rate_hz': float(store_attrs['rate_hz']), 'resolution': list(store_attrs['resolution']),
+                 'action_names': list(store_attrs['action_names']),
+                 'action_definition': store_attrs['action_definition']}
     model = WorldTransformer(cfg.model).to(d.device)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, betas=(0.9, 0.95))
     step = 0
@@ -212,7 +218,7 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
         mt = {f'transformer.{k}': v for k, v in model.state_dict().items()}
         ot, ometa = ckpt.optimizer_tensors(opt)
         config = {'run': to_dict(cfg), 'model': to_dict(cfg.model), 'tokenizer': tok_meta['config']['model'],
-                  'tokenizer_sha256': tok_meta['sha256']}
+                  'tokenizer_sha256': tok_meta['sha256'], 'data': data_info}
         ckpt.save(last, KIND, config, {**mt, **ot}, {'step': step, 'optim': ometa, 'data': str(data)})
         tt = {f'tokenizer.{k}': v for k, v in tok.state_dict().items()}
         ckpt.save(out / 'world_model', KIND, config, {**mt, **tt}, {'step': step, 'data': str(data),

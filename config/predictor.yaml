@@ -1,0 +1,41 @@
+# rodyn_ros predictor node: defaults of every parameter (ros2 run rodyn_ros predictor --ros-args
+# --params-file config/predictor.yaml, or -p name:=value). Descriptions and ranges are declared in the node.
+/**:
+  ros__parameters:
+    color_topic: /camera/camera/color/image_raw
+    color_type: image                 # image (sensor_msgs/Image) | compressed (sensor_msgs/CompressedImage)
+    depth_topic: /camera/camera/aligned_depth_to_color/image_raw
+    depth_type: image                 # image (16UC1 mm or 32FC1 m) | compressed (compressedDepth)
+    camera_info_topic: /camera/camera/color/camera_info
+    ee_pose_topic: /end_effector_pose # geometry_msgs/PoseStamped
+    joint_state_topic: /joint_states_host
+    gripper_joint: gripper
+    plan_topic: /rodyn/action_plan
+    plan_type: float32_multiarray     # float32_multiarray ([H, 8] in the dataset action space) | pose_array
+    mask_topic: /rodyn/robot_mask     # used when mask_source is topic (mono8)
+    output_prefix: /rodyn             # publishes <prefix>/future_image, future_depth, future_mask, camera_info,
+                                      # rollout_info; diagnostics go to /diagnostics
+    checkpoint: ''                    # world-model checkpoint prefix; '' = the bundled default
+    mask_checkpoint: ''               # MaskNet checkpoint prefix; '' = the bundled default
+    mask_source: learned              # learned | topic | none (masks marked absent)
+    device: cpu                       # cpu | cuda
+    resolution: 64                    # must equal the checkpoint's; checked at start-up
+    action_space: ee_pose_gripper     # x y z qx qy qz qw gripper; checked against the checkpoint
+    horizon: 8                        # imagined future frames per rollout
+    samples: 1                        # rollouts per request (batched)
+    temperature: 1.0                  # sampling temperature (0 = greedy)
+    top_k: 100                        # sample among the k most likely tokens (0 = all)
+    seed: 0
+    rate_hz: 2.0                      # timer-triggered rollouts per second (0 = none)
+    trigger: both                     # timer | plan | both: what requests a rollout
+    no_plan: hold                     # hold (the robot stays where it is) | skip, when no plan is known
+    sync_tolerance_s: 0.02            # colour <-> depth / mask stamp tolerance
+    state_tolerance_s: 0.05           # colour <-> EE pose / joint state stamp tolerance
+    sync_max_wait_s: 0.2              # how long a colour frame waits for its partners (message time)
+    max_obs_age_s: 1.0                # newest observation older than this (vs the node clock): stale, no rollout
+    max_plan_age_s: 2.0               # an older plan is ignored (no_plan applies)
+    max_request_age_s: 1.0            # a queued request older than this is dropped
+    clock_jump_s: 0.5                 # input stamps going back by more than this reset the history
+    depth_scale_m: 0.001              # metres per unit of 16UC1 depth
+    diagnostics_period_s: 1.0
+    log_throttle_s: 5.0

@@ -1,0 +1,245 @@
+"""`ros2 run rodyn_ros player SOURCE`: publish a recorded bag (or a clip-store episode) on the real topics at
+real or scaled speed, plus an action plan built from the recorded future poses, so the predictor runs
+without a robot.
+
+Bags are replayed message by message as recorded (the raw CDR bytes, so every type and field is exactly
+what the drivers sent); header stamps are shifted to the current time (`--restamp`, default on) so the
+predictor's staleness checks see a live stream. Every `--plan-dt` seconds of bag time the player also
+publishes `std_msgs/Float32MultiArray` [H, 8] on `--plan-topic`: the recorded EE pose + gripper at
+t + dt, ..., t + H*dt (the dataset's action space, docs/dataset_format.md).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import struct
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float32MultiArray, MultiArrayDimension
+
+from msg_adapters import joint_value, pose_to_numpy, stamp_to_ns
+
+from ..data import sync
+from ..data.bag_source import BagSource
+
+NS = 1_000_000_000
+HEADER_FIRST = {'sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage', 'sensor_msgs/msg/CameraInfo',
+                'sensor_msgs/msg/JointState', 'geometry_msgs/msg/PoseStamped', 'geometry_msgs/msg/PoseArray',
+                'geometry_msgs/msg/TransformStamped', 'std_msgs/msg/Header'}
+
+
+def ros_class(msgtype: str):
+    """'sensor_msgs/msg/Image' -> sensor_msgs.msg.Image (rclpy)."""
+    pkg, _, name = msgtype.split('/')
+    return getattr(importlib.import_module(f'{pkg}.msg'), name)
+
+
+def restamp(raw: bytes, shift_ns: int) -> bytes:
+    """Shift the header stamp of a CDR message whose first field is a std_msgs/Header (little-endian CDR)."""
+    buf = bytearray(raw)
+    if len(buf) < 12 or buf[1] != 0x01:
+        return bytes(buf)
+    sec, nsec = struct.unpack_from('<iI', buf, 4)
+    total = sec * NS + nsec + shift_ns
+    struct.pack_into('<iI', buf, 4, *divmod(max(total, 0), NS))
+    return bytes(buf)
+
+
+def plan_message(poses: np.ndarray) -> Float32MultiArray:
+    msg = Float32MultiArray()
+    h, d = poses.shape
+    msg.layout.dim = [MultiArrayDimension(label='step', size=h, stride=h * d),
+                      MultiArrayDimension(label='action', size=d, stride=d)]
+    msg.data = poses.astype(np.float32).reshape(-1).tolist()
+    return msg
+
+
+class StateTrack:
+    """EE pose + gripper over time from a bag (for plans): nearest sample to any stamp."""
+
+    def __init__(self, stamps: np.ndarray, states: np.ndarray):
+        order = np.argsort(stamps)
+        self.stamps, self.states = stamps[order], states[order]
+
+    def at(self, stamps_ns: np.ndarray) -> np.ndarray:
+        idx = sync.nearest(self.stamps, stamps_ns, 10 ** 12)
+        return self.states[np.clip(idx, 0, len(self.states) - 1)]
+
+
+def bag_states(src: BagSource, pose_topic: str, joint_topic: str, gripper_joint: str) -> StateTrack | None:
+    poses, grips = [], []
+    for raw in src.messages([pose_topic, joint_topic]):
+        msg = src.deserialize(raw)
+        try:
+            if raw.topic == pose_topic:
+                pos, quat = pose_to_numpy(msg)
+                poses.append((stamp_to_ns(msg.header.stamp), np.r_[pos, quat]))
+            else:
+                grips.append((stamp_to_ns(msg.header.stamp), joint_value(msg, gripper_joint)))
+        except Exception:  # noqa: BLE001 - malformed samples are simply not used for plans
+            continue
+    if not poses:
+        return None
+    ps = np.array([s for s, _ in poses], np.int64)
+    states = np.stack([v for _, v in poses])
+    if grips:
+        gs = np.array([s for s, _ in grips], np.int64)
+        gv = np.array([v for _, v in grips])
+        g = gv[np.clip(sync.nearest(gs, ps, 10 ** 12), 0, len(gv) - 1)]
+    else:
+        g = np.zeros(len(ps))
+    return StateTrack(ps, np.concatenate([states, g[:, None]], 1).astype(np.float32))
+
+
+class Player(Node):
+    def __init__(self, args: argparse.Namespace):
+        super().__init__('rodyn_player')
+        self.args = args
+        self.qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.pubs: dict[str, object] = {}
+        self.plan_pub = self.create_publisher(Float32MultiArray, args.plan_topic, 10)
+        self.published = 0
+
+    def publisher(self, topic: str, msgtype: str):
+        if topic not in self.pubs:
+            self.pubs[topic] = self.create_publisher(ros_class(msgtype), topic, self.qos)
+        return self.pubs[topic]
+
+    def wait(self, target_wall: float) -> bool:
+        while rclpy.ok():
+            dt = target_wall - time.monotonic()
+            if dt <= 0:
+                return True
+            time.sleep(min(dt, 0.05))
+        return False
+
+    def play_bag(self, path: Path) -> None:
+        a = self.args
+        with BagSource(path) as src:
+            track = bag_states(src, a.ee_pose_topic, a.joint_state_topic, a.gripper_joint) if a.plan_horizon else None
+            topics = [t for t in src.topics if not a.topics or t in a.topics]
+            for t in topics:
+                self.publisher(t, src.topics[t])
+            time.sleep(a.start_delay)   # let subscribers discover us
+            first_recv, wall0 = None, time.monotonic()
+            shift = 0
+            next_plan = None
+            for raw in src.messages(topics):
+                if first_recv is None:
+                    first_recv = raw.recv_ns
+                    shift = time.time_ns() - raw.recv_ns if a.restamp else 0
+                if not self.wait(wall0 + (raw.recv_ns - first_recv) / NS / a.rate):
+                    return
+                data = bytes(raw.raw)
+                if a.restamp and raw.msgtype in HEADER_FIRST:
+                    data = restamp(data, shift)
+                self.pubs[raw.topic].publish(data)
+                self.published += 1
+                if track is not None and (next_plan is None or raw.recv_ns >= next_plan):
+                    stamp = raw.recv_ns
+                    future = stamp + (np.arange(1, a.plan_horizon + 1) * a.plan_dt * NS).astype(np.int64)
+                    self.plan_pub.publish(plan_message(track.at(future)))
+                    next_plan = stamp + int(a.plan_dt * NS)
+
+    def play_episode(self, store_path: Path, episode: int) -> None:
+        from builtin_interfaces.msg import Time
+        from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion
+        from sensor_msgs.msg import CameraInfo, Image, JointState
+        from std_msgs.msg import Header
+
+        from msg_adapters import Intrinsics, intrinsics_to_camera_info, make_header, numpy_to_image
+
+        from ..data.clip_store import ClipStore
+
+        a = self.args
+        store = ClipStore(store_path)
+        ep = store.episode(episode)
+        dt = 1.0 / store.attrs['rate_hz']
+        pub = {n: self.publisher(t, ty) for n, t, ty in (
+            ('color', a.color_topic, 'sensor_msgs/msg/Image'), ('depth', a.depth_topic, 'sensor_msgs/msg/Image'),
+            ('info', a.camera_info_topic, 'sensor_msgs/msg/CameraInfo'),
+            ('pose', a.ee_pose_topic, 'geometry_msgs/msg/PoseStamped'),
+            ('joints', a.joint_state_topic, 'sensor_msgs/msg/JointState'))}
+        time.sleep(a.start_delay)
+        wall0, base = time.monotonic(), time.time_ns()
+        w, h = store.resolution
+        for t in range(len(ep['rgb'])):
+            if not self.wait(wall0 + t * dt / a.rate):
+                return
+            stamp = base + int(t * dt * NS) if a.restamp else int(ep['timestamp'][t])
+            hdr = make_header(Header, Time, stamp, 'camera_color_optical_frame')
+            depth_mm = np.clip(np.nan_to_num(ep['depth'][t] * 1000.0), 0, 65535).round().astype(np.uint16)
+            fx, fy, cx, cy = (float(v) for v in ep['intrinsics'][t])
+            pub['color'].publish(numpy_to_image(ep['rgb'][t], 'rgb8', Image, hdr))
+            pub['depth'].publish(numpy_to_image(depth_mm, '16UC1', Image, hdr))
+            pub['info'].publish(intrinsics_to_camera_info(Intrinsics(w, h, fx, fy, cx, cy), CameraInfo, hdr))
+            p = ep['ee_pose'][t].astype(float)
+            pose = Pose(position=Point(x=p[0], y=p[1], z=p[2]), orientation=Quaternion(x=p[3], y=p[4], z=p[5], w=p[6]))
+            base_hdr = make_header(Header, Time, stamp, 'base_link')
+            pub['pose'].publish(PoseStamped(header=base_hdr, pose=pose))
+            pub['joints'].publish(JointState(header=base_hdr, name=[a.gripper_joint],
+                                             position=[float(ep['gripper'][t])]))
+            if a.plan_horizon:
+                future = ep['action'][t:t + a.plan_horizon]
+                self.plan_pub.publish(plan_message(future))
+            self.published += 5
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog='player', description=__doc__.split('\n')[0])
+    p.add_argument('source', help='rosbag2 folder / .mcap file, or a clip store (.zarr) with --episode')
+    p.add_argument('--episode', type=int, help='play this episode of a clip store')
+    p.add_argument('--rate', type=float, default=1.0, help='playback speed factor')
+    p.add_argument('--loop', action='store_true')
+    p.add_argument('--no-restamp', dest='restamp', action='store_false',
+                   help='keep the recorded header stamps (the predictor will see them as stale)')
+    p.add_argument('--start-delay', type=float, default=1.0, help='seconds to wait for subscribers')
+    p.add_argument('--topics', nargs='*', help='only these bag topics')
+    p.add_argument('--plan-topic', default='/rodyn/action_plan')
+    p.add_argument('--plan-horizon', type=int, default=8, help='actions per plan (0: publish no plan)')
+    p.add_argument('--plan-dt', type=float, default=0.05, help='seconds between plan steps (the model rate)')
+    p.add_argument('--color-topic', default='/camera/camera/color/image_raw')
+    p.add_argument('--depth-topic', default='/camera/camera/aligned_depth_to_color/image_raw')
+    p.add_argument('--camera-info-topic', default='/camera/camera/color/camera_info')
+    p.add_argument('--ee-pose-topic', default='/end_effector_pose')
+    p.add_argument('--joint-state-topic', default='/joint_states_host')
+    p.add_argument('--gripper-joint', default='gripper')
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    ros_args = argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
+    args = build_parser().parse_args(argv[:len(argv) - len(ros_args)])
+    source = Path(args.source)
+    if not source.exists():
+        print(f'player: {source} does not exist', file=sys.stderr)
+        return 2
+    rclpy.init(args=['player', *ros_args])
+    node = Player(args)
+    try:
+        while True:
+            if args.episode is not None or source.suffix == '.zarr':
+                node.play_episode(source, args.episode or 0)
+            else:
+                node.play_bag(source)
+            if not args.loop or not rclpy.ok():
+                break
+        node.get_logger().info(f'done: {node.published} messages published')
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,61 @@
+"""Run the world model for the node: context observations + a plan -> imagined frames with their stamps."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..model.world_model import WorldModel
+from .history import Observation
+from .masks import MaskSource
+
+NS = 1_000_000_000
+
+
+@dataclass
+class Prediction:
+    base_stamp: int            # ns, stamp of the last observed frame
+    stamps: list[int]          # ns, the future time each step depicts
+    rgb: np.ndarray            # (N, H, h, w, 3) uint8
+    depth: np.ndarray          # (N, H, h, w) float32 metres, NaN invalid
+    mask: np.ndarray           # (N, H, h, w) uint8 {0, 1}
+    reward: np.ndarray | None  # (N, H)
+    latency_s: float
+
+
+class PredictorCore:
+    def __init__(self, model: WorldModel, masks: MaskSource, horizon: int, samples: int = 1,
+                 temperature: float = 1.0, top_k: int | None = 100, seed: int = 0, frame_dt_s: float | None = None):
+        self.model, self.masks = model, masks
+        self.horizon, self.samples, self.temperature, self.top_k = horizon, samples, temperature, top_k
+        self.seed = seed
+        rate = model.data_info.get('rate_hz')
+        self.dt_s = frame_dt_s or (1.0 / rate if rate else 0.1)
+        self.calls = 0
+
+    @property
+    def context_frames(self) -> int:
+        return self.model.context_frames
+
+    def predict(self, context: list[Observation], plan: np.ndarray) -> Prediction:
+        t = time.perf_counter()
+        masks, valid = self.masks.masks(context)
+        ctx = {'rgb': np.stack([o.rgb for o in context]), 'depth': np.stack([o.depth for o in context]),
+               'robot_mask': masks, 'robot_mask_valid': valid,
+               'ee_pose': np.stack([o.ee_pose for o in context]).astype(np.float32),
+               'gripper': np.array([o.gripper for o in context], np.float32)}
+        batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in ctx.items()}
+        r = self.model.rollout(batch, torch.from_numpy(plan[None].astype(np.float32)), n_samples=self.samples,
+                               temperature=self.temperature, top_k=self.top_k, seed=self.seed + self.calls)
+        self.calls += 1
+        base = context[-1].stamp
+        stamps = [base + int(round((j + 1) * self.dt_s * NS)) for j in range(self.horizon)]
+        h, w = context[0].rgb.shape[:2]
+        depth = r.depth[0].cpu().numpy() if r.depth is not None else np.full((self.samples, self.horizon, h, w),
+                                                                            np.nan, np.float32)
+        mask = (r.mask[0].cpu().numpy() > 0.5).astype(np.uint8) if r.mask is not None else np.zeros(
+            (self.samples, self.horizon, h, w), np.uint8)
+        return Prediction(base, stamps, r.rgb[0].cpu().numpy(), depth.astype(np.float32), mask,
+                          None if r.reward is None else r.reward[0].cpu().numpy(), time.perf_counter() - t)

@@ -1,0 +1,254 @@
+"""The predictor and player as real processes over Fast DDS (localhost, a domain id per test), observed by a
+real rclpy subscriber: outputs, stamps, encodings, bad inputs, clean shutdown, start-up checks."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sample_paths import SAMPLE_BAG, SAMPLE_DATASET
+from tiny_models import write_tiny_checkpoints
+
+REPO = Path(__file__).resolve().parents[1]
+_domain = [int(os.environ.get('ROS_DOMAIN_ID', '0')) % 50 + 100]
+
+
+def next_domain() -> str:
+    _domain[0] += 1
+    return str(_domain[0])
+
+
+@pytest.fixture(scope='module')
+def tiny(tmp_path_factory):
+    return write_tiny_checkpoints(tmp_path_factory.mktemp('models'))
+
+
+def spawn(args: list[str], domain: str) -> subprocess.Popen:
+    env = {**os.environ, 'ROS_DOMAIN_ID': domain, 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+           'PYTHONPATH': str(REPO), 'OMP_NUM_THREADS': '1', 'PYTHONUNBUFFERED': '1'}
+    return subprocess.Popen([sys.executable, '-m', *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def predictor_args(wm, mask, *extra: str) -> list[str]:
+    return ['rodyn_ros.nodes.predictor', '--ros-args', '-p', f'checkpoint:={wm}', '-p', f'mask_checkpoint:={mask}',
+            '-p', 'horizon:=4', '-p', 'samples:=2', '-p', 'rate_hz:=4.0', '-p', 'diagnostics_period_s:=0.5', *extra]
+
+
+class Collector:
+    """A real rclpy node in this process recording what the predictor publishes."""
+
+    def __init__(self, domain: str):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import CameraInfo, Image
+        from std_msgs.msg import String
+
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx, domain_id=int(domain))
+        self.node = rclpy.create_node('collector', context=self.ctx)
+        self.msgs: dict[str, list] = defaultdict(list)
+        qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        for topic, cls in (('/rodyn/future_image', Image), ('/rodyn/future_depth', Image),
+                           ('/rodyn/future_mask', Image), ('/rodyn/camera_info', CameraInfo),
+                           ('/rodyn/rollout_info', String), ('/diagnostics', DiagnosticArray)):
+            self.node.create_subscription(cls, topic, lambda m, t=topic: self.msgs[t].append(m), qos)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.running = True
+        self.thread.start()
+
+    def _spin(self):
+        while self.running:
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def publisher(self, cls, topic: str):
+        from rclpy.qos import qos_profile_sensor_data
+        return self.node.create_publisher(cls, topic, qos_profile_sensor_data)
+
+    def wait(self, pred, timeout: float) -> bool:
+        end = time.time() + timeout
+        while time.time() < end:
+            if pred():
+                return True
+            time.sleep(0.05)
+        return False
+
+    def diagnostics(self) -> dict[str, str]:
+        for arr in reversed(self.msgs['/diagnostics']):
+            for st in arr.status:
+                if st.name == 'rodyn_predictor':
+                    return {kv.key: kv.value for kv in st.values} | {'_level': int.from_bytes(st.level, 'little')
+                                                                      if isinstance(st.level, bytes) else st.level,
+                                                                      '_message': st.message}
+        return {}
+
+    def close(self):
+        self.running = False
+        self.thread.join(timeout=2)
+        self.node.destroy_node()
+        self.ctx.try_shutdown()
+
+
+def stop(proc: subprocess.Popen) -> tuple[int, str]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return proc.returncode, out
+
+
+def test_player_to_predictor_to_subscriber(tiny):
+    """The sample bag (RealSense + A1 topics, 320x240 @ 40 Hz) through player and predictor: every rollout
+    arrives as H frames per sample with the right encodings, size, stamps and camera_info."""
+    domain = next_domain()
+    col = Collector(domain)
+    pred = spawn(predictor_args(*tiny), domain)
+    try:
+        time.sleep(3)
+        player = spawn(['rodyn_ros.nodes.player', str(SAMPLE_BAG), '--loop', '--start-delay', '0.5'], domain)
+        ok = col.wait(lambda: len(col.msgs['/rodyn/rollout_info']) >= 2 and
+                      len(col.msgs['/rodyn/future_image']) >= 16, 60)
+        stop(player)
+        assert ok, stop(pred)[1][-3000:]
+        time.sleep(1.0)
+        infos = [json.loads(m.data) for m in col.msgs['/rodyn/rollout_info']]
+        first = infos[0]
+        assert first['samples'] == 2 and first['horizon'] == 4 and first['frame_dt_s'] == pytest.approx(0.05)
+        assert all(s - first['base_stamp_ns'] == round((j + 1) * 0.05e9) for j, s in enumerate(first['stamps_ns']))
+        stamp = lambda m: m.header.stamp.sec * 10**9 + m.header.stamp.nanosec  # noqa: E731
+        imgs = [m for m in col.msgs['/rodyn/future_image'] if stamp(m) in first['stamps_ns']]
+        assert [stamp(m) for m in imgs[:8]] == first['stamps_ns'] * 2            # sample-major order
+        for topic, enc in (('/rodyn/future_image', 'rgb8'), ('/rodyn/future_depth', '32FC1'),
+                           ('/rodyn/future_mask', 'mono8')):
+            m = col.msgs[topic][0]
+            assert (m.encoding, m.width, m.height, m.header.frame_id) == (enc, 64, 64, 'camera_color_optical_frame')
+        d = col.msgs['/rodyn/future_depth'][0]
+        depth = np.frombuffer(bytes(d.data), np.float32).reshape(64, 64)
+        assert np.isfinite(depth).any()
+        info = col.msgs['/rodyn/camera_info'][0]
+        assert (info.width, info.height) == (64, 64) and info.k[0] > 0
+        diag = col.diagnostics()
+        assert int(diag['rollouts published']) >= 2 and diag['inference latency p50 (s)'] != 'n/a'
+        assert diag['camera_info'] == 'ok' and float(diag['rate color (Hz)']) > 0
+    finally:
+        code, out = stop(pred)
+        col.close()
+    assert code == 0 and 'Traceback' not in out, out[-3000:]
+
+
+def test_bad_inputs_are_reported_and_never_crash(tiny):
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import Image, JointState
+
+    from msg_adapters import make_header, numpy_to_image
+
+    domain = next_domain()
+    col = Collector(domain)
+    pred = spawn(predictor_args(*tiny, '-p', 'mask_source:=none', '-p', 'max_obs_age_s:=0.5'), domain)
+    from builtin_interfaces.msg import Time
+    from std_msgs.msg import Header
+    color = col.publisher(Image, '/camera/camera/color/image_raw')
+    depth = col.publisher(Image, '/camera/camera/aligned_depth_to_color/image_raw')
+    pose = col.publisher(PoseStamped, '/end_effector_pose')
+    joints = col.publisher(JointState, '/joint_states_host')
+    try:
+        time.sleep(3)
+        rng = np.random.default_rng(0)
+
+        def frame(t_ns, size=(80, 60), enc='rgb8', nan_depth=False, with_pose=True):
+            h = make_header(Header, Time, t_ns, 'camera_color_optical_frame')
+            img = numpy_to_image(rng.integers(0, 255, (size[1], size[0], 3), dtype=np.uint8), 'rgb8', Image, h)
+            img.encoding = enc
+            d = np.zeros((size[1], size[0]), np.uint16) if nan_depth else np.full((size[1], size[0]), 900, np.uint16)
+            color.publish(img)
+            depth.publish(numpy_to_image(d, '16UC1', Image, h))
+            if with_pose:
+                p = PoseStamped(header=make_header(Header, Time, t_ns, 'base_link'))
+                p.pose.orientation.w = 1.0
+                pose.publish(p)
+                joints.publish(JointState(header=make_header(Header, Time, t_ns, ''), name=['gripper'], position=[0.5]))
+
+        now = time.time_ns()
+        for i in range(20):                                    # good frames, no camera_info
+            frame(now + i * 50_000_000)
+            time.sleep(0.05)
+        frame(now + 21 * 50_000_000, enc='yuv422')             # unsupported encoding
+        for i in range(22, 30):                                 # size changes mid-stream, NaN depth
+            frame(now + i * 50_000_000, size=(64, 48), nan_depth=True)
+            time.sleep(0.05)
+        for i in range(5):                                      # clock jumps back 10 s
+            frame(now - 10 * 10**9 + i * 50_000_000, size=(64, 48))
+            time.sleep(0.05)
+        for i in range(10):                                     # the pose stops: stale
+            frame(time.time_ns(), size=(64, 48), with_pose=False)
+            time.sleep(0.05)
+        bad = {'bad input: color: bad message', 'bad input: color: size changed', 'bad input: depth: all invalid'}
+        ok = col.wait(lambda: bad <= set(col.diagnostics()) and int(col.diagnostics().get('clock jumps', 0)) >= 1
+                      and col.diagnostics()['_message'] == 'inputs stale', 20)
+        diag = col.diagnostics()
+        if not ok:
+            print('DIAG', json.dumps(diag))
+        assert ok, stop(pred)[1][-3000:]
+        assert diag['camera_info'] == 'missing' and pred.poll() is None
+        assert any(k.startswith('sync dropped: no ee_pose') for k in diag)
+        assert int(diag['rollouts published']) >= 1            # the good stretch was served
+    finally:
+        code, out = stop(pred)
+        col.close()
+    assert code == 0, out[-3000:]
+    assert 'Traceback' not in out and 'unsupported encoding' in out
+
+
+def test_startup_checks_fail_clearly(tiny, tmp_path):
+    domain = next_domain()
+    code, out = stop_after(spawn(predictor_args(*tiny, '-p', 'resolution:=128'), domain))
+    assert code == 2 and 'predicts 64x64 frames but resolution=128' in out
+    code, out = stop_after(spawn(predictor_args(tmp_path / 'nothing', tiny[1]), domain))
+    assert code == 2 and 'cannot start' in out
+    code, out = stop_after(spawn(predictor_args(*tiny, '-p', 'horizon:=9'), domain))
+    assert code == 2 and 'max_future_frames' in out
+
+
+def stop_after(proc: subprocess.Popen, timeout: float = 60) -> tuple[int, str]:
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return stop(proc)
+    return proc.returncode, out
+
+
+def test_player_publishes_a_dataset_episode_with_plans():
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import Float32MultiArray
+
+    domain = next_domain()
+    col = Collector(domain)
+    got = defaultdict(list)
+    col.node.create_subscription(Image, '/camera/camera/color/image_raw', lambda m: got['img'].append(m), 10)
+    col.node.create_subscription(Float32MultiArray, '/rodyn/action_plan', lambda m: got['plan'].append(m), 10)
+    player = spawn(['rodyn_ros.nodes.player', str(SAMPLE_DATASET), '--episode', '0', '--rate', '4',
+                    '--start-delay', '1.5'], domain)
+    try:
+        code, out = stop_after(player, 60)
+        assert code == 0, out
+        assert col.wait(lambda: len(got['img']) > 5 and len(got['plan']) > 5, 5)
+        plan = got['plan'][0]
+        assert [d.size for d in plan.layout.dim] == [8, 8]
+        assert (got['img'][0].width, got['img'][0].encoding) == (64, 'rgb8')
+    finally:
+        col.close()
