@@ -194,7 +194,7 @@ def test_bad_inputs_are_reported_and_never_crash(tiny):
         for i in range(5):                                      # clock jumps back 10 s
             frame(now - 10 * 10**9 + i * 50_000_000, size=(64, 48))
             time.sleep(0.05)
-        for i in range(10):                                     # the pose stops: stale
+        for _ in range(10):                                     # the pose stops: stale
             frame(time.time_ns(), size=(64, 48), with_pose=False)
             time.sleep(0.05)
         bad = {'bad input: color: bad message', 'bad input: color: size changed', 'bad input: depth: all invalid'}
