@@ -1,0 +1,159 @@
+"""Soak benchmark of the predictor node: 30 Hz 640x480 camera + 100 Hz arm + 10 Hz plans for minutes.
+
+    .venv/bin/python bench/node_soak.py [--seconds 180] [--checkpoint models/default/world_model]
+
+The predictor runs as its own process (as with `ros2 run`); this process publishes the inputs (a rendered
+synthetic scene, see rodyn_ros/data/synthetic_bag.py) and listens to /rodyn/rollout_info. Reported:
+end-to-end latency (receipt of a rollout here minus the capture stamp of the newest frame it used) p50 / p95,
+inference latency inside the node, rollouts per second, and the predictor's resident memory over time
+(growth after a warm-up minute).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f'/proc/{pid}/status').read_text().splitlines():
+        if line.startswith('VmRSS:'):
+            return int(line.split()[1]) / 1024
+    return float('nan')
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    p.add_argument('--seconds', type=float, default=180.0)
+    p.add_argument('--checkpoint', default='')
+    p.add_argument('--samples', type=int, default=1)
+    args = p.parse_args()
+
+    import rclpy
+    from builtin_interfaces.msg import Time
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import CameraInfo, Image, JointState
+    from std_msgs.msg import Float32MultiArray, Header, String
+
+    from msg_adapters import intrinsics_to_camera_info, make_header, numpy_to_image
+    from rodyn_ros.data.synthetic_bag import Scene, SyntheticSpec, ee_state, intrinsics_for
+    from rodyn_ros.nodes.player import plan_message
+
+    domain = 150 + os.getpid() % 50
+    env = {**os.environ, 'ROS_DOMAIN_ID': str(domain), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+           'PYTHONPATH': str(REPO), 'PYTHONUNBUFFERED': '1'}
+    cmd = [sys.executable, '-m', 'rodyn_ros.nodes.predictor', '--ros-args', '-p', 'trigger:=both', '-p',
+           'rate_hz:=2.0', '-p', f'samples:={args.samples}']
+    if args.checkpoint:
+        cmd += ['-p', f'checkpoint:={args.checkpoint}']
+    pred = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = rclpy.create_node('soak_driver', context=ctx)
+    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    pubs = {'color': node.create_publisher(Image, '/camera/camera/color/image_raw', qos),
+            'depth': node.create_publisher(Image, '/camera/camera/aligned_depth_to_color/image_raw', qos),
+            'info': node.create_publisher(CameraInfo, '/camera/camera/color/camera_info', qos),
+            'pose': node.create_publisher(PoseStamped, '/end_effector_pose', qos),
+            'joints': node.create_publisher(JointState, '/joint_states_host', qos)}
+    plan_pub = node.create_publisher(Float32MultiArray, '/rodyn/action_plan', 10)
+    e2e, infer, received = [], [], []
+
+    def on_info(msg):
+        info = json.loads(msg.data)
+        e2e.append((time.time_ns() - info['base_stamp_ns']) / 1e9)
+        infer.append(info['latency_s'])
+        received.append(time.monotonic())
+
+    node.create_subscription(String, '/rodyn/rollout_info', on_info, QoSProfile(depth=50,
+                                                                                reliability=ReliabilityPolicy.RELIABLE))
+    exe = SingleThreadedExecutor(context=ctx)
+    exe.add_node(node)
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            exe.spin_once(timeout_sec=0.05)
+
+    threading.Thread(target=spin, daemon=True).start()
+
+    spec = SyntheticSpec()
+    intr = intrinsics_for(spec)
+    scene = Scene(intr, 0)
+    frames = []
+    for i in range(30):   # pre-render one second of frames (rendering is not what is measured)
+        pos, _, grip = ee_state(np.array([i / 30]))
+        frames.append(scene.render(pos[0], float(grip[0])))
+    print(f'predictor pid {pred.pid}; publishing 30 Hz 640x480 rgb8 + 16UC1, 100 Hz pose/joints, 10 Hz plans '
+          f'for {args.seconds:.0f} s', flush=True)
+    time.sleep(5)
+    start = time.monotonic()
+    memory = []
+    k = 0
+    next_state = next_cam = next_plan = next_mem = start
+    while time.monotonic() - start < args.seconds and pred.poll() is None:
+        now = time.monotonic()
+        t = now - start
+        stamp = time.time_ns()
+        if now >= next_state:
+            pos, quat, grip = ee_state(np.array([t]))
+            hdr = make_header(Header, Time, stamp, 'base_link')
+            msg = PoseStamped(header=hdr)
+            msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in pos[0])
+            msg.pose.orientation.x, msg.pose.orientation.y, msg.pose.orientation.z, msg.pose.orientation.w = (
+                float(v) for v in quat[0])
+            pubs['pose'].publish(msg)
+            pubs['joints'].publish(JointState(header=hdr, name=['gripper'], position=[float(grip[0])]))
+            next_state += 0.01
+        if now >= next_cam:
+            rgb, depth, _ = frames[k % 30]
+            hdr = make_header(Header, Time, stamp, 'camera_color_optical_frame')
+            pubs['color'].publish(numpy_to_image(rgb, 'rgb8', Image, hdr))
+            pubs['depth'].publish(numpy_to_image(depth, '16UC1', Image, hdr))
+            pubs['info'].publish(intrinsics_to_camera_info(intr, CameraInfo, hdr))
+            k += 1
+            next_cam += 1 / 30
+        if now >= next_plan:
+            fut = t + np.arange(1, 9) * 0.05
+            pos, quat, grip = ee_state(fut)
+            plan_pub.publish(plan_message(np.concatenate([pos, quat, grip[:, None]], 1)))
+            next_plan += 0.1
+        if now >= next_mem:
+            memory.append((t, rss_mb(pred.pid)))
+            next_mem += 10.0
+        time.sleep(max(0.0, min(next_state, next_cam, next_plan) - time.monotonic()))
+    elapsed = time.monotonic() - start
+    stop.set()
+    pred.send_signal(signal.SIGINT)
+    out, _ = pred.communicate(timeout=30)
+    node.destroy_node()
+    ctx.try_shutdown()
+    print(f'camera frames published: {k} in {elapsed:.0f} s ({k / elapsed:.1f} Hz); rollouts received: '
+          f'{len(e2e)} ({len(e2e) / elapsed:.2f} per s)')
+    if e2e:
+        print(f'end-to-end latency: p50 {np.percentile(e2e, 50) * 1e3:.0f} ms, p95 {np.percentile(e2e, 95) * 1e3:.0f} '
+              f'ms; inference in the node: p50 {np.percentile(infer, 50) * 1e3:.0f} ms, p95 '
+              f'{np.percentile(infer, 95) * 1e3:.0f} ms')
+    after = [m for t, m in memory if t >= 60] or [m for _, m in memory]
+    print('predictor RSS (MB) every 10 s: ' + ' '.join(f'{m:.0f}' for _, m in memory))
+    if len(after) > 1:
+        print(f'RSS growth after the first minute: {after[-1] - after[0]:+.1f} MB over {memory[-1][0] - 60:.0f} s')
+    print(f'predictor exit code {pred.returncode}' + (' (traceback in its log!)' if 'Traceback' in out else ''))
+
+
+if __name__ == '__main__':
+    main()
