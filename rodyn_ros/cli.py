@@ -11,6 +11,7 @@ from .config import ConfigError
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from . import export
     from .data import bag2dataset
     from .data.bag_source import BagError
     from .data.clip_store import ClipStoreError
@@ -39,6 +40,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                        'train the learned robot-mask extractor the predictor node uses'),
         'evaluate': (eval_world_model.build_parser, eval_world_model.run,
                      'imagined vs real futures on held-out windows, with baselines and ablations'),
+        'export': (export.build_parser, export.run, 'copy a checkpoint for shipping (optionally float16)'),
     }
     for name, (build, _, help_text) in commands.items():
         build(sub.add_parser(name, help=help_text, description=help_text))

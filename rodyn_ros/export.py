@@ -1,0 +1,42 @@
+"""`rodyn export`: copy a checkpoint for shipping, optionally with float16 tensors (half the size).
+
+The exported files are ordinary checkpoints (same kind, config and format); loading casts the tensors back
+to the model's float32 parameters. Optimizer state is never exported.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .model import checkpoint as ckpt
+
+
+def export(src: str | Path, dst: str | Path, half: bool = False) -> Path:
+    meta, tensors = ckpt.load(src)
+    keep = {k: v for k, v in tensors.items() if not k.startswith(('optim.', 'disc_optim.', 'disc.'))}
+    if half:
+        keep = {k: v.half() if v.is_floating_point() else v for k, v in keep.items()}
+    extra = {k: v for k, v in meta['extra'].items() if k not in ('optim', 'disc_optim')}
+    extra['exported_from'] = str(src)
+    extra['dtype'] = 'float16' if half else 'as trained'
+    return ckpt.save(dst, meta['kind'], meta['config'], keep, extra)
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = parser or argparse.ArgumentParser(prog='rodyn export', description=__doc__.split('\n')[0])
+    p.add_argument('checkpoint', help='checkpoint prefix to export')
+    p.add_argument('out', help='destination prefix (e.g. models/default/world_model)')
+    p.add_argument('--half', action='store_true', help='store float tensors as float16')
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    path = export(args.checkpoint, args.out, args.half)
+    print(f'{path}: {path.stat().st_size / 1e6:.1f} MB')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(run(build_parser().parse_args()))
+
