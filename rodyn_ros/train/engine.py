@@ -6,10 +6,12 @@ Conventions: fp32 on CPU (this kind of CPU has no fast bf16), bf16 autocast on C
 """
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +22,10 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 
+from ..config import ConfigError, load_config
 from ..data.clip_dataset import ClipDataset
+from ..model.checkpoint import CheckpointError
+from ..paths import config_path
 
 
 @dataclass
@@ -147,3 +152,35 @@ class Throughput:
         r = self.n / max(now - self.t, 1e-9)
         self.t, self.n = now, 0
         return r
+
+
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    """`--set a.b=VALUE` pairs (VALUE parsed as YAML) -> {'a.b': value}."""
+    import yaml
+
+    out = {}
+    for pair in pairs:
+        if '=' not in pair:
+            raise ConfigError(f'--set expects KEY=VALUE, got {pair!r}')
+        k, v = pair.split('=', 1)
+        out[k.strip()] = yaml.safe_load(v)
+    return out
+
+
+def run_command(args: argparse.Namespace, cfg_cls: type, default_yaml: str, train_fn, flags: dict[str, Any]
+                ) -> tuple[int, dict[str, Any] | None]:
+    """The shared body of the train-* commands: config + overrides, train, report interruption and errors."""
+    overrides = parse_overrides(args.set)
+    overrides.update({k: v for k, v in flags.items() if v is not None})
+    cfg = load_config(cfg_cls, args.config or config_path(default_yaml), overrides)
+    try:
+        summary = train_fn(cfg, args.data, args.out, progress=not args.no_progress)
+    except CheckpointError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2, None
+    except KeyboardInterrupt:
+        print(f'\ninterrupted: the last checkpoint is in {args.out}; run the same command to resume.',
+              file=sys.stderr)
+        return 130, None
+    print(f'trained to step {summary["step"]}: {summary["checkpoint"]}')
+    return 0, summary

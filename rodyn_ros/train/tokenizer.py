@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,7 +18,7 @@ import torch
 from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
-from ..config import ConfigError, from_dict, load_config, to_dict
+from ..config import ConfigError, from_dict, to_dict
 from ..data.clip_dataset import ClipDataset
 from ..eval.tokenizer import KEYS, evaluate, save_grid
 from ..model import checkpoint as ckpt
@@ -32,7 +31,6 @@ from ..model.losses import (
     reconstruction_losses,
 )
 from ..model.tokenizer import Tokenizer, TokenizerConfig, count_parameters
-from ..paths import config_path
 from . import engine
 
 KIND = 'tokenizer'
@@ -247,35 +245,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     return p
 
 
-def parse_overrides(pairs: list[str]) -> dict[str, Any]:
-    import yaml
-
-    out = {}
-    for pair in pairs:
-        if '=' not in pair:
-            raise ConfigError(f'--set expects KEY=VALUE, got {pair!r}')
-        k, v = pair.split('=', 1)
-        out[k.strip()] = yaml.safe_load(v)
-    return out
-
-
 def run(args: argparse.Namespace) -> int:
-    overrides = parse_overrides(args.set)
-    for key, value in (('train.steps', args.steps), ('train.batch_size', args.batch_size),
-                       ('train.device', args.device)):
-        if value is not None:
-            overrides[key] = value
-    cfg = load_config(TokenizerRunConfig, args.config or config_path('tokenizer_cpu.yaml'), overrides)
-    try:
-        summary = train(cfg, args.data, args.out, progress=not args.no_progress)
-    except ckpt.CheckpointError as exc:
-        print(f'error: {exc}', file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f'\ninterrupted: the last checkpoint is in {args.out}; run the same command to resume.',
-              file=sys.stderr)
-        return 130
-    print(f'trained to step {summary["step"]}: {summary["checkpoint"]}')
-    for part, r in summary['results'].items():
+    code, summary = engine.run_command(args, TokenizerRunConfig, 'tokenizer_cpu.yaml', train, {
+        'train.steps': args.steps, 'train.batch_size': args.batch_size, 'train.device': args.device})
+    for part, r in (summary or {}).get('results', {}).items():
         print(f'  val {part}: ' + ', '.join(f'{k}={v:.4f}' for k, v in sorted(r.items())))
-    return 0
+    return code

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,15 +20,14 @@ import torch
 from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
-from ..config import ConfigError, from_dict, load_config, to_dict
+from ..config import ConfigError, from_dict, to_dict
 from ..data.clip_dataset import ClipDataset
 from ..model import checkpoint as ckpt
 from ..model.tokenizer import Tokenizer, TokenizerConfig, count_parameters
 from ..model.transformer import TransformerConfig, WorldTransformer
 from ..model.world_model import WorldModel, pooled_mask
-from ..paths import config_path
 from . import engine
-from .tokenizer import load_tokenizer, parse_overrides
+from .tokenizer import load_tokenizer
 
 KIND = 'world_model'
 CACHE_VERSION = 1
@@ -301,22 +299,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
 
 
 def run(args: argparse.Namespace) -> int:
-    overrides = parse_overrides(args.set)
-    for key, value in (('train.steps', args.steps), ('train.batch_size', args.batch_size),
-                       ('train.device', args.device), ('train.tokenizer', args.tokenizer)):
-        if value is not None:
-            overrides[key] = value
-    cfg = load_config(ARRunConfig, args.config or config_path('world_model_cpu.yaml'), overrides)
-    try:
-        summary = train(cfg, args.data, args.out, progress=not args.no_progress)
-    except ckpt.CheckpointError as exc:
-        print(f'error: {exc}', file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f'\ninterrupted: the last checkpoint is in {args.out}; run the same command to resume.',
-              file=sys.stderr)
-        return 130
-    print(f'trained to step {summary["step"]}: {summary["checkpoint"]}')
-    print('  ' + ', '.join(f'{k}={v:.4f}' for k, v in sorted(summary['results'].items())))
-    return 0
-
+    code, summary = engine.run_command(args, ARRunConfig, 'world_model_cpu.yaml', train, {
+        'train.steps': args.steps, 'train.batch_size': args.batch_size, 'train.device': args.device,
+        'train.tokenizer': args.tokenizer})
+    if summary:
+        print('  ' + ', '.join(f'{k}={v:.4f}' for k, v in sorted(summary['results'].items())))
+    return code
