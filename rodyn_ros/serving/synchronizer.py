@@ -2,7 +2,8 @@
 
 Colour frames are the pivot. A colour frame is emitted once every required stream has a message within its
 tolerance of the frame's stamp; it waits while a match can still arrive (the stream has nothing newer than
-stamp + tolerance yet) for at most `max_wait_s` of message time, then is dropped with the reason. Buffers are
+stamp + tolerance yet) for at most `max_wait_s` of message time, then is dropped with the reason (an optional
+stream is waited for only once it has published; without a match the frame goes out without it). Buffers are
 bounded, so nothing grows without limit. Time is message time (header stamps), never the wall clock.
 """
 from __future__ import annotations
@@ -82,8 +83,8 @@ class ApproximateSync:
             synced = Synced(stamp, {'color': color})
             status = 'ok'
             for name, spec in self.specs.items():
-                if name == 'color':
-                    continue
+                if name == 'color' or (not spec.required and not self.buffers[name]):
+                    continue   # an optional stream that never published is not waited for
                 st, value = self._match(name, stamp)
                 if st == 'ok':
                     synced.values[name] = value
