@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat setup.py | sha1sum | cut -c1-12)
 DEMO_OUT ?= out/demo
 
-.PHONY: setup system-deps demo test lint bench samples clean
+.PHONY: setup system-deps demo test lint bench samples default-checkpoint clean
 
 # Offscreen OpenGL for MuJoCo (rodyn sim): EGL on Mesa, OSMesa as the alternative backend.
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
@@ -49,6 +49,22 @@ demo: setup
 bench: setup
 	$(PY) bench/bag2dataset.py
 	$(PY) bench/sim.py
+	$(PY) bench/tokenizer.py
+	$(PY) bench/rollout.py --checkpoint models/default/world_model
+	$(PY) bench/node_soak.py --seconds 180
+
+# The recipe of models/default (CPU, about an hour on 2 cores; every step resumes where it stopped).
+R := $(VENV)/bin/rodyn
+DATA := out/data/sim.zarr
+default-checkpoint: setup
+	$(R) sim --episodes 50 --val-episodes 5 --seed 1 --out $(DATA)
+	$(R) train-tokenizer --data $(DATA) --out out/runs/tok_rd
+	$(R) train-mask --data $(DATA) --out out/runs/mask/mask_net --steps 1000
+	$(R) train-ar --data $(DATA) --tokenizer out/runs/tok_rd/tokenizer --out out/runs/ar_full --steps 1200
+	$(R) export out/runs/ar_full/world_model models/default/world_model --half
+	$(R) export out/runs/mask/mask_net models/default/mask_net
+	$(R) evaluate --checkpoint models/default/world_model --data $(DATA) --split val --samples 4 \
+	  --max-windows 40 --out out/eval_default
 
 # Regenerates the small sample data shipped in samples/ (see samples/README.md).
 samples: setup

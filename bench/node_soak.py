@@ -148,10 +148,12 @@ def main() -> None:
         print(f'end-to-end latency: p50 {np.percentile(e2e, 50) * 1e3:.0f} ms, p95 {np.percentile(e2e, 95) * 1e3:.0f} '
               f'ms; inference in the node: p50 {np.percentile(infer, 50) * 1e3:.0f} ms, p95 '
               f'{np.percentile(infer, 95) * 1e3:.0f} ms')
-    after = [m for t, m in memory if t >= 60] or [m for _, m in memory]
+    warm = min(60.0, memory[-1][0] / 2) if memory else 0.0
+    after = [m for t, m in memory if t >= warm]
     print('predictor RSS (MB) every 10 s: ' + ' '.join(f'{m:.0f}' for _, m in memory))
     if len(after) > 1:
-        print(f'RSS growth after the first minute: {after[-1] - after[0]:+.1f} MB over {memory[-1][0] - 60:.0f} s')
+        print(f'RSS growth after {warm:.0f} s of warm-up: {after[-1] - after[0]:+.1f} MB over '
+              f'{memory[-1][0] - warm:.0f} s')
     print(f'predictor exit code {pred.returncode}' + (' (traceback in its log!)' if 'Traceback' in out else ''))
 
 

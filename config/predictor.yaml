@@ -19,6 +19,8 @@
     mask_checkpoint: ''               # MaskNet checkpoint prefix; '' = the bundled default
     mask_source: learned              # learned | topic | none (masks marked absent)
     device: cpu                       # cpu | cuda
+    torch_threads: 1                  # intra-op threads of the model (0 = torch default); 1 leaves a core to the
+                                      # callbacks on small CPUs (measured 2.3x faster in the node on 2 cores)
     resolution: 64                    # must equal the checkpoint's; checked at start-up
     action_space: ee_pose_gripper     # x y z qx qy qz qw gripper; checked against the checkpoint
     horizon: 8                        # imagined future frames per rollout

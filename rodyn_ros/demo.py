@@ -101,7 +101,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog='rodyn-demo', description=__doc__.split('\n')[0])
     p.add_argument('--out', default='out/demo', help='output folder (replaced)')
     p.add_argument('--checkpoint', help='world-model checkpoint (default: the bundled one)')
-    p.add_argument('--loops', type=int, default=2, help='times the sample bag is played')
+    p.add_argument('--loops', type=int, default=3, help='times the sample bag is played')
+    p.add_argument('--rate', type=float, default=0.25,
+                   help='playback speed: the 1.3 s sample is short, slower playback gives more rollouts per pass')
     args = p.parse_args(argv)
     out = Path(args.out)
     shutil.rmtree(out, ignore_errors=True)
@@ -125,21 +127,22 @@ def main(argv: list[str] | None = None) -> int:
     print(report.summary())
     print(f'      converted in {time.perf_counter() - t:.2f} s')
 
-    print(f'[2/3] player -> predictor ({ckpt}) over DDS, {args.loops} pass(es) of the bag')
+    print(f'[2/3] player -> predictor ({ckpt}) over DDS, {args.loops} pass(es) of the bag at {args.rate}x')
     domain = 100 + os.getpid() % 100
     env = {**os.environ, 'ROS_DOMAIN_ID': str(domain), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
            'PYTHONUNBUFFERED': '1', 'PYTHONPATH': str(REPO) + os.pathsep + os.environ.get('PYTHONPATH', '')}
     col = Collector(domain, (64, 64))
     pred = _spawn(['rodyn_ros.nodes.predictor', '--ros-args', '-p', f'checkpoint:={ckpt}', '-p',
                    f'mask_checkpoint:={mask_ckpt}', '-p', 'horizon:=8', '-p', 'samples:=1', '-p', 'trigger:=plan',
-                   '-p', 'temperature:=0.0'], env)
+                   '-p', 'temperature:=0.0', '-p', 'max_obs_age_s:=10.0', '-p', 'max_request_age_s:=10.0'], env)
     try:
         time.sleep(4.0)
         if pred.poll() is not None:
             print(_stop(pred), file=sys.stderr)
             return 1
         for _ in range(args.loops):
-            player = _spawn(['rodyn_ros.nodes.player', str(SAMPLE_BAG), '--start-delay', '1.0'], env)
+            player = _spawn(['rodyn_ros.nodes.player', str(SAMPLE_BAG), '--start-delay', '1.0', '--rate',
+                             str(args.rate)], env)
             player.communicate(timeout=120)
         time.sleep(3.0)
     finally:

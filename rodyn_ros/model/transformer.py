@@ -33,6 +33,7 @@ class TransformerConfig:
     mask_guidance: bool = True     # P_mask on (the paper) or off (ablation)
     mask_size: int = 16            # P_mask reads the mask pooled to mask_size x mask_size
     reward_head: bool = True     # used only when the store has rewards
+    reward_scale: float = 1.0    # rewards are regressed in units of this (set to their std when training starts)
     rope_base: float = 10000.0
     max_future_frames: int = 8
     # Set from the tokenizer and the dataset when training starts:
@@ -257,9 +258,9 @@ class WorldTransformer(nn.Module):
         out = {'ce': F.cross_entropy(logits.flatten(0, 1).float(), target.flatten(), ignore_index=-100),
                'logits': logits}
         if self.reward is not None and rewards is not None:
-            r = self.reward(h[:, where['transitions']]).squeeze(-1)        # (B, T-1)
-            out['reward'] = F.mse_loss(r.float(), rewards.float())
-            out['reward_pred'] = r
+            r = self.reward(h[:, where['transitions']]).squeeze(-1)        # (B, T-1), in reward_scale units
+            out['reward'] = F.mse_loss(r.float(), rewards.float() / self.cfg.reward_scale)
+            out['reward_pred'] = r * self.cfg.reward_scale
         return out
 
     # -- incremental (serving) ---------------------------------------------------------------------------
@@ -276,4 +277,4 @@ class WorldTransformer(nn.Module):
         return self.head(h)
 
     def predict_reward(self, h: torch.Tensor) -> torch.Tensor | None:
-        return None if self.reward is None else self.reward(h).squeeze(-1)
+        return None if self.reward is None else self.reward(h).squeeze(-1) * self.cfg.reward_scale

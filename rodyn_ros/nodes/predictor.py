@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import rclpy
+import torch
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseArray, PoseStamped
@@ -68,6 +69,7 @@ PARAMS: dict[str, tuple[str, Any]] = {
     'mask_checkpoint': ("MaskNet checkpoint prefix ('' = bundled default)", None),
     'mask_source': ('learned | topic | none', SOURCES),
     'device': ('cpu | cuda', ('cpu', 'cuda')),
+    'torch_threads': ('intra-op threads of the model, 0 = torch default', (0, 256)),
     'resolution': ('expected model resolution (checked at start-up)', (8, 1024)),
     'action_space': ('expected action space (checked at start-up)', tuple(ACTION_SPACES)),
     'horizon': ('imagined frames per rollout', (1, 64)),
@@ -191,6 +193,8 @@ class PredictorNode(Node):
         from ..train.world_model import load_world_model
 
         p = self.p
+        if p['torch_threads'] > 0:
+            torch.set_num_threads(p['torch_threads'])
         ckpt = p['checkpoint'] or str(model_path('default/world_model'))
         model = load_world_model(ckpt, p['device'])
         info = model.data_info

@@ -185,7 +185,8 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
             action_dim=train_tok['actions'].shape[-1],
             action_mean=[float(v) for v in a.get('mean', [0.0] * 8)],
             action_std=[max(float(v), 1e-3) for v in a.get('std', [1.0] * 8)],
-            reward_head=cfg.model.reward_head and 'rewards' in train_tok))
+            reward_head=cfg.model.reward_head and 'rewards' in train_tok,
+            reward_scale=max(float(train_tok['rewards'].std()), 1e-3) if 'rewards' in train_tok else 1.0))
     store_attrs = ClipDataset(data, 1, 0, 'all').store.attrs
     data_info = {'rate_hz': float(store_attrs['rate_hz']), 'resolution': list(store_attrs['resolution']),
                  'action_names': list(store_attrs['action_names']),
