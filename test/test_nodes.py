@@ -198,14 +198,17 @@ def test_bad_inputs_are_reported_and_never_crash(tiny):
             frame(time.time_ns(), size=(64, 48), with_pose=False)
             time.sleep(0.05)
         bad = {'bad input: color: bad message', 'bad input: color: size changed', 'bad input: depth: all invalid'}
-        ok = col.wait(lambda: bad <= set(col.diagnostics()) and int(col.diagnostics().get('clock jumps', 0)) >= 1
-                      and col.diagnostics()['_message'] == 'inputs stale', 20)
+        def reported() -> bool:
+            d = col.diagnostics()
+            return (bad <= set(d) and int(d.get('clock jumps', 0)) >= 1 and d['_message'] == 'inputs stale'
+                    and any(k.startswith('sync dropped: no ee_pose') for k in d))
+
+        ok = col.wait(reported, 20)
         diag = col.diagnostics()
         if not ok:
             print('DIAG', json.dumps(diag))
         assert ok, stop(pred)[1][-3000:]
         assert diag['camera_info'] == 'missing' and pred.poll() is None
-        assert any(k.startswith('sync dropped: no ee_pose') for k in diag)
         assert int(diag['rollouts published']) >= 1            # the good stretch was served
     finally:
         code, out = stop(pred)
