@@ -22,9 +22,13 @@ def test_colcon_style_install_layout(tmp_path):
     assert (prefix / 'share/ament_index/resource_index/packages/rodyn_ros').is_file()
     assert (prefix / 'share/rodyn_ros/package.xml').is_file()
     assert (prefix / 'share/rodyn_ros/config/bag2dataset.yaml').is_file()
-    exe = prefix / 'lib/rodyn_ros/bag2dataset'     # where `ros2 run` looks
-    assert exe.is_file() and os.access(exe, os.X_OK)
-    assert not (prefix / 'bin' / 'bag2dataset').exists()
+    for name in ('predictor', 'player', 'bag2dataset', 'rodyn'):
+        exe = prefix / 'lib/rodyn_ros' / name      # where `ros2 run rodyn_ros <name>` looks
+        assert exe.is_file() and os.access(exe, os.X_OK), name
+        assert not (prefix / 'bin' / name).exists()
+    assert (prefix / 'share/rodyn_ros/config/predictor.yaml').is_file()
+    assert (prefix / 'share/rodyn_ros/models/default/world_model.safetensors').is_file()
+    exe = prefix / 'lib/rodyn_ros/bag2dataset'
     site = Path(sysconfig.get_path('purelib', vars={'base': str(prefix)}))
     assert (site / 'msg_adapters' / '__init__.py').is_file()
     env = {**os.environ, 'PYTHONPATH': str(site)}
@@ -33,7 +37,8 @@ def test_colcon_style_install_layout(tmp_path):
     # the installed copy (not the checkout) runs a conversion with its packaged default config
     # (-S: no site-packages, so the editable install of the checkout cannot shadow the installed copy)
     where = subprocess.run([sys.executable, '-S', '-c', 'import rodyn_ros.paths as p; print(p.__file__); '
-                            'print(p.config_path("bag2dataset.yaml"))'], capture_output=True, text=True, env=env,
-                           cwd=tmp_path, timeout=60)
-    module, config = where.stdout.split()
+                            'print(p.config_path("bag2dataset.yaml")); print(p.model_path("default/world_model"))'],
+                           capture_output=True, text=True, env=env, cwd=tmp_path, timeout=60)
+    module, config, model = where.stdout.split()
     assert module.startswith(str(prefix)) and config == str(prefix / 'share/rodyn_ros/config/bag2dataset.yaml')
+    assert model == str(prefix / 'share/rodyn_ros/models/default/world_model')
