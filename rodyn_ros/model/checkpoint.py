@@ -17,6 +17,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from ..config import ConfigError, from_dict
+
 FORMAT = 'rodyn_checkpoint'
 FORMAT_VERSION = 1
 
@@ -87,6 +89,15 @@ def load(prefix: str | Path, kind: str | None = None, device: str = 'cpu'
     except (SafetensorError, OSError) as exc:
         raise CheckpointError(f'{tpath}: unreadable safetensors file ({exc})') from exc
     return meta, tensors
+
+
+def config_of(cls: type, meta: dict[str, Any], prefix: str | Path, key: str | None = None) -> Any:
+    """The dataclass config `cls` stored in a checkpoint's sidecar (under `key`), or CheckpointError."""
+    try:
+        data = meta['config'] if key is None else meta['config'][key]
+        return from_dict(cls, data, where=f'{prefix} {key or ""} config'.replace('  ', ' '))
+    except (ConfigError, KeyError, TypeError) as exc:
+        raise CheckpointError(f'{prefix}: the stored config does not fit this code: {exc!r}') from exc
 
 
 def load_into(module: torch.nn.Module, tensors: dict[str, torch.Tensor], prefix: str = '') -> None:

@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from ..config import ConfigError, from_dict, to_dict
+from ..config import to_dict
 from ..data.clip_dataset import ClipDataset
 from ..eval.metrics import mask_iou
 from ..model import checkpoint as ckpt
@@ -26,11 +26,7 @@ KEYS = ['rgb', 'depth', 'robot_mask', 'robot_mask_valid']
 
 def load_mask_net(prefix: str | Path, device: torch.device | str = 'cpu') -> MaskNet:
     meta, tensors = ckpt.load(prefix, KIND)
-    try:
-        cfg = from_dict(MaskNetConfig, meta['config'], where=f'{prefix} config')
-    except ConfigError as exc:
-        raise ckpt.CheckpointError(f'{prefix}: config does not fit this code: {exc}') from exc
-    net = MaskNet(cfg)
+    net = MaskNet(ckpt.config_of(MaskNetConfig, meta, prefix))
     ckpt.load_into(net, tensors, 'model.')
     return net.to(device).eval()
 

@@ -18,7 +18,7 @@ import torch
 from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
-from ..config import ConfigError, from_dict, to_dict
+from ..config import from_dict, to_dict
 from ..data.clip_dataset import ClipDataset
 from ..eval.tokenizer import KEYS, evaluate, save_grid
 from ..model import checkpoint as ckpt
@@ -67,11 +67,7 @@ class TokenizerRunConfig:
 def load_tokenizer(prefix: str | Path, device: torch.device | str = 'cpu') -> Tokenizer:
     """A trained tokenizer from `tokenizer` (or `last`) checkpoint files, in eval mode."""
     meta, tensors = ckpt.load(prefix, KIND)
-    try:
-        cfg = from_dict(TokenizerConfig, meta['config']['model'], where=f'{prefix} model config')
-    except (ConfigError, KeyError) as exc:
-        raise ckpt.CheckpointError(f'{prefix}: model config does not fit this code: {exc}') from exc
-    model = Tokenizer(cfg)
+    model = Tokenizer(ckpt.config_of(TokenizerConfig, meta, prefix, 'model'))
     ckpt.load_into(model, tensors, prefix='model.')
     return model.to(device).eval()
 

@@ -64,12 +64,8 @@ class ARRunConfig:
 def load_world_model(prefix: str | Path, device: torch.device | str = 'cpu') -> WorldModel:
     """A self-contained world-model checkpoint (tokenizer + transformer), in eval mode."""
     meta, tensors = ckpt.load(prefix, KIND)
-    try:
-        tcfg = from_dict(TokenizerConfig, meta['config']['tokenizer'], where=f'{prefix} tokenizer config')
-        wcfg = from_dict(TransformerConfig, meta['config']['model'], where=f'{prefix} transformer config')
-    except (ConfigError, KeyError) as exc:
-        raise ckpt.CheckpointError(f'{prefix}: config does not fit this code: {exc}') from exc
-    tok, tr = Tokenizer(tcfg), WorldTransformer(wcfg)
+    tok = Tokenizer(ckpt.config_of(TokenizerConfig, meta, prefix, 'tokenizer'))
+    tr = WorldTransformer(ckpt.config_of(TransformerConfig, meta, prefix, 'model'))
     ckpt.load_into(tok, tensors, 'tokenizer.')
     ckpt.load_into(tr, tensors, 'transformer.')
     wm = WorldModel(tok, tr).to(device).eval()
