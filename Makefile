@@ -23,8 +23,9 @@ system-deps:
 	    echo "warning: cannot apt-get install$$missing (not root): simulator rendering tests will skip"; \
 	  else \
 	    echo "installing system packages:" $$missing; \
-	    $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq \
-	      --no-install-recommends $$missing >/dev/null; \
+	    { $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq \
+	      --no-install-recommends $$missing >/dev/null; } \
+	      || echo "warning: apt-get failed for$$missing: simulator rendering tests will skip"; \
 	  fi; \
 	fi
 
