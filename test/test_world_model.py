@@ -221,3 +221,35 @@ def test_evaluate_reports_models_and_baselines(trained, tmp_path):
     table = (tmp_path / 'table.md').read_text()
     assert 'RoDyn (best of 2)' in table and 'copy-last-frame' in table and 'FVD: not implemented' in table
     assert (tmp_path / 'grid.png').is_file() and (tmp_path / 'rollout.gif').is_file()
+
+
+def test_bundled_default_checkpoint_loads_and_rolls_out():
+    """The shipped models/default (float16 export) loads into float32 modules and imagines plausible frames."""
+    from rodyn_ros.paths import model_path
+    from rodyn_ros.train.mask_net import load_mask_net
+
+    wm = load_world_model(model_path('default/world_model'))
+    assert wm.data_info['rate_hz'] == 20.0 and wm.data_info['resolution'] == [64, 64]
+    assert wm.data_info['action_names'] == ['x', 'y', 'z', 'qx', 'qy', 'qz', 'qw', 'gripper']
+    assert next(wm.parameters()).dtype == torch.float32
+    ctx, plan = sample_context()
+    r = wm.rollout(ctx, torch.cat([plan, plan], 1), temperature=0)
+    assert r.rgb.shape == (2, 1, 8, 64, 64, 3) and torch.isfinite(r.depth).any()
+    real = ctx['rgb'][:, -1].float()
+    assert (r.rgb[:, 0, 0].float() - real).abs().mean() < 40      # the first imagined frame resembles the scene
+    net = load_mask_net(model_path('default/mask_net'))
+    assert net.predict(ctx['rgb'][0], ctx['depth'][0]).shape == (2, 64, 64)
+
+
+def test_export_half_round_trip(tmp_path):
+    from tiny_models import write_tiny_checkpoints
+
+    from rodyn_ros.export import export
+
+    wm_path, _ = write_tiny_checkpoints(tmp_path)
+    export(wm_path, tmp_path / 'half', half=True)
+    meta = ckpt.read_meta(tmp_path / 'half', 'world_model')
+    assert meta['extra']['dtype'] == 'float16'
+    a, b = load_world_model(wm_path), load_world_model(tmp_path / 'half')
+    for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert y.dtype == x.dtype and torch.allclose(x.float(), y.float(), atol=1e-2, rtol=1e-2), k
