@@ -11,17 +11,17 @@ weights); with it, the trained model is timed and the variants are derived from 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import setup, timings  # noqa: E402
 
 from rodyn_ros.config import load_config  # noqa: E402
 from rodyn_ros.model.tokenizer import Tokenizer, count_parameters  # noqa: E402
@@ -57,17 +57,8 @@ def inputs(res: int, horizon: int, device):
 def time_rollout(wm: WorldModel, mode: str, repeats: int, samples: int = 1, horizon: int = 8) -> list[float]:
     device = next(wm.parameters()).device
     ctx, plan = inputs(wm.tokenizer.cfg.resolution, horizon, device)
-    wm.rollout(ctx, plan, n_samples=samples, top_k=100, seed=0, cache_mode=mode)   # warm-up
-    out = []
-    for r in range(repeats):
-        if device.type == 'cuda':
-            torch.cuda.synchronize()
-        t = time.perf_counter()
-        wm.rollout(ctx, plan, n_samples=samples, top_k=100, seed=r, cache_mode=mode)
-        if device.type == 'cuda':
-            torch.cuda.synchronize()
-        out.append(time.perf_counter() - t)
-    return out
+    return timings(lambda r: wm.rollout(ctx, plan, n_samples=samples, top_k=100, seed=max(r, 0),
+                                         cache_mode=mode), device, repeats)
 
 
 def fmt(ts: list[float]) -> str:
@@ -81,11 +72,7 @@ def main() -> None:
     p.add_argument('--device', default='cuda' if torch.cuda.is_available() else 'cpu')
     p.add_argument('--threads', type=int, default=0)
     args = p.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
-    print(f'machine: {platform.machine()} cores={os.cpu_count()} torch={torch.__version__} device={device} '
-          f'threads={torch.get_num_threads()}')
+    device = setup(args.device, args.threads)
     default = load_world_model(args.checkpoint, device) if args.checkpoint else build('rd', device=device)
     print(f'default model: tokenizer {count_parameters(default.tokenizer) / 1e6:.2f}M, transformer '
           f'{count_parameters(default.transformer) / 1e6:.2f}M params; tokens per frame: context '

@@ -9,16 +9,16 @@ Training: full forward + backward + AdamW step on batches of T0 + K = 4 frames p
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import setup, timings  # noqa: E402
 
 from rodyn_ros.config import load_config  # noqa: E402
 from rodyn_ros.model.losses import LossConfig  # noqa: E402
@@ -37,17 +37,7 @@ def fake_batch(b: int, t: int, res: int, device) -> dict[str, torch.Tensor]:
 
 
 def timeit(fn, device, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        if device.type == 'cuda':
-            torch.cuda.synchronize()
-        t = time.perf_counter()
-        fn()
-        if device.type == 'cuda':
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+    return statistics.median(timings(lambda _: fn(), device, repeats))
 
 
 def main() -> None:
@@ -58,11 +48,7 @@ def main() -> None:
     p.add_argument('--repeats', type=int, default=10)
     p.add_argument('--train-steps', type=int, default=10)
     args = p.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
-    print(f'machine: {platform.machine()} cores={os.cpu_count()} torch={torch.__version__} device={device} '
-          f'threads={torch.get_num_threads()}')
+    device = setup(args.device, args.threads)
     base = load_config(TokenizerRunConfig, args.config)
     for fusion in ('rd', 'naive_concat'):
         cfg = load_config(TokenizerRunConfig, args.config, {'model.fusion': fusion})

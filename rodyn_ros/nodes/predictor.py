@@ -374,16 +374,15 @@ class PredictorNode(Node):
         if pred.reward is not None:
             info['reward'] = pred.reward.round(4).tolist()
         self.pub_rollout.publish(String(data=json.dumps(info)))
-        src = req.context[-1].src_size
-        intr = self.intrinsics.get(src)
+        intr = self.intrinsics.get(req.context[-1].src_size)
+        small = intr.center_crop_resize(*self.size) if intr is not None else None   # same for every step
         for s in range(pred.rgb.shape[0]):
             for j, stamp in enumerate(pred.stamps):
                 h = header(stamp)
                 self.pub_image.publish(numpy_to_image(pred.rgb[s, j], 'rgb8', Image, h))
                 self.pub_depth.publish(numpy_to_image(pred.depth[s, j], '32FC1', Image, h))
                 self.pub_mask.publish(numpy_to_image(pred.mask[s, j] * np.uint8(255), 'mono8', Image, h))
-                if intr is not None and s == 0:
-                    small = intr.center_crop_resize(*self.size)
+                if small is not None and s == 0:
                     self.pub_info.publish(intrinsics_to_camera_info(small, CameraInfo, h))
 
     # -- health --------------------------------------------------------------------------------------------

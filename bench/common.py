@@ -1,0 +1,34 @@
+"""What the torch benchmarks share: device / thread set-up with the machine line, and synchronized timing."""
+from __future__ import annotations
+
+import os
+import platform
+import time
+from collections.abc import Callable
+
+import torch
+
+
+def setup(device: str, threads: int) -> torch.device:
+    """Apply `threads` (0: torch default) and print the machine line every result in RESULTS.md starts with."""
+    if threads:
+        torch.set_num_threads(threads)
+    dev = torch.device(device)
+    print(f'machine: {platform.machine()} cores={os.cpu_count()} torch={torch.__version__} device={dev} '
+          f'threads={torch.get_num_threads()}')
+    return dev
+
+
+def timings(fn: Callable[[int], object], device: torch.device, repeats: int) -> list[float]:
+    """Seconds per call of fn(i) over `repeats` calls after one warm-up (CUDA work is waited for)."""
+    fn(-1)
+    out = []
+    for i in range(repeats):
+        if device.type == 'cuda':
+            torch.cuda.synchronize()
+        t = time.perf_counter()
+        fn(i)
+        if device.type == 'cuda':
+            torch.cuda.synchronize()
+        out.append(time.perf_counter() - t)
+    return out
