@@ -17,6 +17,7 @@ model:
   commit_beta: 0.25                # commitment weight inside the quantizer
   restart_every: 200               # dead-code restart period in steps (0: off)
   refine_channels: 32              # 3x3 conv refinement of the un-patchified outputs (0: off)
+  reference: true                  # future frames = gated blend of the newest context frame and new content
 loss:
   rgb_l1: 1.0
   depth_l1: 1.0                    # L1 on valid depth, normalized by the dataset's depth mean / std

@@ -18,6 +18,7 @@ model:
   commit_beta: 0.25
   restart_every: 500
   refine_channels: 64
+  reference: true                  # future frames = gated blend of the newest context frame and new content
 loss:
   rgb_l1: 1.0
   depth_l1: 1.0

@@ -33,7 +33,8 @@ def sample_batch(n=2, t0=2, k=2):
 
 @pytest.mark.parametrize('variant, streams', [
     ({}, 1), ({'fusion': 'naive_concat'}, 3), ({'modalities': ['rgb']}, 1), ({'modalities': ['rgb', 'depth']}, 1),
-    ({'modalities': ['rgb', 'mask'], 'fusion': 'naive_concat'}, 2), ({'patch': 4, 'dynamics_grid': 8}, 1)])
+    ({'modalities': ['rgb', 'mask'], 'fusion': 'naive_concat'}, 2), ({'patch': 4, 'dynamics_grid': 8}, 1),
+    ({'reference': True}, 1), ({'reference': True, 'fusion': 'naive_concat'}, 3)])
 def test_shapes_and_token_counts(variant, streams):
     cfg = TokenizerConfig(**{**TINY, **variant})
     model = Tokenizer(cfg)
@@ -72,6 +73,36 @@ def test_decoding_ids_equals_decoding_the_quantized_vectors():
     dyn = model.encode_dynamics(fut, memory)
     c = model.decode_dynamics(model.dynamics_embed(dyn.ids), memory)
     torch.testing.assert_close(c['rgb'], model.decode_dynamics(dyn.z_q, memory)['rgb'], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize('fusion', ['rd', 'naive_concat'])
+@torch.no_grad()
+def test_reference_blend_copies_the_newest_context_frame_where_the_gate_is_shut(fusion):
+    # A gate saturated at 1 must reproduce the newest context frame exactly (in decoder-output space); a gate
+    # at 0 must give the new content alone, i.e. what the same decoder draws without blending.
+    torch.manual_seed(0)
+    model = Tokenizer(TokenizerConfig(**{**TINY, 'reference': True, 'fusion': fusion})).eval()
+    batch = sample_batch()
+    inputs = model.prepare(batch)
+    enc, memory = model.encode_context({m: v[:, :2] for m, v in inputs.items()})
+    dyn = model.encode_dynamics({m: v[:, 2:] for m, v in inputs.items()}, memory)
+    dec = model.dynamics_decoder
+    for m in model.cfg.modalities:
+        torch.nn.init.constant_(dec.gate_heads[m].bias, 40.0)
+    copied = model.to_physical(model.decode_dynamics(dyn.z_q, memory))
+    last = {k: batch[k][:, 1] for k in ('rgb', 'depth', 'robot_mask')}
+    for k in range(2):   # both future frames show the newest context frame
+        assert torch.equal(copied['rgb'][:, k], last['rgb'])
+        real = last['depth'].float()
+        np.testing.assert_allclose(copied['depth'][:, k].numpy(), real.numpy(), rtol=1e-4, atol=1e-4)
+        assert torch.equal(copied['mask'][:, k] > 0.5, last['robot_mask'] > 0)
+    for m in model.cfg.modalities:
+        torch.nn.init.constant_(dec.gate_heads[m].bias, -40.0)
+    fresh = model.decode_dynamics(dyn.z_q, memory)
+    dec.blend = False
+    plain = model.decode_dynamics(dyn.z_q, memory)
+    for m in model.cfg.modalities:
+        torch.testing.assert_close(fresh[m], plain[m], atol=1e-5, rtol=1e-5)
 
 
 def test_tiny_model_overfits_a_small_batch():

@@ -8,7 +8,14 @@ cross-attending to the context features (the `memory`), so future tokens only ca
 (RGB-dominated cross-attention) and modulate them (FiLM); a mask-driven gate weights the fused features
 toward the robot / interaction region; one fused token grid per frame. `fusion: naive_concat` (ablation):
 every modality is tokenized on its own, giving len(modalities) times the tokens. `modalities: [rgb]` is
-the 2D baseline. Read top to bottom: config, stems, fusion, encoder, decoder, tokenizer.
+the 2D baseline.
+
+`reference: true`: the dynamics decoder draws each future frame as a per-pixel blend of the newest context
+frame (the reference, at full resolution) and newly generated content, `out = g * ref + (1 - g) * new`, with
+the gate g predicted from the tokens and refined at pixel level beside the reference. Without it a future
+frame is rebuilt from 4x4 tokens and an 8x8 feature memory alone, and small objects the tokens cannot carry
+vanish (docs/model.md, "Scene fidelity"). Read top to bottom: config, stems, fusion, encoder, decoder,
+context memory, tokenizer.
 """
 from __future__ import annotations
 
@@ -24,6 +31,7 @@ from .vq import VectorQuantizer
 MODALITIES = ('rgb', 'depth', 'mask')
 IN_CHANNELS = {'rgb': 3, 'depth': 2, 'mask': 2}     # depth: value + valid flag; mask: mask + mask-present flag
 OUT_CHANNELS = {'rgb': 3, 'depth': 2, 'mask': 1}    # depth: value + valid logit; mask: logit
+REFERENCE_LOGIT = 6.0   # a reference frame's 0/1 validity or mask bit, as a decoder logit (sigmoid 0.9975)
 
 
 @dataclass
@@ -45,6 +53,10 @@ class TokenizerConfig:
     commit_beta: float = 0.25
     restart_every: int = 200       # dead-code restart period (training steps); 0 disables
     refine_channels: int = 32      # 3x3 conv refinement after un-patchifying; 0 disables
+    # Future frames as a gated blend of the newest context frame and new content (module docstring). The
+    # dataclass default stays False so that checkpoints saved before it existed load unchanged; the YAML
+    # configs turn it on.
+    reference: bool = False
     depth_mean: float = 1.0        # metres; set from the dataset statistics when training starts
     depth_std: float = 0.5
 
@@ -206,14 +218,31 @@ class Decoder(nn.Module):
         self.refine = nn.ModuleDict({m: nn.Sequential(
             nn.Conv2d(OUT_CHANNELS[m], r, 3, padding=1), nn.SiLU(), nn.Conv2d(r, OUT_CHANNELS[m], 3, padding=1))
             for m in cfg.modalities}) if r else None
+        self.blend = dynamics and cfg.reference
+        if self.blend:   # per-modality gate: a coarse logit per pixel from the tokens, refined beside the reference
+            self.gate_heads = nn.ModuleDict({m: nn.Linear(cfg.width, p2) for m in cfg.modalities})
+            g = max(r, 16)
+            self.gate_refine = nn.ModuleDict({m: nn.Sequential(
+                nn.Conv2d(1 + 2 * OUT_CHANNELS[m], g, 3, padding=1), nn.SiLU(), nn.Conv2d(g, 1, 3, padding=1))
+                for m in cfg.modalities})
+            for m in cfg.modalities:   # start by copying where nothing says otherwise
+                nn.init.zeros_(self.gate_heads[m].weight)
+                nn.init.constant_(self.gate_heads[m].bias, 2.0)
+                nn.init.zeros_(self.gate_refine[m][-1].weight)
+                nn.init.zeros_(self.gate_refine[m][-1].bias)
 
     def _unpatchify(self, x: torch.Tensor, ch: int) -> torch.Tensor:
         b, g, p = x.shape[0], self.cfg.context_grid, self.cfg.patch
         x = x.view(b, g, g, ch, p, p).permute(0, 3, 1, 4, 2, 5)
         return x.reshape(b, ch, g * p, g * p)
 
-    def forward(self, z_q: torch.Tensor, memory: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def forward(self, z_q: torch.Tensor, memory: torch.Tensor | None = None,
+                reference: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """reference: per modality (B, OUT_CHANNELS, H, W) in decoder-output space (see `reference_outputs`),
+        required when this decoder blends (a dynamics decoder with cfg.reference)."""
         cfg = self.cfg
+        if self.blend and reference is None:
+            raise ValueError('this dynamics decoder blends with the newest context frame and needs its reference')
         x = self.post_quant(z_q)
         if self.dynamics:
             x = unmerge(x, cfg.context_grid, self.f)
@@ -232,8 +261,51 @@ class Decoder(nn.Module):
         out = {}
         for m, xm in chunks.items():
             img = self._unpatchify(self.heads[m](xm), OUT_CHANNELS[m])
-            out[m] = img + self.refine[m](img) if self.refine is not None else img
+            img = img + self.refine[m](img) if self.refine is not None else img
+            if self.blend:
+                ref = reference[m].to(img.dtype)
+                logit = self._unpatchify(self.gate_heads[m](xm), 1)
+                logit = logit + self.gate_refine[m](torch.cat([logit, img, ref], dim=1))
+                g = torch.sigmoid(logit)
+                img = g * ref + (1 - g) * img
+            out[m] = img
         return out
+
+
+def reference_outputs(inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """One frame's normalized model inputs (per modality (B, IN_CHANNELS, H, W)) as decoder outputs would
+    express them: rgb as is; depth value + validity logit; mask logit (0 where the mask is absent)."""
+    out = {'rgb': inputs['rgb']}
+    if 'depth' in inputs:
+        d = inputs['depth']
+        out['depth'] = torch.stack([d[:, 0], (2 * d[:, 1] - 1) * REFERENCE_LOGIT], dim=1)
+    if 'mask' in inputs:
+        m = inputs['mask']
+        out['mask'] = ((2 * m[:, 0] - 1) * REFERENCE_LOGIT * m[:, 1])[:, None]
+    return out
+
+
+@dataclass
+class ContextMemory:
+    """What the dynamics pair conditions on: the context encoder's trunk features (B, S, T0 * N, C) for
+    cross-attention and, when the tokenizer blends, the newest context frame in decoder-output space."""
+    features: torch.Tensor
+    reference: dict[str, torch.Tensor] | None = None
+
+    @property
+    def batch(self) -> int:
+        return self.features.shape[0]
+
+    def repeat_interleave(self, n: int, dim: int = 0) -> ContextMemory:
+        """Each batch entry n times in a row (samples of one context), like Tensor.repeat_interleave."""
+        if dim != 0:
+            raise ValueError('a context memory repeats along the batch only')
+        ref = None if self.reference is None else {m: v.repeat_interleave(n, 0) for m, v in self.reference.items()}
+        return ContextMemory(self.features.repeat_interleave(n, 0), ref)
+
+    def select(self, index: torch.Tensor | slice) -> ContextMemory:
+        ref = None if self.reference is None else {m: v[index] for m, v in self.reference.items()}
+        return ContextMemory(self.features[index], ref)
 
 
 @dataclass
@@ -282,19 +354,28 @@ class Tokenizer(nn.Module):
         return {m: x[:, sl].flatten(0, 1) for m, x in inputs.items()}, b, t
 
     # -- context pair ----------------------------------------------------------------------------------
-    def encode_context(self, inputs: dict[str, torch.Tensor]) -> tuple[Encoded, torch.Tensor]:
-        """Context frames (B, T0, ...) -> tokens, and the memory (B, S, T0 * N, C) the dynamics pair attends to
-        (S streams: 1 for a fused grid, one per modality otherwise; each stream attends to its own context)."""
+    def encode_context(self, inputs: dict[str, torch.Tensor]) -> tuple[Encoded, ContextMemory]:
+        """Context frames (B, T0, ...) -> tokens, and the memory the dynamics pair conditions on: trunk
+        features (B, S, T0 * N, C) (S streams: 1 for a fused grid, one per modality otherwise; each stream
+        attends to its own context) and, with cfg.reference, the newest context frame."""
         x, b, t = self._frames(inputs, slice(None))
         z_e, feats = self.context_encoder(x)
         q = self.context_vq(z_e)
-        memory = feats.view(b, t, self.cfg.streams, *feats.shape[1:]).transpose(1, 2).flatten(2, 3)
-        return self._encoded(q, b, t), memory
+        features = feats.view(b, t, self.cfg.streams, *feats.shape[1:]).transpose(1, 2).flatten(2, 3)
+        ref = reference_outputs({m: v[:, -1] for m, v in inputs.items()}) if self.cfg.reference else None
+        return self._encoded(q, b, t), ContextMemory(features, ref)
 
-    def _expand_memory(self, memory: torch.Tensor, k: int) -> torch.Tensor:
-        """(B, S, L, C) -> (B * k * S, L, C), the batch order of the K future frames' streams."""
-        b, s, length, c = memory.shape
-        return memory[:, None].expand(b, k, s, length, c).reshape(b * k * s, length, c)
+    def _expand_memory(self, memory: ContextMemory, k: int) -> torch.Tensor:
+        """Features (B, S, L, C) -> (B * k * S, L, C), the batch order of the K future frames' streams."""
+        b, s, length, c = memory.features.shape
+        return memory.features[:, None].expand(b, k, s, length, c).reshape(b * k * s, length, c)
+
+    @staticmethod
+    def _expand_reference(memory: ContextMemory, k: int) -> dict[str, torch.Tensor] | None:
+        """Reference (B, C, H, W) per modality -> (B * k, C, H, W): the same frame behind each future frame."""
+        if memory.reference is None:
+            return None
+        return {m: v.repeat_interleave(k, 0) for m, v in memory.reference.items()}
 
     def decode_context(self, z_q: torch.Tensor) -> dict[str, torch.Tensor]:
         b, t = z_q.shape[:2]
@@ -302,15 +383,16 @@ class Tokenizer(nn.Module):
         return {m: v.view(b, t, *v.shape[1:]) for m, v in out.items()}
 
     # -- dynamics pair ---------------------------------------------------------------------------------
-    def encode_dynamics(self, inputs: dict[str, torch.Tensor], memory: torch.Tensor) -> Encoded:
+    def encode_dynamics(self, inputs: dict[str, torch.Tensor], memory: ContextMemory) -> Encoded:
         """Future frames (B, K, ...) -> few tokens each, conditioned on the context memory."""
         x, b, k = self._frames(inputs, slice(None))
         z_e, _ = self.dynamics_encoder(x, self._expand_memory(memory, k))
         return self._encoded(self.dynamics_vq(z_e), b, k)
 
-    def decode_dynamics(self, z_q: torch.Tensor, memory: torch.Tensor) -> dict[str, torch.Tensor]:
+    def decode_dynamics(self, z_q: torch.Tensor, memory: ContextMemory) -> dict[str, torch.Tensor]:
         b, k = z_q.shape[:2]
-        out = self.dynamics_decoder(self._streams(z_q), self._expand_memory(memory, k))
+        out = self.dynamics_decoder(self._streams(z_q), self._expand_memory(memory, k),
+                                    self._expand_reference(memory, k))
         return {m: v.view(b, k, *v.shape[1:]) for m, v in out.items()}
 
     # -- token ids (what the world model predicts) -----------------------------------------------------
