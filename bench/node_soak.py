@@ -24,6 +24,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from rodyn_ros import conventions as C  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -65,12 +67,12 @@ def main() -> None:
     rclpy.init(context=ctx, domain_id=domain)
     node = rclpy.create_node('soak_driver', context=ctx)
     qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-    pubs = {'color': node.create_publisher(Image, '/camera/camera/color/image_raw', qos),
-            'depth': node.create_publisher(Image, '/camera/camera/aligned_depth_to_color/image_raw', qos),
-            'info': node.create_publisher(CameraInfo, '/camera/camera/color/camera_info', qos),
-            'pose': node.create_publisher(PoseStamped, '/end_effector_pose', qos),
-            'joints': node.create_publisher(JointState, '/joint_states_host', qos)}
-    plan_pub = node.create_publisher(Float32MultiArray, '/rodyn/action_plan', 10)
+    pubs = {'color': node.create_publisher(Image, C.COLOR_TOPIC, qos),
+            'depth': node.create_publisher(Image, C.DEPTH_TOPIC, qos),
+            'info': node.create_publisher(CameraInfo, C.CAMERA_INFO_TOPIC, qos),
+            'pose': node.create_publisher(PoseStamped, C.EE_POSE_TOPIC, qos),
+            'joints': node.create_publisher(JointState, C.JOINT_STATE_TOPIC, qos)}
+    plan_pub = node.create_publisher(Float32MultiArray, C.ACTION_PLAN_TOPIC, 10)
     e2e, infer, received = [], [], []
 
     def on_info(msg):
@@ -79,7 +81,7 @@ def main() -> None:
         infer.append(info['latency_s'])
         received.append(time.monotonic())
 
-    node.create_subscription(String, '/rodyn/rollout_info', on_info, QoSProfile(depth=50,
+    node.create_subscription(String, C.ROLLOUT_INFO_TOPIC, on_info, QoSProfile(depth=50,
                                                                                 reliability=ReliabilityPolicy.RELIABLE))
     exe = SingleThreadedExecutor(context=ctx)
     exe.add_node(node)

@@ -24,12 +24,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import setup, timings  # noqa: E402
 
 from rodyn_ros.config import load_config  # noqa: E402
+from rodyn_ros.model.checkpoint_kinds import load_world_model  # noqa: E402
 from rodyn_ros.model.tokenizer import Tokenizer, count_parameters  # noqa: E402
 from rodyn_ros.model.transformer import WorldTransformer  # noqa: E402
 from rodyn_ros.model.world_model import WorldModel  # noqa: E402
 from rodyn_ros.paths import config_path  # noqa: E402
-from rodyn_ros.train.tokenizer import TokenizerRunConfig  # noqa: E402
-from rodyn_ros.train.world_model import ARRunConfig, load_world_model  # noqa: E402
+from rodyn_ros.train.ar import ARRunConfig  # noqa: E402
+from rodyn_ros.train.reconstruction import TokenizerRunConfig  # noqa: E402
 
 
 def build(fusion: str, patch: int | None = None, device='cpu') -> WorldModel:

@@ -24,8 +24,8 @@ from rodyn_ros.config import load_config  # noqa: E402
 from rodyn_ros.model.losses import LossConfig  # noqa: E402
 from rodyn_ros.model.tokenizer import Tokenizer, count_parameters  # noqa: E402
 from rodyn_ros.paths import config_path  # noqa: E402
-from rodyn_ros.train.engine import autocast  # noqa: E402
-from rodyn_ros.train.tokenizer import TokenizerRunConfig, compute_loss  # noqa: E402
+from rodyn_ros.runtime import autocast  # noqa: E402
+from rodyn_ros.train.reconstruction import TokenizerRunConfig, compute_loss  # noqa: E402
 
 
 def fake_batch(b: int, t: int, res: int, device) -> dict[str, torch.Tensor]:

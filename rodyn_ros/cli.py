@@ -15,13 +15,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .data import bag2dataset
     from .data.bag_source import BagError
     from .data.clip_store import ClipStoreError
-    from .eval import tokenizer as eval_tokenizer
-    from .eval import world_model as eval_world_model
+    from .eval import reconstruction as eval_tokenizer
+    from .eval import rollouts as eval_world_model
     from .model.checkpoint import CheckpointError
     from .sim import cli as sim_cli
-    from .train import mask_net as train_mask
-    from .train import tokenizer as train_tokenizer
-    from .train import world_model as train_ar
+    from .train import ar as train_ar
+    from .train import reconstruction as train_tokenizer
+    from .train import segmentation as train_mask
 
     logging.basicConfig(level=os.environ.get('RODYN_LOG_LEVEL', 'WARNING'), format='%(levelname)s %(message)s')
     parser = argparse.ArgumentParser(prog='rodyn', description='RoDyn world model tools')

@@ -24,11 +24,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import conventions as C
 from .paths import model_path
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_BAG = REPO / 'samples' / 'metaworld_push_bag'
-NS = 1_000_000_000
 
 
 def _spawn(args: list[str], env: dict) -> subprocess.Popen:
@@ -68,17 +68,17 @@ class Collector:
         self.imagined: dict[str, dict[int, list]] = defaultdict(lambda: defaultdict(list))
         self.infos: list[dict] = []
         qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
-        self.node.create_subscription(String, '/rodyn/rollout_info', lambda m: self.infos.append(json.loads(m.data)),
+        self.node.create_subscription(String, C.ROLLOUT_INFO_TOPIC, lambda m: self.infos.append(json.loads(m.data)),
                                       qos)
         for key in ('image', 'depth', 'mask'):
             self.node.create_subscription(
-                Image, f'/rodyn/future_{key}',
+                Image, C.FUTURE_TOPICS[key],
                 lambda m, k=key: self.imagined[k][stamp_to_ns(m.header.stamp)].append(image_to_numpy(m)), qos)
         self.node.create_subscription(
-            Image, '/camera/camera/color/image_raw',
+            Image, C.COLOR_TOPIC,
             lambda m: self.real[stamp_to_ns(m.header.stamp)].update(rgb=decode_color(m, size)[0]), qos)
         self.node.create_subscription(
-            Image, '/camera/camera/aligned_depth_to_color/image_raw',
+            Image, C.DEPTH_TOPIC,
             lambda m: self.real[stamp_to_ns(m.header.stamp)].update(depth=decode_depth(m, size)[0]), qos)
         self.exe = SingleThreadedExecutor(context=self.ctx)
         self.exe.add_node(self.node)

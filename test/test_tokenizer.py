@@ -14,12 +14,13 @@ import torch
 from sample_paths import SAMPLE_DATASET
 
 from rodyn_ros.data.clip_dataset import ClipDataset
-from rodyn_ros.eval.tokenizer import KEYS
+from rodyn_ros.eval.reconstruction import KEYS
 from rodyn_ros.model import checkpoint as ckpt
+from rodyn_ros.model.checkpoint_kinds import load_tokenizer
 from rodyn_ros.model.losses import LossConfig
 from rodyn_ros.model.tokenizer import Tokenizer, TokenizerConfig
-from rodyn_ros.train.engine import collate
-from rodyn_ros.train.tokenizer import TokenizerRunConfig, TrainConfig, compute_loss, load_tokenizer
+from rodyn_ros.runtime import collate
+from rodyn_ros.train.reconstruction import TokenizerRunConfig, TrainConfig, compute_loss
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = dict(width=32, heads=2, stem_depth=1, encoder_depth=1, decoder_depth=1, code_dim=8, context_codebook=64,

@@ -12,11 +12,12 @@ from sample_paths import SAMPLE_DATASET
 
 from rodyn_ros.config import load_config, to_dict
 from rodyn_ros.model import checkpoint as ckpt
+from rodyn_ros.model.checkpoint_kinds import load_world_model
 from rodyn_ros.model.tokenizer import Tokenizer, TokenizerConfig
 from rodyn_ros.model.transformer import TransformerConfig, WorldTransformer
 from rodyn_ros.model.world_model import WorldModel
-from rodyn_ros.train.tokenizer import TokenizerRunConfig
-from rodyn_ros.train.world_model import ARRunConfig, load_world_model, train
+from rodyn_ros.train.ar import ARRunConfig, train
+from rodyn_ros.train.reconstruction import TokenizerRunConfig
 
 TINY_TOK = dict(width=32, heads=2, stem_depth=1, encoder_depth=1, decoder_depth=1, code_dim=8,
                 context_codebook=32, dynamics_codebook=32, refine_channels=0, restart_every=0)
@@ -108,7 +109,7 @@ def tiny_world_model(mask_guidance=True, reward_head=False) -> WorldModel:
 
 def sample_context():
     from rodyn_ros.data.clip_dataset import ClipDataset
-    from rodyn_ros.train.engine import collate
+    from rodyn_ros.runtime import collate
 
     ds = ClipDataset(SAMPLE_DATASET, 2, 4, split='all', stride=9,
                      keys=['rgb', 'depth', 'robot_mask', 'robot_mask_valid', 'ee_pose', 'gripper', 'action'])
@@ -225,8 +226,8 @@ def test_evaluate_reports_models_and_baselines(trained, tmp_path):
 
 def test_bundled_default_checkpoint_loads_and_rolls_out():
     """The shipped models/default (float16 export) loads into float32 modules and imagines plausible frames."""
+    from rodyn_ros.model.checkpoint_kinds import load_mask_net
     from rodyn_ros.paths import model_path
-    from rodyn_ros.train.mask_net import load_mask_net
 
     wm = load_world_model(model_path('default/world_model'))
     assert wm.data_info['rate_hz'] == 20.0 and wm.data_info['resolution'] == [64, 64]

@@ -13,7 +13,7 @@ from rodyn_ros.model import checkpoint as ckpt
 from rodyn_ros.model.mask_net import MaskNet, MaskNetConfig
 from rodyn_ros.model.tokenizer import Tokenizer, TokenizerConfig
 from rodyn_ros.model.transformer import TransformerConfig, WorldTransformer
-from rodyn_ros.train.world_model import ARRunConfig
+from rodyn_ros.train.ar import ARRunConfig
 
 TINY_TOK = dict(width=32, heads=2, stem_depth=1, encoder_depth=1, decoder_depth=1, code_dim=8,
                 context_codebook=32, dynamics_codebook=32, refine_channels=0, restart_every=0)

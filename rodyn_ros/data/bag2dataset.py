@@ -37,6 +37,7 @@ from msg_adapters import (
     stamp_to_ns,
 )
 
+from .. import conventions as C
 from ..config import ConfigError, load_config
 from ..paths import config_path
 from . import sync
@@ -53,11 +54,11 @@ REQUIRED_ROLES = ('color', 'depth', 'camera_info', 'ee_pose', 'gripper')
 # -- configuration ---------------------------------------------------------------------------------------
 @dataclass
 class TopicMap:
-    color: str = '/camera/camera/color/image_raw'
-    depth: str = '/camera/camera/aligned_depth_to_color/image_raw'
-    camera_info: str = '/camera/camera/color/camera_info'
-    ee_pose: str = '/end_effector_pose'
-    gripper: str = '/joint_states_host'
+    color: str = C.COLOR_TOPIC
+    depth: str = C.DEPTH_TOPIC
+    camera_info: str = C.CAMERA_INFO_TOPIC
+    ee_pose: str = C.EE_POSE_TOPIC
+    gripper: str = C.JOINT_STATE_TOPIC
     robot_mask: str | None = '/rodyn/robot_mask'
     object_mask: str | None = None
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-NS = 1_000_000_000
+from ..conventions import NS
 
 
 @dataclass(frozen=True)

@@ -19,13 +19,15 @@ from rosbags.typesys import Stores, get_typestore
 
 from msg_adapters import Intrinsics, intrinsics_to_camera_info, make_header, numpy_to_compressed, numpy_to_image
 
-NS = 1_000_000_000
+from .. import conventions as C
+from ..conventions import NS
+
 TOPICS = {
-    'color': '/camera/camera/color/image_raw',
-    'depth': '/camera/camera/aligned_depth_to_color/image_raw',
-    'camera_info': '/camera/camera/color/camera_info',
-    'ee_pose': '/end_effector_pose',
-    'gripper': '/joint_states_host',
+    'color': C.COLOR_TOPIC,
+    'depth': C.DEPTH_TOPIC,
+    'camera_info': C.CAMERA_INFO_TOPIC,
+    'ee_pose': C.EE_POSE_TOPIC,
+    'gripper': C.JOINT_STATE_TOPIC,
     'robot_mask': '/rodyn/robot_mask',
 }
 

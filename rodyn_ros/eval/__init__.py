@@ -1,1 +1,2 @@
-"""Metrics and evaluation commands. Pure torch / numpy; LPIPS and FVD only with user-provided weights."""
+"""Metrics and evaluation commands: `rodyn eval-tokenizer` (reconstruction.py) and `rodyn evaluate`
+(rollouts.py). Pure torch / numpy; LPIPS and FVD only with user-provided weights."""

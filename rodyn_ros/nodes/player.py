@@ -26,10 +26,10 @@ from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from msg_adapters import joint_value, pose_to_numpy, stamp_to_ns
 
+from ..conventions import NS
 from ..data import sync
 from ..data.bag_source import BagSource
 
-NS = 1_000_000_000
 HEADER_FIRST = {'sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage', 'sensor_msgs/msg/CameraInfo',
                 'sensor_msgs/msg/JointState', 'geometry_msgs/msg/PoseStamped', 'geometry_msgs/msg/PoseArray',
                 'geometry_msgs/msg/TransformStamped', 'std_msgs/msg/Header'}

@@ -38,6 +38,7 @@ from msg_adapters import (
 )
 
 from ..config import load_yaml
+from ..conventions import NS
 from ..data.decode import decode_color, decode_depth, decode_mask
 from ..model.checkpoint import CheckpointError
 from ..paths import config_path, model_path
@@ -48,7 +49,6 @@ from ..serving.predictor_core import PredictorCore
 from ..serving.stats import Latency, RateMeter
 from ..serving.synchronizer import ApproximateSync, StreamSpec
 
-NS = 1_000_000_000
 ACTION_SPACES = {'ee_pose_gripper': ['x', 'y', 'z', 'qx', 'qy', 'qz', 'qw', 'gripper']}
 
 # name -> (description, range or choices); defaults come from config/predictor.yaml
@@ -190,7 +190,7 @@ class PredictorNode(Node):
                 raise StartupError(f'parameter {name}={self.p[name]!r}: expected one of {list(spec)}')
 
     def _load(self) -> str:
-        from ..train.world_model import load_world_model
+        from ..model.checkpoint_kinds import load_world_model
 
         p = self.p
         if p['torch_threads'] > 0:

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-NS = 1_000_000_000
+from ..conventions import NS
 
 
 @dataclass

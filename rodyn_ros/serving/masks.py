@@ -51,7 +51,7 @@ class LearnedMaskSource(MaskSource):
 
     def __init__(self, checkpoint: str | Path, device: str = 'cpu'):
         super().__init__()
-        from ..train.mask_net import load_mask_net
+        from ..model.checkpoint_kinds import load_mask_net
 
         self.net = load_mask_net(checkpoint, device)
         self.device = device

@@ -7,11 +7,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..conventions import NS
 from ..model.world_model import WorldModel
 from .history import Observation
 from .masks import MaskSource
-
-NS = 1_000_000_000
 
 
 @dataclass

@@ -12,7 +12,7 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 
-NS = 1_000_000_000
+from ..conventions import NS
 
 
 @dataclass

@@ -16,10 +16,11 @@ from rosbags.typesys import Stores, get_typestore
 
 from msg_adapters import intrinsics_to_camera_info, make_header, numpy_to_image
 
+from .. import conventions as C
 from ..data.synthetic_bag import TOPICS
 from .record import BagConfig
 
-PLAN_TOPIC = '/arm_target_trajectory'
+PLAN_TOPIC = C.PLAN_TOPIC
 LATENCY_NS = 3_000_000   # receive time = capture time + a few ms, as on a real system
 
 

@@ -1,1 +1,2 @@
-"""Training entry points (`rodyn train-tokenizer`, later `rodyn train-ar`) and their shared engine."""
+"""Training commands: `rodyn train-tokenizer` (reconstruction.py), `rodyn train-ar` (ar.py) and
+`rodyn train-mask` (segmentation.py), all on the one loop in engine.py."""

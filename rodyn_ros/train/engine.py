@@ -1,110 +1,27 @@
-"""What every training command shares: torchrun/DDP setup, devices and precision, the data loader, the
-learning-rate schedule, progress bars, JSONL logs and resumable checkpoints.
-
-Conventions: fp32 on CPU (this kind of CPU has no fast bf16), bf16 autocast on CUDA; DDP when started by
-`torchrun` (env RANK / WORLD_SIZE / LOCAL_RANK), NCCL on CUDA and gloo on CPU; only rank 0 writes files.
+"""What every training command shares: one training loop (`run_loop`: LR schedule, log / validate /
+checkpoint cadence, resume, save on Ctrl-C, teardown), progress bars, JSONL logs, `--set` overrides and the
+command body. Each command supplies only its step function, its validation and its save; devices, DDP and
+loaders live in `rodyn_ros.runtime`.
 """
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
-import os
 import sys
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
-import torch.distributed as dist
-from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
+from tqdm import tqdm
 
 from ..config import ConfigError, load_config
-from ..data.clip_dataset import ClipDataset
 from ..model.checkpoint import CheckpointError
 from ..paths import config_path
-
-
-@dataclass
-class Dist:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-    device: torch.device = torch.device('cpu')
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-    @property
-    def enabled(self) -> bool:
-        return self.world > 1 or dist.is_initialized()
-
-
-def setup_distributed(device: str = 'auto') -> Dist:
-    """Initialise DDP when launched by torchrun; pick the device (`auto`: CUDA if present)."""
-    want_cuda = torch.cuda.is_available() if device == 'auto' else device.startswith('cuda')
-    if want_cuda and not torch.cuda.is_available():
-        raise RuntimeError(f'device {device!r} requested but CUDA is not available')
-    if 'RANK' in os.environ and 'WORLD_SIZE' in os.environ:
-        rank, world = int(os.environ['RANK']), int(os.environ['WORLD_SIZE'])
-        local = int(os.environ.get('LOCAL_RANK', 0))
-        if want_cuda:
-            torch.cuda.set_device(local)
-        if not dist.is_initialized():
-            dist.init_process_group('nccl' if want_cuda else 'gloo')
-        dev = torch.device(f'cuda:{local}') if want_cuda else torch.device('cpu')
-        return Dist(rank, world, local, dev)
-    dev = torch.device('cuda') if want_cuda else torch.device(device if device not in ('auto',) else 'cpu')
-    return Dist(device=dev)
-
-
-def teardown(d: Dist) -> None:
-    if dist.is_initialized():
-        dist.destroy_process_group()
-
-
-def autocast(device: torch.device):
-    """bf16 autocast on CUDA; plain fp32 elsewhere."""
-    if device.type == 'cuda':
-        return torch.autocast('cuda', dtype=torch.bfloat16)
-    return contextlib.nullcontext()
-
-
-def loader(ds: ClipDataset, batch_size: int, d: Dist, seed: int, num_workers: int = 0, shuffle: bool = True,
-           drop_last: bool = True) -> DataLoader:
-    if len(ds) == 0:
-        raise ValueError(f'no training windows: {len(ds.episodes)} episode(s) in the split, none has '
-                         f'{ds.window} consecutive frames')
-    if d.enabled:
-        sampler = DistributedSampler(ds, num_replicas=d.world, rank=d.rank, shuffle=shuffle, seed=seed,
-                                     drop_last=drop_last)
-    elif shuffle:
-        sampler = RandomSampler(ds, generator=torch.Generator().manual_seed(seed))
-    else:
-        sampler = None
-    bs = min(batch_size, max(1, len(ds) // d.world))
-    return DataLoader(ds, batch_size=bs, sampler=sampler, shuffle=False, num_workers=num_workers,
-                      drop_last=drop_last and len(ds) >= bs * d.world, persistent_workers=num_workers > 0,
-                      collate_fn=collate)
-
-
-def collate(items: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
-    return {k: torch.from_numpy(np.stack([np.asarray(it[k]) for it in items])) for k in items[0]}
-
-
-def infinite(dl: DataLoader, start_epoch: int = 0):
-    """Batches forever, re-seeding distributed shuffles each epoch; yields (epoch, batch)."""
-    epoch = start_epoch
-    while True:
-        if isinstance(dl.sampler, DistributedSampler):
-            dl.sampler.set_epoch(epoch)
-        for batch in dl:
-            yield epoch, batch
-        epoch += 1
+from ..runtime import Dist, all_reduce_mean, teardown
 
 
 def lr_at(step: int, base: float, warmup: int, total: int, min_ratio: float = 0.1) -> float:
@@ -115,17 +32,83 @@ def lr_at(step: int, base: float, warmup: int, total: int, min_ratio: float = 0.
     return base * (min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
-def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
-    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+@dataclass
+class Cadence:
+    """How long to train and how often to log, validate and checkpoint (in optimizer steps)."""
+    steps: int
+    log_every: int = 10
+    val_every: int = 250
+    ckpt_every: int = 250
+    lr: float = 1e-3
+    warmup_steps: int = 100
+
+    def __post_init__(self) -> None:
+        for name in ('steps', 'log_every', 'val_every', 'ckpt_every'):
+            if getattr(self, name) < 1:
+                raise ConfigError(f'train.{name} must be >= 1, got {getattr(self, name)}')
+        if not self.lr > 0 or self.warmup_steps < 0:
+            raise ConfigError(f'train.lr must be > 0 and train.warmup_steps >= 0 (got {self.lr}, '
+                              f'{self.warmup_steps})')
 
 
-def all_reduce_mean(values: dict[str, float], d: Dist) -> dict[str, float]:
-    if not d.enabled:
-        return values
-    keys = sorted(values)
-    t = torch.tensor([values[k] for k in keys], dtype=torch.float64, device=d.device)
-    dist.all_reduce(t)
-    return {k: float(v) / d.world for k, v in zip(keys, t.tolist())}
+StepFn = Callable[[int, float], tuple[dict[str, float], int]]
+
+
+def run_loop(name: str, cadence: Cadence, start_step: int, step_fn: StepFn, *, d: Dist, log: JsonlLog,
+             optimizers: Sequence[torch.optim.Optimizer], save: Callable[[int, dict[str, Any]], None],
+             validate: Callable[[int], dict[str, Any]] | None = None, progress: bool = True,
+             rate_unit: str = 'images_per_s', postfix: Callable[[dict[str, float], float], dict] | None = None,
+             ) -> tuple[int, dict[str, Any]]:
+    """Train from `start_step` to `cadence.steps`; returns (final step, last validation results).
+
+    step_fn(step, lr) runs one optimizer step and returns (scalar logs, items processed for the throughput).
+    The loop sets the learning rate (warm-up + cosine) on `optimizers`, reduces logs across ranks every
+    `log_every` steps, calls `validate(step)` every `val_every` and `save(step, results)` every
+    `ckpt_every` steps and at the end; on Ctrl-C it saves, then re-raises; it always tears DDP down.
+    """
+    bar = tqdm(total=cadence.steps, initial=start_step, desc=name, unit='step', disable=not (progress and d.main))
+    speed = Throughput()
+    results: dict[str, Any] = {}
+    step = start_step
+    try:
+        while step < cadence.steps:
+            lr = lr_at(step, cadence.lr, cadence.warmup_steps, cadence.steps)
+            for opt in optimizers:
+                for g in opt.param_groups:
+                    g['lr'] = lr
+            logs, items = step_fn(step, lr)
+            step += 1
+            speed.add(items * d.world)
+            if step % cadence.log_every == 0 or step == cadence.steps:
+                logs = all_reduce_mean(logs, d)
+                rate = speed.rate()
+                shown = postfix(logs, rate) if postfix else {'loss': f'{logs.get("loss", float("nan")):.4f}'}
+                bar.set_postfix(**shown)
+                log.write(event='train', step=step, lr=lr, **{rate_unit: rate}, **logs)
+            bar.update(1)
+            if validate is not None and (step % cadence.val_every == 0 or step == cadence.steps):
+                results = validate(step)
+                log.write(event='val', step=step, **flatten(results))
+            if step % cadence.ckpt_every == 0 or step == cadence.steps:
+                save(step, results)
+    except KeyboardInterrupt:
+        save(step, results)
+        raise
+    finally:
+        bar.close()
+        teardown(d)
+    return step, results
+
+
+def flatten(results: dict[str, Any], prefix: str = '') -> dict[str, Any]:
+    """{'dynamics': {'psnr': 20}} -> {'dynamics/psnr': 20}."""
+    out: dict[str, Any] = {}
+    for k, v in results.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, f'{prefix}{k}/'))
+        else:
+            out[f'{prefix}{k}'] = v
+    return out
 
 
 class JsonlLog:
@@ -175,7 +158,7 @@ def run_command(args: argparse.Namespace, cfg_cls: type, default_yaml: str, trai
     cfg = load_config(cfg_cls, args.config or config_path(default_yaml), overrides)
     try:
         summary = train_fn(cfg, args.data, args.out, progress=not args.no_progress)
-    except CheckpointError as exc:
+    except (CheckpointError, ValueError) as exc:   # bad checkpoints, configs or data: a message, not a traceback
         print(f'error: {exc}', file=sys.stderr)
         return 2, None
     except KeyboardInterrupt:

@@ -23,13 +23,14 @@ from tqdm import tqdm
 from ..config import ConfigError, from_dict, to_dict
 from ..data.clip_dataset import ClipDataset
 from ..model import checkpoint as ckpt
-from ..model.tokenizer import Tokenizer, TokenizerConfig, count_parameters
+from ..model.checkpoint_kinds import WORLD_MODEL as KIND
+from ..model.checkpoint_kinds import load_tokenizer, save_world_model, state_tensors, world_model_config
+from ..model.tokenizer import Tokenizer, count_parameters
 from ..model.transformer import TransformerConfig, WorldTransformer
-from ..model.world_model import WorldModel, pooled_mask
+from ..model.world_model import pooled_mask
+from ..runtime import autocast, collate, setup_distributed, to_device
 from . import engine
-from .tokenizer import load_tokenizer
 
-KIND = 'world_model'
 CACHE_VERSION = 1
 
 
@@ -59,18 +60,6 @@ class ARTrainConfig:
 class ARRunConfig:
     model: TransformerConfig = field(default_factory=TransformerConfig)
     train: ARTrainConfig = field(default_factory=ARTrainConfig)
-
-
-def load_world_model(prefix: str | Path, device: torch.device | str = 'cpu') -> WorldModel:
-    """A self-contained world-model checkpoint (tokenizer + transformer), in eval mode."""
-    meta, tensors = ckpt.load(prefix, KIND)
-    tok = Tokenizer(ckpt.config_of(TokenizerConfig, meta, prefix, 'tokenizer'))
-    tr = WorldTransformer(ckpt.config_of(TransformerConfig, meta, prefix, 'model'))
-    ckpt.load_into(tok, tensors, 'tokenizer.')
-    ckpt.load_into(tr, tensors, 'transformer.')
-    wm = WorldModel(tok, tr).to(device).eval()
-    wm.data_info = dict(meta['config'].get('data', {}))   # rate_hz, resolution, action space of the training data
-    return wm
 
 
 # -- token cache -------------------------------------------------------------------------------------------
@@ -109,7 +98,7 @@ def _encode(tok: Tokenizer, ds: ClipDataset, mask_size: int, batch: int, device,
     bar = tqdm(total=len(ds), desc=desc, unit='win', disable=not progress)
     for start in range(0, len(ds), batch):
         items = [ds[i] for i in range(start, min(start + batch, len(ds)))]
-        b = engine.to_device(engine.collate(items), device)
+        b = to_device(collate(items), device)
         inputs = tok.prepare(b)
         enc, memory = tok.encode_context({m: v[:, :t0] for m, v in inputs.items()})
         dyn = tok.encode_dynamics({m: v[:, t0:] for m, v in inputs.items()}, memory)
@@ -138,7 +127,7 @@ def batch_from(arrays: dict[str, np.ndarray], idx: np.ndarray, device) -> dict[s
          'masks': torch.from_numpy(arrays['masks'][idx].astype(np.float32) / 255.0)}
     if 'rewards' in arrays:
         b['rewards'] = torch.from_numpy(arrays['rewards'][idx])
-    return engine.to_device(b, device)
+    return to_device(b, device)
 
 
 # -- training ----------------------------------------------------------------------------------------------
@@ -146,7 +135,8 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
     tc = cfg.train
     if not tc.tokenizer:
         raise ConfigError('train.tokenizer (--tokenizer) is required: the tokenizer checkpoint to train on')
-    d = engine.setup_distributed(tc.device)
+    cadence = engine.Cadence(tc.steps, tc.log_every, tc.val_every, tc.ckpt_every, tc.lr, tc.warmup_steps)
+    d = setup_distributed(tc.device)
     out = Path(out)
     if d.main:
         out.mkdir(parents=True, exist_ok=True)
@@ -200,62 +190,43 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
     if d.main and not resume:
         log.write(event='start', params=count_parameters(model), config=to_dict(cfg), train_windows=n_train,
                   val_windows=0 if val_tok is None else val_tok['ctx'].shape[0], world=d.world)
+    # Each rank draws from its own shard of the cached windows (windows rank, rank + world, ...), with a
+    # distinct random stream per rank and resume point.
+    shard = np.arange(d.rank, n_train, d.world) if n_train >= d.world else np.arange(n_train)
     rng = np.random.default_rng(tc.seed * 1000 + d.rank + step)
-    bs = min(tc.batch_size, n_train)
-    bar = tqdm(total=tc.steps, initial=step, desc='world model', unit='step', disable=not (progress and d.main))
-    speed = engine.Throughput()
-    tokens_per_step = bs * cfg.model.max_len * d.world
-    results: dict[str, float] = {}
+    bs = min(tc.batch_size, len(shard))
+    tokens_per_step = bs * cfg.model.max_len
 
-    def save_all() -> None:
+    def step_fn(step: int, lr: float) -> tuple[dict[str, float], int]:
+        b = batch_from(train_tok, rng.choice(shard, size=bs), d.device)
+        model.train()
+        with autocast(d.device):
+            res = ddp(b['ctx_ids'], b['dyn_ids'], b['actions'], b['masks'], b.get('rewards'))
+            loss = res['ce'] + (tc.reward_weight * res['reward'] if 'reward' in res else 0.0)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        logs = {'ce': float(res['ce'].detach()),
+                'grad_norm': float(torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip))}
+        opt.step()
+        if 'reward' in res:
+            logs['reward'] = float(res['reward'].detach())
+        return logs, tokens_per_step
+
+    def save(step: int, results: dict[str, Any]) -> None:
         if not d.main:
             return
-        mt = {f'transformer.{k}': v for k, v in model.state_dict().items()}
+        config = world_model_config(to_dict(cfg), cfg.model, tok_meta, data_info)
         ot, ometa = ckpt.optimizer_tensors(opt)
-        config = {'run': to_dict(cfg), 'model': to_dict(cfg.model), 'tokenizer': tok_meta['config']['model'],
-                  'tokenizer_sha256': tok_meta['sha256'], 'data': data_info}
-        ckpt.save(last, KIND, config, {**mt, **ot}, {'step': step, 'optim': ometa, 'data': str(data)})
-        tt = {f'tokenizer.{k}': v for k, v in tok.state_dict().items()}
-        ckpt.save(out / 'world_model', KIND, config, {**mt, **tt}, {'step': step, 'data': str(data),
-                                                                       'results': results})
+        ckpt.save(last, KIND, config, {**state_tensors(model, 'transformer.'), **ot},
+                  {'step': step, 'optim': ometa, 'data': str(data)})
+        save_world_model(out / 'world_model', tok, model, config, {'step': step, 'data': str(data),
+                                                                    'results': results})
 
-    try:
-        while step < tc.steps:
-            idx = rng.integers(0, n_train, size=bs)
-            b = batch_from(train_tok, idx, d.device)
-            lr = engine.lr_at(step, tc.lr, tc.warmup_steps, tc.steps)
-            for g in opt.param_groups:
-                g['lr'] = lr
-            model.train()
-            with engine.autocast(d.device):
-                res = ddp(b['ctx_ids'], b['dyn_ids'], b['actions'], b['masks'], b.get('rewards'))
-                loss = res['ce'] + (tc.reward_weight * res['reward'] if 'reward' in res else 0.0)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            gn = float(torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip))
-            opt.step()
-            step += 1
-            speed.add(tokens_per_step)
-            if step % tc.log_every == 0 or step == tc.steps:
-                logs = {'ce': float(res['ce'].detach()), 'grad_norm': gn}
-                if 'reward' in res:
-                    logs['reward'] = float(res['reward'].detach())
-                logs = engine.all_reduce_mean(logs, d)
-                rate = speed.rate()
-                bar.set_postfix(ce=f'{logs["ce"]:.3f}', tok_s=f'{rate:.0f}')
-                log.write(event='train', step=step, lr=lr, tokens_per_s=rate, **logs)
-            bar.update(1)
-            if val_tok is not None and (step % tc.val_every == 0 or step == tc.steps):
-                results = validate(model, val_tok, tc, d.device)
-                log.write(event='val', step=step, **results)
-            if step % tc.ckpt_every == 0 or step == tc.steps:
-                save_all()
-    except KeyboardInterrupt:
-        save_all()
-        raise
-    finally:
-        bar.close()
-        engine.teardown(d)
+    step, results = engine.run_loop(
+        'world model', cadence, step, step_fn, d=d, log=log, optimizers=[opt], save=save,
+        validate=(lambda step: validate(model, val_tok, tc, d.device)) if val_tok is not None else None,
+        progress=progress, rate_unit='tokens_per_s',
+        postfix=lambda logs, rate: {'ce': f'{logs["ce"]:.3f}', 'tok_s': f'{rate:.0f}'})
     return {'step': step, 'results': results, 'checkpoint': str(out / 'world_model')}
 
 

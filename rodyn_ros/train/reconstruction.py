@@ -16,12 +16,13 @@ from typing import Any
 
 import torch
 from torch.nn.parallel import DistributedDataParallel as DDP
-from tqdm import tqdm
 
 from ..config import from_dict, to_dict
 from ..data.clip_dataset import ClipDataset
-from ..eval.tokenizer import KEYS, evaluate, save_grid
+from ..eval.reconstruction import KEYS, evaluate, save_grid
 from ..model import checkpoint as ckpt
+from ..model.checkpoint_kinds import TOKENIZER as KIND
+from ..model.checkpoint_kinds import save_tokenizer, state_tensors
 from ..model.losses import (
     LossConfig,
     PatchDiscriminator,
@@ -31,9 +32,8 @@ from ..model.losses import (
     reconstruction_losses,
 )
 from ..model.tokenizer import Tokenizer, TokenizerConfig, count_parameters
+from ..runtime import autocast, infinite, loader, setup_distributed, to_device
 from . import engine
-
-KIND = 'tokenizer'
 
 
 @dataclass
@@ -62,14 +62,6 @@ class TokenizerRunConfig:
     model: TokenizerConfig = field(default_factory=TokenizerConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
-
-
-def load_tokenizer(prefix: str | Path, device: torch.device | str = 'cpu') -> Tokenizer:
-    """A trained tokenizer from `tokenizer` (or `last`) checkpoint files, in eval mode."""
-    meta, tensors = ckpt.load(prefix, KIND)
-    model = Tokenizer(ckpt.config_of(TokenizerConfig, meta, prefix, 'model'))
-    ckpt.load_into(model, tensors, prefix='model.')
-    return model.to(device).eval()
 
 
 def _frames(x: dict[str, torch.Tensor], sl: slice) -> dict[str, torch.Tensor]:
@@ -108,7 +100,8 @@ def compute_loss(model: Tokenizer, out: dict, inputs: dict[str, torch.Tensor], b
 def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: bool = True) -> dict[str, Any]:
     """Train (or resume) into `out`; returns the final validation results and paths."""
     tc = cfg.train
-    d = engine.setup_distributed(tc.device)
+    cadence = engine.Cadence(tc.steps, tc.log_every, tc.val_every, tc.ckpt_every, tc.lr, tc.warmup_steps)
+    d = setup_distributed(tc.device)
     out = Path(out)
     torch.manual_seed(tc.seed + d.rank)
     train_ds = ClipDataset(data, tc.context_frames, tc.future_frames, 'train', tc.val_fraction, tc.seed, keys=KEYS)
@@ -147,83 +140,67 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
             ckpt.load_optimizer(disc_opt, tensors, meta['extra']['disc_optim'], 'disc_optim.')
     ddp = DDP(model) if d.enabled else model     # under torchrun, even with one process
     ddp_disc = DDP(disc) if disc is not None and d.enabled else disc
-    train_dl = engine.loader(train_ds, tc.batch_size, d, tc.seed, tc.num_workers)
-    val_dl = engine.loader(val_ds, tc.batch_size, d, tc.seed, 0, shuffle=False, drop_last=False) \
-        if len(val_ds) else None
+    train_dl = loader(train_ds, tc.batch_size, d, tc.seed, tc.num_workers)
+    val_dl = loader(val_ds, tc.batch_size, d, tc.seed, 0, shuffle=False, drop_last=False) if len(val_ds) else None
     log = engine.JsonlLog(out / 'log.jsonl', d.main)
     if d.main and not resume:
         log.write(event='start', params=count_parameters(model), config=to_dict(cfg), train_windows=len(train_ds),
                   val_windows=len(val_ds), world=d.world)
-    frames_per_step = train_dl.batch_size * (tc.context_frames + tc.future_frames) * d.world
-    bar = tqdm(total=tc.steps, initial=start_step, desc='tokenizer', unit='step', disable=not (progress and d.main))
-    speed = engine.Throughput()
-    results: dict[str, Any] = {}
-    batches = engine.infinite(train_dl, start_epoch)
-    step, epoch = start_step, start_epoch
+    frames_per_step = train_dl.batch_size * (tc.context_frames + tc.future_frames)
+    batches = infinite(train_dl, start_epoch)
+    epoch = start_epoch
 
-    def save_all() -> None:
+    def step_fn(step: int, lr: float) -> tuple[dict[str, float], int]:
+        nonlocal epoch
+        epoch, batch = next(batches)
+        batch = to_device(batch, d.device)
+        model.train()
+        adversarial_on = disc is not None and step >= cfg.loss.adversarial_start
+        with autocast(d.device):
+            inputs = model.prepare(batch)
+            out_m = ddp(inputs, tc.context_frames)
+            loss, logs = compute_loss(model, out_m, inputs, batch, cfg, perceptual, ddp_disc, adversarial_on)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        logs['grad_norm'] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip))
+        opt.step()
+        if adversarial_on:
+            with autocast(d.device):
+                real = inputs['rgb'].flatten(0, 1)
+                fake = torch.cat([out_m[p]['rgb'].flatten(0, 1) for p in ('context', 'dynamics') if p in out_m])
+                d_loss = hinge_d_loss(ddp_disc(real), ddp_disc(fake.detach().float()))
+            disc_opt.zero_grad(set_to_none=True)
+            d_loss.backward()
+            disc_opt.step()
+            logs['disc'] = float(d_loss.detach())
+        logs['code_usage/context'] = model.context_vq.active_fraction()
+        logs['code_usage/dynamics'] = model.dynamics_vq.active_fraction()
+        return logs, frames_per_step
+
+    def validate(step: int) -> dict[str, Any]:
+        results = evaluate(model, val_dl, tc.context_frames, d.device, tc.val_batches)
+        if d.main:
+            save_grid(model, next(iter(val_dl)), tc.context_frames, out / f'val_{step:06d}.png')
+        return results
+
+    def save(step: int, results: dict[str, Any]) -> None:
         if not d.main:
             return
-        model_t = {f'model.{k}': v for k, v in model.state_dict().items()}
         opt_t, opt_meta = ckpt.optimizer_tensors(opt, 'optim.')
         extra: dict[str, Any] = {'step': step, 'epoch': epoch, 'optim': opt_meta, 'data': str(data)}
-        tensors = {**model_t, **opt_t}
+        tensors = {**state_tensors(model, 'model.'), **opt_t}
         if disc is not None:
             dt, dmeta = ckpt.optimizer_tensors(disc_opt, 'disc_optim.')
-            tensors.update({f'disc.{k}': v for k, v in disc.state_dict().items()}, **dt)
+            tensors.update({**state_tensors(disc, 'disc.'), **dt})
             extra['disc_optim'] = dmeta
         ckpt.save(last, KIND, to_dict(cfg), tensors, extra)
-        ckpt.save(out / 'tokenizer', KIND, to_dict(cfg), model_t, {'step': step, 'data': str(data),
-                                                                     'results': results})
+        save_tokenizer(out / 'tokenizer', model, to_dict(cfg), {'step': step, 'data': str(data), 'results': results})
 
-    try:
-        while step < tc.steps:
-            epoch, batch = next(batches)
-            batch = engine.to_device(batch, d.device)
-            lr = engine.lr_at(step, tc.lr, tc.warmup_steps, tc.steps)
-            for g in opt.param_groups:
-                g['lr'] = lr
-            model.train()
-            adversarial_on = disc is not None and step >= cfg.loss.adversarial_start
-            with engine.autocast(d.device):
-                inputs = model.prepare(batch)
-                out_m = ddp(inputs, tc.context_frames)
-                loss, logs = compute_loss(model, out_m, inputs, batch, cfg, perceptual, ddp_disc, adversarial_on)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            logs['grad_norm'] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip))
-            opt.step()
-            if adversarial_on:
-                with engine.autocast(d.device):
-                    real = inputs['rgb'].flatten(0, 1)
-                    fake = torch.cat([out_m[p]['rgb'].flatten(0, 1) for p in ('context', 'dynamics') if p in out_m])
-                    d_loss = hinge_d_loss(ddp_disc(real), ddp_disc(fake.detach().float()))
-                disc_opt.zero_grad(set_to_none=True)
-                d_loss.backward()
-                disc_opt.step()
-                logs['disc'] = float(d_loss.detach())
-            step += 1
-            speed.add(frames_per_step)
-            if step % tc.log_every == 0 or step == tc.steps:
-                logs = engine.all_reduce_mean(logs, d)
-                rate = speed.rate()
-                usage = {'context': model.context_vq.active_fraction(), 'dynamics': model.dynamics_vq.active_fraction()}
-                bar.set_postfix(loss=f'{logs["loss"]:.4f}', img_s=f'{rate:.0f}', codes=f'{usage["context"]:.2f}')
-                log.write(event='train', step=step, lr=lr, images_per_s=rate, code_usage=usage, **logs)
-            bar.update(1)
-            if val_dl is not None and (step % tc.val_every == 0 or step == tc.steps):
-                results = evaluate(model, val_dl, tc.context_frames, d.device, tc.val_batches)
-                log.write(event='val', step=step, **{f'{p}/{k}': v for p, r in results.items() for k, v in r.items()})
-                if d.main:
-                    save_grid(model, next(iter(val_dl)), tc.context_frames, out / f'val_{step:06d}.png')
-            if step % tc.ckpt_every == 0 or step == tc.steps:
-                save_all()
-    except KeyboardInterrupt:
-        save_all()
-        raise
-    finally:
-        bar.close()
-        engine.teardown(d)
+    step, results = engine.run_loop(
+        'tokenizer', cadence, start_step, step_fn, d=d, log=log, optimizers=[opt], save=save,
+        validate=validate if val_dl is not None else None, progress=progress,
+        postfix=lambda logs, rate: {'loss': f'{logs["loss"]:.4f}', 'img_s': f'{rate:.0f}',
+                                    'codes': f'{logs["code_usage/context"]:.2f}'})
     return {'step': step, 'results': results, 'checkpoint': str(out / 'tokenizer')}
 
 

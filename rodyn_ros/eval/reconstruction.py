@@ -129,8 +129,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..train.engine import loader, setup_distributed
-    from ..train.tokenizer import load_tokenizer
+    from ..model.checkpoint_kinds import load_tokenizer
+    from ..runtime import loader, setup_distributed
 
     d = setup_distributed(args.device)
     try:

@@ -200,8 +200,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..train.engine import setup_distributed
-    from ..train.world_model import load_world_model
+    from ..model.checkpoint_kinds import load_world_model
+    from ..runtime import setup_distributed
 
     d = setup_distributed(args.device)
     try:

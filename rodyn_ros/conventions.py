@@ -1,0 +1,24 @@
+"""Conventions defined once: the time unit and the default topic names of the robot stack.
+
+Defaults follow realsense-ros (camera name `camera`) and the GALAXEA A1 driver (DESIGN.md section 2); every
+node, the converter, the player, the simulator's bags and the benchmarks take them from here, and every one
+of them can be changed by a parameter or a config key.
+"""
+from __future__ import annotations
+
+NS = 1_000_000_000   # nanoseconds per second: ROS stamps and bag times are integer nanoseconds
+
+# Inputs: RealSense colour / aligned depth / camera_info, A1 feedback and plan.
+COLOR_TOPIC = '/camera/camera/color/image_raw'
+DEPTH_TOPIC = '/camera/camera/aligned_depth_to_color/image_raw'
+CAMERA_INFO_TOPIC = '/camera/camera/color/camera_info'
+EE_POSE_TOPIC = '/end_effector_pose'
+JOINT_STATE_TOPIC = '/joint_states_host'
+PLAN_TOPIC = '/arm_target_trajectory'   # the A1 driver's planned EE trajectory (PoseArray)
+ACTION_PLAN_TOPIC = '/rodyn/action_plan'  # Float32MultiArray [H, 8] plan (the predictor's default input)
+GRIPPER_JOINT = 'gripper'
+
+# Outputs of the predictor node.
+FUTURE_TOPICS = {'image': '/rodyn/future_image', 'depth': '/rodyn/future_depth', 'mask': '/rodyn/future_mask'}
+OUTPUT_CAMERA_INFO_TOPIC = '/rodyn/camera_info'
+ROLLOUT_INFO_TOPIC = '/rodyn/rollout_info'
