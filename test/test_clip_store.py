@@ -139,7 +139,7 @@ def test_windows_and_stable_split(tmp_path):
 def test_ctrl_c_during_conversion_then_rerun_completes(bag_factory, tmp_path):
     bags = [str(bag_factory(duration_s=6.0, seed=s)) for s in range(5)]
     out = tmp_path / 'int.zarr'
-    cmd = [sys.executable, '-m', 'rodyn_ros.cli', 'bag2dataset', *bags, '-o', str(out), '--workers', '1',
+    cmd = [sys.executable, '-m', 'rodyn_ros.data.bag2dataset', *bags, '-o', str(out), '--workers', '1',
            '--no-progress']
     env = {**os.environ, 'PYTHONPATH': str(REPO)}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

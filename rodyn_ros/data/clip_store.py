@@ -8,11 +8,23 @@
 Appending is crash-safe: rows are written first, then `episode_ends`, and the episode becomes part of the
 store only when meta/.zattrs (an atomic file replace) lists it. Rows past the last committed episode are
 ignored by readers and truncated by the next writer, so an interrupt never leaves a half-written episode.
+Creation is atomic (built in a temporary folder, then renamed into place). Writers of one store serialize
+their commits with an exclusive `fcntl.flock` on `<store>/.lock`; readers take no lock.
 See docs/dataset_format.md.
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import json
 import math
+import os
+import shutil
+import socket
+import sys
+import time
+import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -67,6 +79,71 @@ class ClipStoreError(RuntimeError):
     """The store is missing, inconsistent, or incompatible with what is being appended."""
 
 
+class StoreBusyError(ClipStoreError):
+    """Another process held the store's write lock for longer than the lock timeout."""
+
+
+LOCK_FILE = '.lock'
+DEFAULT_LOCK_TIMEOUT_S = 600.0
+# Low-dimensional keys that must be finite (a NaN / inf there poisons the statistics and the model).
+FINITE_KEYS = ('ee_pose', 'gripper', 'action', 'intrinsics')
+
+
+class StoreLock:
+    """Exclusive write lock of one store: `fcntl.flock` on `<store>/.lock`, which names the holder.
+
+    `acquire` waits up to `timeout_s` (0 = fail at once), then raises StoreBusyError naming the PID, host
+    and command of the holder. The kernel drops the lock when its holder dies, so a killed writer never
+    leaves the store locked.
+    """
+
+    def __init__(self, store_path: Path, timeout_s: float = DEFAULT_LOCK_TIMEOUT_S):
+        self.store_path = store_path
+        self.path = store_path / LOCK_FILE
+        self.timeout_s = float(timeout_s)
+        self._fd: int | None = None
+
+    def holder(self) -> str:
+        try:
+            info = json.loads(self.path.read_text() or '{}')
+        except (OSError, ValueError):
+            info = {}
+        if not isinstance(info, dict) or 'pid' not in info:
+            return 'another process (holder unknown)'
+        return (f'PID {info.get("pid")} ({info.get("host", "?")}: {info.get("command", "?")}, since '
+                f'{info.get("since", "?")})')
+
+    def acquire(self) -> None:
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    holder = self.holder()
+                    os.close(fd)
+                    raise StoreBusyError(
+                        f'store {self.store_path} is in use by {holder}; waited {self.timeout_s:g} s for its '
+                        'write lock. Wait for that conversion to finish, or write to a separate store (a '
+                        'reader takes several stores as one dataset)') from None
+                time.sleep(0.05)
+        info = {'pid': os.getpid(), 'host': socket.gethostname(), 'command': ' '.join(sys.argv)[:200],
+                'since': time.strftime('%Y-%m-%dT%H:%M:%S')}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(info).encode(), 0)
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, 0)
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+
 def _is_image_key(shape: tuple) -> bool:
     return len(shape) >= 2
 
@@ -74,14 +151,27 @@ def _is_image_key(shape: tuple) -> bool:
 class ClipStore:
     """Read or append to a clip store. `mode='r'` never modifies the files."""
 
-    def __init__(self, path: str | Path, mode: str = 'r'):
+    def __init__(self, path: str | Path, mode: str = 'r', lock_timeout_s: float = DEFAULT_LOCK_TIMEOUT_S):
         self.path = Path(path)
         if mode not in ('r', 'a'):
             raise ValueError(f"mode must be 'r' or 'a', got {mode!r}")
         if not (self.path / '.zgroup').is_file():
             raise ClipStoreError(f'{self.path} is not a clip store (no zarr group there)')
         self.mode = mode
-        self.root = zarr.open_group(str(self.path), mode='r' if mode == 'r' else 'r+')
+        self.root = self.data = self.meta = None
+        self._lock = StoreLock(self.path, lock_timeout_s) if mode == 'a' else None
+        self._lock_depth = 0
+        self._open()
+        if mode == 'a':
+            with self.writing():   # repairs what an interrupted writer left behind
+                pass
+
+    def _open(self) -> None:
+        """(Re)read the store from disk: another process may have committed since."""
+        if self.root is None:
+            self.root = zarr.open_group(str(self.path), mode='r' if self.mode == 'r' else 'r+')
+        else:
+            self.root.attrs.refresh()
         attrs = dict(self.root.attrs)
         if attrs.get('format') != FORMAT:
             raise ClipStoreError(f'{self.path}: format is {attrs.get("format")!r}, expected {FORMAT!r}')
@@ -89,22 +179,27 @@ class ClipStore:
             raise ClipStoreError(f'{self.path}: format_version {attrs.get("format_version")}, this code reads '
                                  f'{FORMAT_VERSION}')
         self.attrs = attrs
-        self.data = self.root['data']
-        self.meta = self.root['meta']
+        if self.meta is None:
+            self.data = self.root['data']
+            self.meta = self.root['meta']
+        else:
+            self.meta.attrs.refresh()
         self._load_meta()
-        if mode == 'a':
-            self.repair()
 
     # -- creation ----------------------------------------------------------------------------------------
     @classmethod
     def create(cls, path: str | Path, resolution: tuple[int, int], rate_hz: float,
                action_names: tuple[str, ...], action_definition: str, chunk_frames: int = 16,
-               attrs: dict[str, Any] | None = None) -> ClipStore:
+               attrs: dict[str, Any] | None = None, lock_timeout_s: float = DEFAULT_LOCK_TIMEOUT_S) -> ClipStore:
         """A new, empty store; `resolution` is (width, height)."""
         path = Path(path)
         if path.exists():
             raise ClipStoreError(f'{path} already exists')
-        root = zarr.open_group(str(path), mode='w')
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _remove_stale_builds(path)
+        # Built beside its final place and renamed: a store either exists complete or not at all.
+        tmp = path.parent / f'.{path.name}.creating-{os.getpid()}-{uuid.uuid4().hex[:8]}'
+        root = zarr.open_group(str(tmp), mode='w')
         root.attrs.put({
             'format': FORMAT, 'format_version': FORMAT_VERSION,
             'resolution': [int(resolution[0]), int(resolution[1])], 'rate_hz': float(rate_hz),
@@ -115,16 +210,30 @@ class ClipStore:
         meta = root.create_group('meta')
         meta.zeros('episode_ends', shape=(0,), chunks=(1024,), dtype='int64', compressor=None)
         meta.attrs.put({'episodes': [], 'stats': {}})
-        return cls(path, mode='a')
+        try:
+            os.rename(tmp, path)
+        except OSError as exc:   # another process created it first
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise ClipStoreError(f'{path} already exists') from exc
+        return cls(path, mode='a', lock_timeout_s=lock_timeout_s)
 
     @classmethod
-    def open_or_create(cls, path: str | Path, **create_kwargs: Any) -> ClipStore:
-        if Path(path).exists():
-            store = cls(path, mode='a')
-            store.check_compatible(create_kwargs['resolution'], create_kwargs['rate_hz'],
-                                   tuple(create_kwargs['action_names']))
-            return store
-        return cls.create(path, **create_kwargs)
+    def open_or_create(cls, path: str | Path, lock_timeout_s: float = DEFAULT_LOCK_TIMEOUT_S,
+                       **create_kwargs: Any) -> ClipStore:
+        """Append to the store at `path`, creating it (atomically) if it does not exist yet."""
+        path = Path(path)
+        if path.is_dir() and not any(path.iterdir()):
+            path.rmdir()   # an empty folder (e.g. made by hand) is not a store yet
+        if not path.exists():
+            try:
+                return cls.create(path, lock_timeout_s=lock_timeout_s, **create_kwargs)
+            except ClipStoreError:
+                if not path.exists():
+                    raise
+        store = cls(path, mode='a', lock_timeout_s=lock_timeout_s)
+        store.check_compatible(create_kwargs['resolution'], create_kwargs['rate_hz'],
+                               tuple(create_kwargs['action_names']))
+        return store
 
     def check_compatible(self, resolution: tuple[int, int], rate_hz: float, action_names: tuple[str, ...]) -> None:
         problems = []
@@ -187,11 +296,41 @@ class ClipStore:
         if self.mode != 'a':
             raise ClipStoreError(f'{self.path} is opened read-only')
 
+    @contextlib.contextmanager
+    def writing(self) -> Iterator[ClipStore]:
+        """Hold the store's write lock (re-entrant); on entry the store is re-read and repaired, so what
+        this writer sees includes every episode other writers committed before."""
+        self._require_writable()
+        if self._lock_depth == 0:
+            self._lock.acquire()
+            try:
+                self._open()
+                self.repair()
+            except BaseException:
+                self._lock.release()
+                raise
+        self._lock_depth += 1
+        try:
+            yield self
+        finally:
+            self._lock_depth -= 1
+            if self._lock_depth == 0:
+                self._lock.release()
+
     def repair(self) -> int:
-        """Drop rows and episode_ends left behind by an interrupted append; returns rows dropped."""
+        """Drop rows and episode_ends left behind by an interrupted append; returns rows dropped.
+
+        Call with the write lock held (`writing()` does): rows past the last committed episode may
+        otherwise be another writer's append in progress."""
         self._require_writable()
         rows = self.n_frames
         dropped = 0
+        if self.n_episodes == 0:
+            # Killed during the very first append: whatever arrays exist hold no committed row, and may lack
+            # keys the next episode has. Remove them so the rerun starts from an empty store.
+            for key in [k for k, _ in self.data.arrays()]:
+                dropped = max(dropped, self.data[key].shape[0])
+                del self.data[key]
         for _, arr in self.data.arrays():
             if arr.shape[0] > rows:
                 dropped = max(dropped, arr.shape[0] - rows)
@@ -221,12 +360,21 @@ class ClipStore:
             got = arrays[key].shape[1:]
             if got != want:
                 raise ClipStoreError(f'episode {key} has per-frame shape {got}, store expects {want}')
+        for key in FINITE_KEYS:
+            with np.errstate(over='ignore', invalid='ignore'):
+                value = np.asarray(arrays[key]).astype(REQUIRED_KEYS[key][0], copy=False)
+            bad = int(np.count_nonzero(~np.isfinite(value)))
+            if bad:
+                raise ClipStoreError(f'episode {key} has {bad} non-finite value(s) (after conversion to '
+                                     f'{REQUIRED_KEYS[key][0]}); refusing to store them')
         return n
 
     def append_episode(self, arrays: dict[str, np.ndarray], info: dict[str, Any]) -> int:
-        """Append one episode atomically; returns its index."""
-        self._require_writable()
-        self.repair()
+        """Append one episode atomically (under the write lock); returns its index."""
+        with self.writing():
+            return self._append(arrays, info)
+
+    def _append(self, arrays: dict[str, np.ndarray], info: dict[str, Any]) -> int:
         n = self._check_episode(arrays)
         chunk_frames = int(self.attrs.get('chunk_frames', 16))
         for key, value in arrays.items():
@@ -250,9 +398,27 @@ class ClipStore:
         info = {**info, 'index': self.n_episodes, 'n_frames': n, 'stats_partial': partial}
         episodes = [*self.episodes, info]
         stats = aggregate_stats([e['stats_partial'] for e in episodes])
-        self.meta.attrs.put({'episodes': episodes, 'stats': stats})   # the commit point
+        meta = {'episodes': episodes, 'stats': stats}
+        try:
+            json.dumps(meta, allow_nan=False)
+        except ValueError as exc:
+            raise ClipStoreError(f'episode info or statistics hold a non-finite number ({exc}); nothing was '
+                                 'committed') from exc
+        self.meta.attrs.put(meta)   # the commit point
         self._load_meta()
         return self.n_episodes - 1
+
+
+def _remove_stale_builds(path: Path) -> None:
+    """Delete half-built stores next to `path` whose creating process is gone (killed mid-creation)."""
+    for tmp in path.parent.glob(f'.{path.name}.creating-*'):
+        try:
+            pid = int(tmp.name.rsplit('-', 2)[-2])
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            shutil.rmtree(tmp, ignore_errors=True)
+        except (ValueError, IndexError, PermissionError):
+            continue
 
 
 def _partial(x: np.ndarray) -> dict[str, Any]:
@@ -268,8 +434,8 @@ def episode_stats(arrays: dict[str, np.ndarray]) -> dict[str, Any]:
     depth = np.asarray(arrays['depth'])
     valid = depth[np.isfinite(depth)].astype(np.float64)
     out['depth'] = {'count': int(valid.size), 'sum': [float(valid.sum())], 'sumsq': [float((valid ** 2).sum())],
-                    'min': [float(valid.min()) if valid.size else math.inf],
-                    'max': [float(valid.max()) if valid.size else -math.inf], 'pixels': int(depth.size)}
+                    'min': [float(valid.min())] if valid.size else None,
+                    'max': [float(valid.max())] if valid.size else None, 'pixels': int(depth.size)}
     return out
 
 
@@ -286,9 +452,11 @@ def aggregate_stats(partials: list[dict[str, Any]]) -> dict[str, Any]:
         ss = np.sum([p['sumsq'] for p in parts], axis=0)
         mean = s / count
         std = np.sqrt(np.maximum(ss / count - mean ** 2, 0.0))
+        mins = [p['min'] for p in parts if p['count'] and p['min'] is not None and np.all(np.isfinite(p['min']))]
+        maxs = [p['max'] for p in parts if p['count'] and p['max'] is not None and np.all(np.isfinite(p['max']))]
         entry = {'mean': mean.tolist(), 'std': std.tolist(),
-                 'min': np.min([p['min'] for p in parts], axis=0).tolist(),
-                 'max': np.max([p['max'] for p in parts], axis=0).tolist(), 'count': count}
+                 'min': np.min(mins, axis=0).tolist() if mins else None,
+                 'max': np.max(maxs, axis=0).tolist() if maxs else None, 'count': count}
         if key == 'depth':
             entry['valid_fraction'] = count / max(1, sum(p['pixels'] for p in parts))
         stats[key] = entry
