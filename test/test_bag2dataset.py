@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import shutil
 from pathlib import Path
 
@@ -218,3 +219,123 @@ def test_cli_reports_and_exit_codes(bag_factory, tmp_path, capsys):
     assert main([str(tmp_path / 'nope'), '-o', str(out)]) == 2
     assert 'no such bag' in capsys.readouterr().err
     assert main([str(good), '-o', str(out), '--config', str(tmp_path / 'missing.yaml')]) == 2
+
+
+# -- hostile inputs (issue 11 items 2, 4, 8) -------------------------------------------------------------
+def rewrite_bag(src, dst: Path, edit) -> Path:
+    """Copy a bag message by message; `edit(role, msg)` returns (msgtype, msg) to write instead, or None."""
+    from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    roles = {t: r for r, t in TOPICS.items()}
+    with Reader(src) as reader, Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conns = {}
+        for conn, stamp, raw in reader.messages():
+            msg = ts.deserialize_cdr(raw, conn.msgtype)
+            msgtype, msg = edit(roles.get(conn.topic), msg) or (conn.msgtype, msg)
+            if conn.topic not in conns:
+                conns[conn.topic] = writer.add_connection(conn.topic, msgtype, typestore=ts)
+            writer.write(conns[conn.topic], stamp, ts.serialize_cdr(msg, msgtype))
+    return dst
+
+
+def no_nonfinite_json(text: str):
+    return json.loads(text, parse_constant=lambda c: pytest.fail(f'{c} is not JSON'))
+
+
+def test_bad_metadata_yaml_fails_only_that_bag(bag_factory, tmp_path, capsys):
+    good, good2 = bag_factory(**SMALL), bag_factory(**SMALL, seed=1)
+    bad = {'binary': b'\xff\xfe\x00\x81garbage', 'list': b'- a\n- b\n',
+           'syntax': b'rosbag2_bagfile_information: {storage_identifier: [mcap\n'}
+    paths = []
+    for name, content in bad.items():
+        p = tmp_path / name
+        shutil.copytree(good, p)
+        (p / 'metadata.yaml').write_bytes(content)
+        paths.append(str(p))
+    out = tmp_path / 'meta.zarr'
+    code = main([str(good), *paths, str(good2), '-o', str(out), '--no-progress', '--workers', '1',
+                 '--report-json', str(tmp_path / 'r.json')])
+    err = capsys.readouterr().err
+    assert code == 1 and '3 bag(s) failed' in err and 'Traceback' not in err
+    reports = {Path(r['source']).name: r for r in json.loads((tmp_path / 'r.json').read_text())}
+    assert 'not a text file' in reports['binary']['error']
+    assert 'expected a mapping' in reports['list']['error'] and 'list' in reports['list']['error']
+    assert 'not valid YAML' in reports['syntax']['error']
+    assert ClipStore(out).n_episodes == 2                     # the bags before and after still converted
+
+
+def test_bags_without_an_episode_exit_nonzero_with_reasons(bag_factory, tmp_path, capsys):
+    src = bag_factory(**SMALL)
+
+    def string_colour(role, msg):
+        if role == 'color':
+            from rosbags.typesys import Stores, get_typestore
+            return 'std_msgs/msg/String', get_typestore(Stores.ROS2_JAZZY).types['std_msgs/msg/String'](data='x')
+        return None
+
+    def wrong_info(role, msg):
+        if role == 'camera_info':
+            msg.width, msg.height = 320, 240
+        return None
+
+    cases = {
+        'string': (rewrite_bag(src, tmp_path / 'string', string_colour),
+                   "color topic '/camera/camera/color/image_raw' has type std_msgs/msg/String"),
+        'short': (bag_factory(**{**SMALL, 'duration_s': 0.1}), 'episode shorter than min_episode_frames'),
+        'info': (rewrite_bag(src, tmp_path / 'info', wrong_info), 'no camera_info for 160x120'),
+        'yuv': (bag_factory(**SMALL, yuv_color=list(range(120))), 'no usable color message'),
+    }
+    for name, (bag, reason) in cases.items():
+        rj = tmp_path / f'{name}.json'
+        code = main([str(bag), '-o', str(tmp_path / f'{name}.zarr'), '--no-progress', '--workers', '1',
+                     '--report-json', str(rj)])
+        text = capsys.readouterr()
+        assert code == 1, name
+        (report,) = json.loads(rj.read_text())
+        assert reason in report['error'], (name, report['error'])
+        assert 'Traceback' not in text.err
+    (yuv,) = json.loads((tmp_path / 'yuv.json').read_text())   # the failed bag keeps its counts and reasons
+    assert yuv['messages_read'][TOPICS['color']] == 120
+    assert any('yuv422' in k and n == 120 for k, n in yuv['malformed'][TOPICS['color']].items())
+
+
+def test_absurd_finite_values_are_rejected_and_counted(bag_factory, tmp_path):
+    from rosbags.typesys import Stores, get_typestore
+
+    from msg_adapters import image_to_numpy, numpy_to_image
+
+    Image = get_typestore(Stores.ROS2_JAZZY).types['sensor_msgs/msg/Image']
+    src = bag_factory(**SMALL)
+    count = {'pose': 0}
+
+    def absurd(role, msg):
+        if role == 'ee_pose':
+            count['pose'] += 1
+            if count['pose'] % 10 == 0:
+                msg.pose.position.x = 1e300          # finite in float64, inf in float32
+        if role == 'depth':
+            d = image_to_numpy(msg).astype(np.float32) / 1000
+            d[:6, :8] = 1e30                          # 48 absurd pixels in every depth frame
+            return 'sensor_msgs/msg/Image', numpy_to_image(d, '32FC1', Image, msg.header)
+        return None
+
+    out = tmp_path / 'absurd.zarr'
+    reports = convert([rewrite_bag(src, tmp_path / 'absurd', absurd)], out, cfg(), progress=False)
+    r = reports[0]
+    assert not r.error, r.error
+    pose_reasons = r.malformed[TOPICS['ee_pose']]
+    assert sum(n for k, n in pose_reasons.items() if 'workspace bound of 10 m' in k) == 40   # 400 poses / 10
+    assert r.rejected == {'depth pixels outside [0, 20] m (made invalid)': 40 * 48}
+    assert r.frames_kept == 40
+    store = ClipStore(out)
+    ep = store.episode(0)
+    assert np.isfinite(ep['ee_pose']).all() and np.abs(ep['ee_pose'][:, :3]).max() < 1
+    assert np.isfinite(ep['action']).all()
+    assert np.nanmax(ep['depth']) < 1.0                        # table and arm only: 1e30 never blends in
+    no_nonfinite_json((out / 'meta' / '.zattrs').read_text())
+    for key in ('ee_pose', 'action', 'gripper', 'depth'):
+        for stat in ('mean', 'std', 'min', 'max'):
+            assert np.isfinite(store.stats[key][stat]).all(), (key, stat)
+    assert 'rejected' in r.summary()

@@ -7,16 +7,21 @@ Per bag, two passes over the file keep memory bounded by the *output* size:
 In between, pure functions (`sync.py`) order each stream, split on clock jumps, resample colour to the
 target rate and match depth / pose / gripper / mask by nearest stamp. Every grid slot that does not
 become a frame is counted under the reason it was dropped. Bags convert in parallel processes; the
-store is written only by the parent, one committed episode at a time (see clip_store.py).
+store is written only by the parent, one committed episode at a time, under the store's write lock, so
+several conversions may append to one store (see clip_store.py). Values are range-checked at this
+boundary (`LimitsConfig`, docs/hostile_inputs.md); any per-bag failure becomes that bag's report.
 """
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import logging
+import math
 import os
 import signal
 import sys
+import threading
 from collections import Counter
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -35,6 +40,7 @@ from msg_adapters import (
     joint_value,
     pose_to_numpy,
     stamp_to_ns,
+    to_depth_m,
 )
 
 from .. import conventions as C
@@ -43,12 +49,22 @@ from ..paths import config_path
 from . import sync
 from .actions import ACTION_DEFINITION, ACTION_NAMES, continuous_quaternions, make_actions
 from .bag_source import BagError, BagSource, MissingTopicError, RawMessage
-from .clip_store import ClipStore, ClipStoreError, EpisodeData
-from .decode import decode_image
+from .clip_store import DEFAULT_LOCK_TIMEOUT_S, ClipStore, ClipStoreError, EpisodeData
+from .decode import _raw, decode_image
+from .resize import resize_depth
 
 log = logging.getLogger(__name__)
 IMAGE_ROLES = ('color', 'depth', 'robot_mask', 'object_mask')
 REQUIRED_ROLES = ('color', 'depth', 'camera_info', 'ee_pose', 'gripper')
+# Message types each role accepts (a wrong type on a topic is a clear per-bag error, not silent drops).
+_IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
+ROLE_TYPES = {
+    'color': _IMAGE_TYPES, 'depth': _IMAGE_TYPES, 'robot_mask': _IMAGE_TYPES, 'object_mask': _IMAGE_TYPES,
+    'camera_info': ('sensor_msgs/msg/CameraInfo',),
+    'ee_pose': ('geometry_msgs/msg/PoseStamped', 'geometry_msgs/msg/Pose', 'geometry_msgs/msg/TransformStamped',
+                'geometry_msgs/msg/Transform'),
+    'gripper': ('sensor_msgs/msg/JointState',),
+}
 
 
 # -- configuration ---------------------------------------------------------------------------------------
@@ -74,6 +90,23 @@ class SyncConfig:
 
 
 @dataclass
+class LimitsConfig:
+    """Plausible ranges; values outside are rejected at the boundary and counted (docs/hostile_inputs.md)."""
+
+    max_position_m: float = 10.0       # |x|, |y|, |z| of an EE pose (workspace bound); beyond: message rejected
+    max_abs_gripper: float = 1000.0    # |gripper value| (A1 stroke is in mm); beyond: message rejected
+    max_depth_m: float = 20.0          # depth pixels beyond this (or negative) become invalid (NaN)
+    max_intrinsic_px: float = 1.0e6    # |fx|, |fy|, |cx|, |cy| of camera_info; beyond: message rejected
+    max_abs_distortion: float = 1.0e3  # |each distortion coefficient|; beyond: message rejected
+
+    def __post_init__(self) -> None:
+        for name in ('max_position_m', 'max_abs_gripper', 'max_depth_m', 'max_intrinsic_px', 'max_abs_distortion'):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f'limits.{name} must be a finite number > 0, got {v!r}')
+
+
+@dataclass
 class Bag2DatasetConfig:
     topics: TopicMap = field(default_factory=TopicMap)
     gripper_joint: str = 'gripper'
@@ -88,6 +121,8 @@ class Bag2DatasetConfig:
     drop_all_invalid_depth: bool = True
     chunk_frames: int = 16
     workers: int = 2
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    lock_timeout_s: float = DEFAULT_LOCK_TIMEOUT_S   # how long to wait for another writer's commit
 
     def __post_init__(self) -> None:
         if len(self.resolution) != 2 or min(self.resolution) < 8:
@@ -123,6 +158,7 @@ class BagReport:
     notes: list[str] = field(default_factory=list)
     damage: str | None = None
     lost_messages: dict[str, int] = field(default_factory=dict)
+    rejected: dict[str, int] = field(default_factory=dict)   # values outside the limits (pixels / messages)
     error: str | None = None
 
     def drop(self, reason: str, n: int = 1) -> None:
@@ -147,6 +183,8 @@ class BagReport:
         for topic, reasons in self.malformed.items():
             for reason, n in reasons.items():
                 lines.append(f'    malformed {topic}: {n} x {reason}')
+        for reason, n in self.rejected.items():
+            lines.append(f'  rejected {n} x {reason}')
         if self.clock_jumps:
             lines.append(f'  clock jumps: {self.clock_jumps} (split into separate episodes)')
         lines.append(f'  frames: {self.grid_slots} slots at the target rate -> kept {self.frames_kept} '
@@ -201,6 +239,14 @@ def _resolve_topics(src: BagSource, cfg: Bag2DatasetConfig, report: BagReport) -
             continue
         if found != topic:
             report.notes.append(f'{role}: {topic!r} not recorded, using {found!r}')
+        msgtype = src.topics[found]
+        if msgtype not in ROLE_TYPES[role]:
+            problem = (f'{role} topic {found!r} has type {msgtype}, expected '
+                       + ' or '.join(ROLE_TYPES[role]))
+            if role in REQUIRED_ROLES:
+                raise BagError(problem)
+            report.notes.append(f'{problem}: {role} marked absent')
+            continue
         roles[role] = found
     return roles
 
@@ -217,13 +263,28 @@ def _index_value(role: str, msg: Any, cfg: Bag2DatasetConfig) -> Any:
                                          f'{", ".join(allowed_enc)}')
             return (w, h)
         return None   # CompressedImage: size known after decoding in pass 2
+    lim = cfg.limits
     if role == 'camera_info':
-        return camera_info_to_intrinsics(msg)
+        intr = camera_info_to_intrinsics(msg)
+        if max(abs(intr.fx), abs(intr.fy), abs(intr.cx), abs(intr.cy)) > lim.max_intrinsic_px:
+            raise MessageFormatError('k', f'fx, fy, cx or cy beyond {lim.max_intrinsic_px:g} px '
+                                     '(limits.max_intrinsic_px)')
+        if not all(math.isfinite(d) and abs(d) <= lim.max_abs_distortion for d in intr.d):
+            raise MessageFormatError('d', f'distortion coefficient non-finite or beyond {lim.max_abs_distortion:g} '
+                                     '(limits.max_abs_distortion)')
+        return intr
     if role == 'ee_pose':
         pos, quat = pose_to_numpy(msg)
+        if not np.all(np.abs(pos) <= lim.max_position_m):
+            raise MessageFormatError('position', f'beyond the workspace bound of {lim.max_position_m:g} m per axis '
+                                     '(limits.max_position_m)')
         return np.concatenate([pos, quat])
     if role == 'gripper':
-        return joint_value(msg, cfg.gripper_joint, cfg.gripper_field)
+        value = joint_value(msg, cfg.gripper_joint, cfg.gripper_field)
+        if abs(value) > lim.max_abs_gripper:
+            raise MessageFormatError(cfg.gripper_field, f'gripper value beyond {lim.max_abs_gripper:g} '
+                                     '(limits.max_abs_gripper)')
+        return value
     raise AssertionError(role)
 
 
@@ -350,8 +411,20 @@ def _plan_run(part: dict[str, Sorted], run: slice, run_id: int, cfg: Bag2Dataset
 
 
 # -- pass 2: decode the kept frames ----------------------------------------------------------------------
-def _decode(src: BagSource, streams: dict[str, Stream], frames: list[PlannedFrame], cfg: Bag2DatasetConfig
-            ) -> dict[str, dict[int, tuple[np.ndarray, tuple[int, int]] | str]]:
+def _decode_depth(msg: Any, cfg: Bag2DatasetConfig) -> tuple[tuple[np.ndarray, tuple[int, int]], int]:
+    """Depth in metres with pixels outside [0, limits.max_depth_m] made invalid *before* resizing (so an
+    absurd value never blends into its neighbours); returns the frame and how many pixels were rejected."""
+    arr, enc = _raw(msg)
+    depth = to_depth_m(arr, enc, cfg.depth_scale_m)
+    bad = np.isfinite(depth) & ((depth < 0) | (depth > cfg.limits.max_depth_m))
+    n_bad = int(np.count_nonzero(bad))
+    if n_bad:
+        depth = np.where(bad, np.float32(np.nan), depth)
+    return (resize_depth(depth, cfg.size, cfg.depth_min_valid_fraction), (arr.shape[1], arr.shape[0])), n_bad
+
+
+def _decode(src: BagSource, streams: dict[str, Stream], frames: list[PlannedFrame], cfg: Bag2DatasetConfig,
+            report: BagReport | None = None) -> dict[str, dict[int, tuple[np.ndarray, tuple[int, int]] | str]]:
     wanted: dict[str, set[int]] = {'color': {f.color for f in frames}, 'depth': {f.depth for f in frames}}
     for role in ('robot_mask', 'object_mask'):
         wanted[role] = {f.masks[role] for f in frames if role in f.masks}
@@ -367,8 +440,15 @@ def _decode(src: BagSource, streams: dict[str, Stream], frames: list[PlannedFram
         for role in topic_roles[raw.topic]:
             if n in wanted[role]:
                 try:
-                    out[role][n] = decode_image(role, src.deserialize(raw), cfg.size, cfg.depth_scale_m,
-                                                cfg.depth_min_valid_fraction)
+                    msg = src.deserialize(raw)
+                    if role == 'depth':
+                        out[role][n], n_bad = _decode_depth(msg, cfg)
+                        if n_bad and report is not None:
+                            key = f'depth pixels outside [0, {cfg.limits.max_depth_m:g}] m (made invalid)'
+                            report.rejected[key] = report.rejected.get(key, 0) + n_bad
+                    else:
+                        out[role][n] = decode_image(role, msg, cfg.size, cfg.depth_scale_m,
+                                                    cfg.depth_min_valid_fraction)
                 except Exception as exc:  # noqa: BLE001 - undecodable payloads become a counted drop
                     out[role][n] = f'{type(exc).__name__}: {exc}'
     return out
@@ -473,10 +553,12 @@ def _episode(rows: list[dict[str, Any]], cfg: Bag2DatasetConfig, report: BagRepo
 
 
 # -- one bag ---------------------------------------------------------------------------------------------
-def convert_bag(path: str | Path, cfg: Bag2DatasetConfig) -> BagResult:
-    """Convert one bag in memory (episodes at the target resolution) with its report; raises BagError."""
+def convert_bag(path: str | Path, cfg: Bag2DatasetConfig, report: BagReport | None = None) -> BagResult:
+    """Convert one bag in memory (episodes at the target resolution) with its report; raises BagError,
+    also when the bag yields no episode. The counts gathered up to a failure stay in `report` (pass one in
+    to keep them)."""
     path = Path(path)
-    report = BagReport(source=str(path))
+    report = report if report is not None else BagReport(source=str(path))
     with BagSource(path) as src:
         report.storage = src.storage
         roles = _resolve_topics(src, cfg, report)
@@ -493,21 +575,32 @@ def convert_bag(path: str | Path, cfg: Bag2DatasetConfig) -> BagResult:
                 raise BagError(f'{path}: no usable {role} message on {roles[role]!r} '
                                f'({streams[role].read} read, {sum(streams[role].malformed.values())} malformed)')
         frames = _plan(streams, cfg, report)
-        decoded = _decode(src, streams, frames, cfg)
+        decoded = _decode(src, streams, frames, cfg, report)
         report.damage = src.status.damage
         report.lost_messages = dict(src.status.lost)
         episodes = _assemble(frames, decoded, streams, cfg, report, path)
+    if not episodes:
+        dropped = '; '.join(f'{n} x {reason}' for reason, n in sorted(report.frames_dropped.items(),
+                                                                    key=lambda kv: -kv[1])) or 'none'
+        raise BagError(f'{path}: no episode: {report.grid_slots} grid slot(s) at {cfg.rate_hz:g} Hz, 0 kept '
+                       f'(dropped: {dropped})')
     for ep in episodes:
         ep.info['report'] = asdict(report)
     return BagResult(report, episodes)
 
 
 def _convert_safe(path: str, cfg: Bag2DatasetConfig) -> BagResult:
-    """Worker entry: a bag that cannot be converted becomes a report with `error`, never a crash."""
+    """Worker entry: a bag that cannot be converted becomes a report with `error` (keeping every count
+    and malformed-message reason gathered before the failure), never a crash of the run."""
+    report = BagReport(source=str(path))
     try:
-        return convert_bag(path, cfg)
+        return convert_bag(path, cfg, report)
     except (BagError, ClipStoreError, MessageFormatError, OSError) as exc:
-        return BagResult(BagReport(source=str(path), error=str(exc)), [])
+        report.error = str(exc)
+    except Exception as exc:  # noqa: BLE001 - a hostile bag must not abort the other bags
+        log.debug('unexpected failure converting %s', path, exc_info=True)
+        report.error = f'unexpected {type(exc).__name__}: {exc}'
+    return BagResult(report, [])
 
 
 # -- many bags into one store ----------------------------------------------------------------------------
@@ -528,7 +621,7 @@ def convert(bags: Sequence[str | Path], out: str | Path, cfg: Bag2DatasetConfig,
             raise BagError(f'{b}: no such bag')
     store = ClipStore.open_or_create(out, resolution=cfg.size, rate_hz=cfg.rate_hz, action_names=ACTION_NAMES,
                                      action_definition=ACTION_DEFINITION, chunk_frames=cfg.chunk_frames,
-                                     attrs={'converter': 'bag2dataset'})
+                                     attrs={'converter': 'bag2dataset'}, lock_timeout_s=cfg.lock_timeout_s)
     present = Counter((e.get('fingerprint'), e.get('bag_episodes')) for e in store.episodes)
     complete = {fp for (fp, total), n in present.items() if fp and n == total}
     reports: list[BagReport] = []
@@ -547,7 +640,8 @@ def convert(bags: Sequence[str | Path], out: str | Path, cfg: Bag2DatasetConfig,
             results = (_convert_safe(str(b), cfg) for b in todo)
             _commit_all(store, todo, results, reports, bar)
         else:
-            pool = ProcessPoolExecutor(workers, mp_context=get_context('spawn'), initializer=_ignore_sigint)
+            pool = ProcessPoolExecutor(workers, mp_context=get_context('spawn'), initializer=_worker_init,
+                                       initargs=(os.getpid(),))
             try:
                 results = pool.map(_convert_safe, [str(b) for b in todo], [cfg] * len(todo))
                 _commit_all(store, todo, results, reports, bar)
@@ -558,20 +652,43 @@ def convert(bags: Sequence[str | Path], out: str | Path, cfg: Bag2DatasetConfig,
     return reports
 
 
-def _ignore_sigint() -> None:
-    """Workers leave Ctrl-C to the parent, which owns the store and reports what was committed."""
+def _worker_init(parent_pid: int) -> None:
+    """Workers leave Ctrl-C to the parent, which owns the store and reports what was committed, and die
+    with their parent: the kernel sends SIGKILL when it exits (PR_SET_PDEATHSIG, Linux), and a watchdog
+    thread covers the parent dying before that was set up (and other systems)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith('linux'):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)   # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+    def watchdog() -> None:
+        while os.getppid() == parent_pid:
+            threading.Event().wait(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watchdog, name='parent-watchdog', daemon=True).start()
 
 
 def _commit_all(store: ClipStore, todo: list[Path], results, reports: list[BagReport], bar: tqdm) -> None:
     for bag, result in zip(todo, results):
         fp = fingerprint(bag)
-        # An interrupted earlier run may have committed the first episodes of this bag: skip those.
-        have = {e.get('bag_episode') for e in store.episodes if e.get('fingerprint') == fp}
-        for n, ep in enumerate(result.episodes):
-            if n not in have:
-                info = {**ep.info, 'fingerprint': fp, 'bag_episode': n, 'bag_episodes': len(result.episodes)}
-                store.append_episode(ep.arrays, info)
+        if result.episodes:
+            # Under the write lock the store is re-read, so episodes another writer (or an interrupted
+            # earlier run) committed for this bag are seen and skipped, and a bag's episodes stay together.
+            with store.writing():
+                have = {e.get('bag_episode') for e in store.episodes if e.get('fingerprint') == fp}
+                for n, ep in enumerate(result.episodes):
+                    if n not in have:
+                        info = {**ep.info, 'fingerprint': fp, 'bag_episode': n,
+                                'bag_episodes': len(result.episodes)}
+                        store.append_episode(ep.arrays, info)
+                if len(have) >= len(result.episodes):
+                    result.report.notes.append('already in the store (committed by another writer): skipped')
         reports.append(result.report)
         bar.set_postfix(frames=store.n_frames, episodes=store.n_episodes)
         bar.update(1)
@@ -588,6 +705,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
                    help='target size: N (square) or W H; overrides the config')
     p.add_argument('--rate', type=float, help='resampling rate in Hz; overrides the config')
     p.add_argument('--workers', type=int, help='parallel processes; overrides the config')
+    p.add_argument('--lock-timeout', type=float, metavar='S',
+                   help='seconds to wait for another writer of the same store (default 600; 0 = fail at once)')
     p.add_argument('--allow-duplicates', action='store_true', help='convert bags already in the store again')
     p.add_argument('--report-json', help='also write the per-bag reports to this JSON file')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
@@ -604,6 +723,8 @@ def run(args: argparse.Namespace) -> int:
         overrides['rate_hz'] = args.rate
     if args.workers is not None:
         overrides['workers'] = args.workers
+    if getattr(args, 'lock_timeout', None) is not None:
+        overrides['lock_timeout_s'] = args.lock_timeout
     cfg = load_config(Bag2DatasetConfig, args.config or config_path('bag2dataset.yaml'), overrides)
     try:
         reports = convert(args.bags, args.out, cfg, progress=not args.no_progress,

@@ -55,21 +55,43 @@ def _storage_of(path: Path) -> str:
         raise BagError(f'{path}: expected a rosbag2 folder or a .mcap file (for sqlite3 pass the bag folder)')
     if not path.is_dir():
         raise BagError(f'{path}: no such bag')
-    meta = path / 'metadata.yaml'
-    if meta.is_file():
-        info = yaml.safe_load(meta.read_text()) or {}
-        return str(info.get('rosbag2_bagfile_information', {}).get('storage_identifier', 'unknown'))
+    if (path / 'metadata.yaml').is_file():
+        return str(_bag_info(path).get('storage_identifier', 'unknown'))
     if list(path.glob('*.mcap')):
         return 'mcap'
     raise BagError(f'{path}: not a rosbag2 folder (no metadata.yaml and no .mcap file)')
 
 
+def _bag_info(path: Path) -> dict[str, Any]:
+    """The `rosbag2_bagfile_information` mapping of a bag folder's metadata.yaml; BagError if it is not
+    UTF-8 YAML of that shape (binary garbage, a list, a syntax error)."""
+    meta = path / 'metadata.yaml'
+    try:
+        text = meta.read_bytes().decode('utf-8')
+        doc = yaml.safe_load(text)
+    except UnicodeDecodeError as exc:
+        raise BagError(f'{meta}: not a text file ({exc})') from exc
+    except yaml.YAMLError as exc:
+        raise BagError(f'{meta}: not valid YAML: {" ".join(str(exc).split())}') from exc
+    except OSError as exc:
+        raise BagError(f'{meta}: cannot read: {exc}') from exc
+    info = doc.get('rosbag2_bagfile_information') if isinstance(doc, dict) else None
+    if not isinstance(info, dict):
+        raise BagError(f'{meta}: expected a mapping with a rosbag2_bagfile_information mapping, got '
+                       f'{type(doc).__name__}' + (' without it' if isinstance(doc, dict) else ''))
+    return info
+
+
 def _metadata_counts(path: Path) -> dict[str, int]:
-    meta = path / 'metadata.yaml' if path.is_dir() else None
-    if meta is None or not meta.is_file():
+    if not path.is_dir() or not (path / 'metadata.yaml').is_file():
         return {}
-    info = (yaml.safe_load(meta.read_text()) or {}).get('rosbag2_bagfile_information', {})
-    return {t['topic_metadata']['name']: int(t['message_count']) for t in info.get('topics_with_message_count', [])}
+    counts = {}
+    for t in _bag_info(path).get('topics_with_message_count') or []:
+        try:
+            counts[str(t['topic_metadata']['name'])] = int(t['message_count'])
+        except (TypeError, KeyError, ValueError):
+            continue   # only used to say how much a damaged bag lost
+    return counts
 
 
 class BagSource:
@@ -87,9 +109,9 @@ class BagSource:
             self._reader.open()
             self.topics = {t: i.msgtype for t, i in self._reader.topics.items()}
             self.counts = {t: int(i.msgcount) for t, i in self._reader.topics.items()}
-        except AnyReaderError as exc:
-            if self.storage != 'mcap':
-                raise BagError(f'{self.path}: cannot open {self.storage} bag: {exc}') from exc
+        except Exception as exc:  # noqa: BLE001 - rosbags raises many types on hostile files
+            if self.storage != 'mcap' or not isinstance(exc, AnyReaderError):
+                raise BagError(f'{self.path}: cannot open {self.storage} bag: {type(exc).__name__}: {exc}') from exc
             self._reader = None
             self._salvage_files = [self.path] if self.path.is_file() else sorted(self.path.glob('*.mcap'))
             self.status = ReadStatus(complete=False, damage=f'damaged mcap ({exc}); reading what precedes it')
