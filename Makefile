@@ -15,17 +15,22 @@ APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
 
 setup: system-deps $(STAMP)
 
+# Outside CI a failed install only warns (the rendering tests then skip); with CI=true it is an error, and
+# pytest, which sees CI=true too, fails the rendering tests instead of skipping them.
 system-deps:
 	@missing=$$(for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	case "$${CI:-}" in true|TRUE|True|1|yes) ci=1;; *) ci=0;; esac; \
+	fail() { if [ $$ci = 1 ]; then echo "error (CI=true): $$1" >&2; exit 1; fi; \
+	  echo "warning: $$1: simulator rendering tests will skip"; }; \
 	if [ -n "$$missing" ]; then \
 	  if [ "$$(id -u)" = 0 ]; then SUDO=; elif command -v sudo >/dev/null; then SUDO=sudo; else SUDO=none; fi; \
 	  if [ "$$SUDO" = none ]; then \
-	    echo "warning: cannot apt-get install$$missing (not root): simulator rendering tests will skip"; \
+	    fail "cannot apt-get install $$(echo $$missing) (not root)"; \
 	  else \
 	    echo "installing system packages:" $$missing; \
 	    { $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq \
 	      --no-install-recommends $$missing >/dev/null; } \
-	      || echo "warning: apt-get failed for$$missing: simulator rendering tests will skip"; \
+	      || fail "apt-get failed for $$(echo $$missing)"; \
 	  fi; \
 	fi
 

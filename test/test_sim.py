@@ -1,9 +1,11 @@
 """rodyn sim: geometry of the rendered 2.5D frames, masks, orientation, reproducibility, bag round trip.
 
 Rendering tests need metaworld/mujoco (the [sim] extra) and an offscreen GL backend; they skip with the
-reason where those are missing. The shipped-sample tests need neither.
+reason where those are missing (and fail instead under CI=true). The shipped-sample tests need neither.
 """
 from __future__ import annotations
+
+import os
 
 import numpy as np
 import pytest
@@ -19,18 +21,26 @@ from rodyn_ros.sim.camera import backproject, quat_xyzw_to_rotation
 from rodyn_ros.sim.record import EpisodeSpec, SimConfig
 
 
+def in_ci() -> bool:
+    return os.environ.get('CI', '').strip().lower() in ('true', '1', 'yes')
+
+
 @pytest.fixture(scope='module')
 def sim():
-    """Skip (with the reason) unless the simulator renders here."""
+    """Skip (with the reason) only when the simulator cannot start here: metaworld/mujoco missing or no
+    offscreen GL context (scene.SimUnavailable). Any other exception is a bug and fails the tests; under
+    CI=true a simulator that cannot start fails them too."""
+    from rodyn_ros.sim import scene
     try:
-        from rodyn_ros.sim import scene
         env = scene.make_env('push', 0)
         r = scene.SceneRenderer(env, 16, 16, SimConfig().camera)
-        r.render()
-        r.close()
-        env.close()
-    except Exception as exc:  # noqa: BLE001 - SimUnavailable, ImportError, GL errors
-        pytest.skip(f'simulator cannot render here: {exc}')
+    except scene.SimUnavailable as exc:
+        if in_ci():
+            pytest.fail(f'CI=true but the simulator cannot start: {exc}')
+        pytest.skip(f'simulator cannot start here: {exc}')
+    r.render()
+    r.close()
+    env.close()
     return scene
 
 

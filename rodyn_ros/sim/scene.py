@@ -37,10 +37,16 @@ class SimUnavailable(RuntimeError):
 
 
 def _import():
+    """metaworld and mujoco, or SimUnavailable (not installed; MUJOCO_GL names no usable GL backend)."""
+    try:
+        import mujoco
+    except ImportError as exc:
+        raise SimUnavailable(f'the simulator needs the [sim] extra (pip install -e ".[sim]"): {exc}') from exc
+    except (OSError, RuntimeError) as exc:   # mujoco loads the MUJOCO_GL backend (EGL / OSMesa) at import
+        raise SimUnavailable(f'no offscreen GL backend (MUJOCO_GL={os.environ.get("MUJOCO_GL")}): {exc}') from exc
     try:
         import metaworld
         import metaworld.policies
-        import mujoco
     except ImportError as exc:
         raise SimUnavailable(f'the simulator needs the [sim] extra (pip install -e ".[sim]"): {exc}') from exc
     return metaworld, mujoco
