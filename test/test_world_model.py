@@ -134,6 +134,69 @@ def test_kv_cache_rollout_equals_no_cache_rollout(mask_guidance):
     assert r.rgb.shape == (2, 2, 4, 64, 64, 3) and r.depth.shape == (2, 2, 4, 64, 64) and r.reward.shape == (2, 2, 4)
 
 
+@pytest.mark.parametrize('mask_guidance', [True, False])
+def test_stepping_one_action_at_a_time_equals_one_rollout(mask_guidance):
+    wm = tiny_world_model(mask_guidance, reward_head=True)
+    ctx, plan = sample_context()
+    whole = wm.rollout(ctx, plan, n_samples=2, temperature=1.0, top_k=10, seed=5)
+    session = wm.start(ctx, n_samples=2, temperature=1.0, top_k=10, seed=5)
+    steps = [session.step(plan[:, k]) for k in range(plan.shape[1])]          # (B, A): one action each
+    assert torch.equal(torch.cat([s.tokens for s in steps], 2), whole.tokens)
+    assert torch.equal(torch.cat([s.rgb for s in steps], 2), whole.rgb)
+    torch.testing.assert_close(torch.cat([s.reward for s in steps], 2), whole.reward, atol=1e-5, rtol=1e-5)
+    chunked = wm.start(ctx, n_samples=2, temperature=1.0, top_k=10, seed=5)
+    parts = [chunked.step(plan[:, :1]), chunked.step(plan[:, 1:3]), chunked.step(plan[:, 3:])]
+    assert torch.equal(torch.cat([p.tokens for p in parts], 2), whole.tokens)
+    per_sample = wm.start(ctx, n_samples=2, temperature=1.0, top_k=10, seed=5)
+    same = per_sample.step(plan[:, None].expand(-1, 2, -1, -1))                # (B, N, k, A), equal per sample
+    assert torch.equal(same.tokens, whole.tokens)
+    with pytest.raises(ValueError, match='actions have 7 values'):
+        wm.start(ctx).step(plan[:, :, :7])
+    with pytest.raises(ValueError, match='NaN or inf'):
+        wm.start(ctx).step(torch.full_like(plan, float('nan')))
+
+
+@pytest.mark.parametrize('mask_guidance', [True, False])
+def test_session_slides_its_context_window_past_max_future_frames(mask_guidance):
+    """max_future_frames = 4: frames 5.. come from a new window whose context is the newest two imagined
+    frames; with argmax sampling they equal a fresh rollout started from those two frames."""
+    wm = tiny_world_model(mask_guidance, reward_head=True)
+    ctx, plan = sample_context()
+    long_plan = torch.cat([plan, plan.flip(1), plan[:, :2]], 1)               # 10 actions
+    session = wm.start(ctx, n_samples=1, temperature=0)
+    r = session.step(long_plan)
+    assert r.tokens.shape == (2, 1, 10, wm.transformer.cfg.dynamics_tokens) and r.rgb.shape[2] == 10
+    assert session.slides == 2 and session.frames_done == 10
+    assert torch.equal(r.tokens[:, :, :4], wm.rollout(ctx, plan, temperature=0).tokens)
+    mask = r.mask[:, 0, 2:4]
+    new_ctx = {'rgb': r.rgb[:, 0, 2:4], 'depth': r.depth[:, 0, 2:4],
+               'robot_mask': (mask > 0.5).float(), 'robot_mask_valid': torch.ones(2, 2, dtype=torch.bool),
+               'ee_pose': long_plan[:, 2:4, :7], 'gripper': long_plan[:, 2:4, 7]}
+    fresh = wm.rollout(new_ctx, long_plan[:, 4:8], temperature=0)
+    assert torch.equal(r.tokens[:, :, 4:8], fresh.tokens)
+    torch.testing.assert_close(r.reward[:, :, 4:8], fresh.reward, atol=1e-5, rtol=1e-5)
+
+
+def test_cache_modes_agree_on_the_bundled_default_checkpoint():
+    """A trained model reacts to position and cache bugs that a random tiny one hides: tokens and the logits
+    of every sampled token must agree between the persistent cache, re-prefill and no cache at all."""
+    from rodyn_ros.paths import model_path
+
+    wm = load_world_model(model_path('default/world_model'))
+    ctx, plan = sample_context()
+    ctx, plan = {k: v[:1] for k, v in ctx.items()}, torch.cat([plan, plan], 1)[:1]
+    runs = {}
+    for mode in ('persistent', 'reprefill', 'none'):
+        s = wm.start(ctx, temperature=1.0, top_k=50, seed=11, cache_mode=mode)
+        s.trace = []
+        runs[mode] = (s.step(plan), torch.stack(s.trace))
+    ref_tokens, ref_logits = runs['none']
+    for mode in ('persistent', 'reprefill'):
+        tokens, logits = runs[mode]
+        assert torch.equal(tokens.tokens, ref_tokens.tokens), mode
+        assert float((logits - ref_logits).abs().max()) < 2e-3, mode
+
+
 def test_rollout_is_deterministic_per_seed_and_checks_its_inputs():
     wm = tiny_world_model()
     ctx, plan = sample_context()

@@ -1,0 +1,277 @@
+"""Stepwise imagination: a `RolloutSession` holds one rollout's state between actions.
+
+`WorldModel.start(context, n_samples, ...)` encodes the T0 observed frames once (context tokens, the context
+memory of the dynamics pair) and feeds the prefix Z_1^c [S_1] ... Z_T0^c into a persistent KV cache. Each
+`step(actions)` then, per action a_t: feeds [S_t] = S_base + P_act(a_t) + P_mask(m_t) (m_t: the observed mask
+of the newest context frame for the first step, the model's own predicted mask of the previous imagined
+frame after that), reads the reward head at [S_t], samples the frame's dynamic tokens one at a time, and
+decodes the frame with the dynamics decoder. `WorldModel.rollout` is one `step` with the whole plan.
+
+Batching: B contexts x N samples are one flat batch of B*N sequences, sample n of context b at row b*N + n;
+actions may be given per context (B, ...) or per sample (B, N, ...). One seeded torch.Generator draws every
+sample in a fixed order, so a seed gives the same tokens whether the actions come one at a time or at once.
+
+Past `max_future_frames` the sequence would outgrow the positions the transformer was trained on, so the
+session slides its context window: the newest T0 imagined frames (their rgb, depth, mask thresholded at 0.5
+and marked valid, and as EE state the actions that produced them) are re-encoded as a new context, the KV
+cache is cleared and refilled with the new prefix, and stepping continues. Kept: the imagined frames, the
+actions, the generator's stream. Recomputed: context tokens, the context memory (and the reference frame the
+dynamics decoder blends with), the KV cache. Forgotten: everything older than the newest T0 frames.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
+
+import torch
+import torch.nn.functional as F
+
+if TYPE_CHECKING:
+    from .world_model import WorldModel
+
+CacheMode = Literal['persistent', 'reprefill', 'none']
+CACHE_MODES = ('persistent', 'reprefill', 'none')
+
+
+@dataclass
+class RolloutResult:
+    rgb: torch.Tensor          # (B, N, H, h, w, 3) uint8
+    depth: torch.Tensor | None  # (B, N, H, h, w) metres, NaN invalid
+    mask: torch.Tensor | None   # (B, N, H, h, w) robot-mask probability
+    tokens: torch.Tensor       # (B, N, H, Nd) dynamic token ids
+    reward: torch.Tensor | None  # (B, N, H) predicted reward of each planned action
+
+
+def context_actions(context: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Actions of the transitions inside the context: a_t = [ee_pose[t+1], gripper[t+1]], t < T0 - 1."""
+    state = torch.cat([context['ee_pose'].float(), context['gripper'].float()[..., None]], dim=-1)
+    return state[:, 1:]
+
+
+def pooled_mask(mask: torch.Tensor, valid: torch.Tensor | None, size: int) -> torch.Tensor:
+    """(B, T, H, W) mask (0/1 or probabilities) -> (B, T, size, size) area-pooled; invalid frames are zeros."""
+    b, t = mask.shape[:2]
+    m = F.adaptive_avg_pool2d(mask.float().reshape(b * t, 1, *mask.shape[2:]), size).view(b, t, size, size)
+    if valid is not None:
+        m = m * valid.float()[:, :, None, None]
+    return m
+
+
+CONTEXT_KEYS = ('rgb', 'depth', 'robot_mask', 'robot_mask_valid', 'ee_pose', 'gripper')
+
+
+class RolloutSession:
+    """One stepwise rollout of B contexts x N samples (see the module docstring)."""
+
+    def __init__(self, model: WorldModel, context: dict[str, torch.Tensor], n_samples: int = 1,
+                 temperature: float = 1.0, top_k: int | None = None, seed: int | None = 0,
+                 cache_mode: CacheMode = 'persistent'):
+        cfg = model.transformer.cfg
+        if cache_mode not in CACHE_MODES:
+            raise ValueError(f'cache_mode {cache_mode!r} is not one of {CACHE_MODES}')
+        missing = [k for k in CONTEXT_KEYS if k not in context]
+        if missing:
+            raise ValueError(f'context lacks {missing}')
+        t0 = context['rgb'].shape[1]
+        if t0 != cfg.context_frames:
+            raise ValueError(f'the model was trained with {cfg.context_frames} context frames, got {t0}')
+        if n_samples < 1:
+            raise ValueError(f'n_samples must be >= 1, got {n_samples}')
+        self.model, self.cfg = model, cfg
+        self.batch, self.samples = context['rgb'].shape[0], n_samples
+        self.temperature, self.top_k, self.cache_mode = temperature, top_k, cache_mode
+        self.device = next(model.parameters()).device
+        self.generator = torch.Generator(device='cpu').manual_seed(seed) if seed is not None else None
+        self.frames_done = 0       # imagined frames since start (all windows)
+        self.window_frames = 0     # imagined frames since the current context window began
+        self.slides = 0            # context windows re-encoded so far
+        self.trace: list[torch.Tensor] | None = None   # set to [] to record the logits of every sampled token
+        ctx = {k: context[k].to(self.device) for k in CONTEXT_KEYS}
+        # The newest T0 frames, one entry per frame with every CONTEXT_KEYS array per flat row: what a slide
+        # re-encodes (imagined frames without mask guidance are kept as token ids until then).
+        flat = {k: v.repeat_interleave(n_samples, 0) for k, v in ctx.items()}
+        self._recent = [{k: flat[k][:, t].float() if k in ('ee_pose', 'gripper', 'robot_mask') else flat[k][:, t]
+                         for k in CONTEXT_KEYS} for t in range(t0)]
+        self._begin_window(ctx, repeat=n_samples)
+
+    # -- public --------------------------------------------------------------------------------------------
+    @property
+    def flat_batch(self) -> int:
+        return self.batch * self.samples
+
+    @torch.no_grad()
+    def step(self, actions: torch.Tensor) -> RolloutResult:
+        """Imagine one frame per action. actions: (B, A) or (B, k, A) for every sample of a context, or
+        (B, N, k, A) per sample; A = the model's action size (EE pose + gripper). Returns k frames per sample."""
+        acts = self._flat_actions(actions)
+        k_total = acts.shape[1]
+        tokens, rewards, decoded = [], [], []
+        pending_decode = []     # (token slice, memory) of frames not decoded yet (no mask guidance)
+        for k in range(k_total):
+            if self.window_frames >= self.cfg.max_future_frames:
+                self._slide()
+            ids, reward = self._imagine_tokens(acts[:, k])
+            tokens.append(ids)
+            rewards.append(reward)
+            if self.cfg.mask_guidance:   # the next transition needs this frame's predicted mask
+                frame = self._decode(ids[:, None], self.memory)
+                decoded.append(frame)
+                self._frame_done(frame, acts[:, k])
+            else:
+                pending_decode.append((ids[:, None], self.memory))
+                self._frame_done(None, acts[:, k], ids)
+        decoded += self._decode_many(pending_decode)
+        return self._result(decoded, torch.stack(tokens, 1), rewards, k_total)
+
+    # -- context windows -------------------------------------------------------------------------------------
+    def _begin_window(self, ctx: dict[str, torch.Tensor], repeat: int) -> None:
+        """Encode T0 frames, fill the cache with Z_1^c [S_1] ... Z_T0^c; the next step feeds [S_T0]."""
+        tok, tr = self.model.tokenizer, self.model.transformer
+        enc, memory = tok.encode_context(tok.prepare(ctx))
+        self.memory = memory.repeat_interleave(repeat, 0)
+        ctx_ids = enc.ids.repeat_interleave(repeat, 0)
+        acts = context_actions(ctx).repeat_interleave(repeat, 0)
+        masks = pooled_mask(ctx['robot_mask'], ctx['robot_mask_valid'], self.cfg.mask_size).repeat_interleave(
+            repeat, 0)
+        t0 = self.cfg.context_frames
+        parts = []
+        for t in range(t0):
+            parts.append(tr.embed_context(ctx_ids[:, t]))
+            if t < t0 - 1:
+                parts.append(tr.transition(acts[:, t], masks[:, t]))
+        self.next_mask = masks[:, t0 - 1]          # m_t of the frame the next transition leaves
+        self.pending = None                        # the last dynamic token of the previous frame, not fed yet
+        self.seq: list[torch.Tensor] = []          # everything fed (for the reprefill / none modes)
+        self.cache = tr.new_cache(self.flat_batch) if self.cache_mode != 'none' else None
+        self.window_frames = 0
+        self._feed(torch.cat(parts, dim=1))
+
+    def _slide(self) -> None:
+        """Re-encode the newest T0 imagined frames as the new context (module docstring)."""
+        t0 = self.cfg.context_frames
+        entries = self._recent[-t0:]
+        for e in entries:
+            if 'rgb' not in e:   # decoded lazily (no mask guidance): decode now
+                e.update(self._as_context(self._decode(e.pop('ids'), e.pop('memory')), e['action']))
+        ctx = {k: torch.stack([e[k] for e in entries], dim=1) for k in CONTEXT_KEYS}
+        self._recent = entries
+        self._begin_window(ctx, repeat=1)
+        self.slides += 1
+
+    def _frame_done(self, frame: dict[str, torch.Tensor] | None, action: torch.Tensor,
+                    ids: torch.Tensor | None = None) -> None:
+        """Book-keeping after a frame: its mask feeds the next transition; it joins the newest T0 frames."""
+        self.frames_done += 1
+        self.window_frames += 1
+        if frame is not None:
+            if 'mask' in frame:
+                self.next_mask = pooled_mask(frame['mask'], None, self.cfg.mask_size)[:, 0]
+            entry = self._as_context(frame, action)
+        else:
+            entry = {'ids': ids[:, None], 'memory': self.memory, 'action': action}
+        self._recent = [*self._recent[-(self.cfg.context_frames - 1):], entry]
+
+    def _as_context(self, frame: dict[str, torch.Tensor], action: torch.Tensor) -> dict[str, torch.Tensor]:
+        """An imagined frame (one per flat row) as a context frame: the predicted mask thresholded and marked
+        valid (no mask head: an absent mask), the action that produced it as its EE state."""
+        rgb = frame['rgb'][:, 0]
+        n, h, w = rgb.shape[:3]
+        mask = frame.get('mask')
+        depth = frame['depth'][:, 0] if 'depth' in frame else torch.full((n, h, w), float('nan'), device=self.device)
+        return {'rgb': rgb, 'depth': depth,
+                'robot_mask': (mask[:, 0] > 0.5).float() if mask is not None else torch.zeros(n, h, w,
+                                                                                            device=self.device),
+                'robot_mask_valid': torch.full((n,), mask is not None, dtype=torch.bool, device=self.device),
+                'ee_pose': action[:, :7].float(), 'gripper': action[:, 7].float(), 'action': action}
+
+    # -- tokens ------------------------------------------------------------------------------------------
+    def _imagine_tokens(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        tr, cfg = self.model.transformer, self.cfg
+        s = tr.transition(action, self.next_mask if cfg.mask_guidance else None)
+        chunk = s if self.pending is None else torch.cat([self.pending, s], dim=1)
+        h = self._feed(chunk)
+        reward = tr.predict_reward(h)
+        if self.cache_mode == 'reprefill' and self.window_frames > 0:
+            self.cache.reset()
+            h = tr.step(torch.cat(self.seq, 1), self.cache)
+        ids_all = torch.zeros(self.flat_batch, cfg.dynamics_tokens, dtype=torch.long, device=self.device)
+        for j in range(cfg.dynamics_tokens):
+            logits = tr.logits(h)
+            if self.trace is not None:
+                self.trace.append(logits.float().cpu())
+            ids = self._sample(logits)
+            ids_all[:, j] = ids
+            if j < cfg.dynamics_tokens - 1:
+                h = self._feed(tr.embed_dynamics(ids[:, None], j))
+        self.pending = tr.embed_dynamics(ids_all[:, -1:], cfg.dynamics_tokens - 1)
+        return ids_all, reward
+
+    def _feed(self, x: torch.Tensor) -> torch.Tensor:
+        """Feed embedded tokens; returns the hidden state of the last one."""
+        self.seq.append(x)
+        if self.cache_mode == 'none':
+            return self.model.transformer.hidden(torch.cat(self.seq, 1))[:, -1]
+        return self.model.transformer.step(x, self.cache)
+
+    def _sample(self, logits: torch.Tensor) -> torch.Tensor:
+        if self.temperature <= 0:
+            return logits.argmax(-1)
+        logits = logits.float() / self.temperature
+        if self.top_k:
+            kth = torch.topk(logits, min(self.top_k, logits.shape[-1]), dim=-1).values[..., -1:]
+            logits = logits.masked_fill(logits < kth, float('-inf'))
+        probs = torch.softmax(logits, dim=-1)
+        gen = self.generator
+        return torch.multinomial(probs.cpu() if gen is not None and gen.device.type == 'cpu' else probs, 1,
+                                 generator=gen).squeeze(-1).to(logits.device)
+
+    # -- frames ------------------------------------------------------------------------------------------
+    def _decode(self, ids: torch.Tensor, memory) -> dict[str, torch.Tensor]:
+        tok = self.model.tokenizer
+        return tok.to_physical(tok.decode_dynamics(tok.dynamics_embed(ids), memory))
+
+    def _decode_many(self, pending: list[tuple[torch.Tensor, object]]) -> list[dict[str, torch.Tensor]]:
+        """Frames of one context window decode together (one batched decoder call per window)."""
+        out, i = [], 0
+        while i < len(pending):
+            j = i
+            while j < len(pending) and pending[j][1] is pending[i][1]:
+                j += 1
+            out.append(self._decode(torch.cat([p[0] for p in pending[i:j]], 1), pending[i][1]))
+            i = j
+        return out
+
+    def _flat_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        a = actions.to(self.device).float()
+        dim = self.cfg.action_dim
+        if a.shape[-1] != dim:
+            raise ValueError(f'actions have {a.shape[-1]} values, the model takes {dim}')
+        if a.dim() == 2:
+            a = a[:, None]
+        if a.dim() == 3:
+            if a.shape[0] != self.batch:
+                raise ValueError(f'actions for {a.shape[0]} contexts, the session has {self.batch}')
+            a = a.repeat_interleave(self.samples, 0)
+        elif a.dim() == 4:
+            if a.shape[:2] != (self.batch, self.samples):
+                raise ValueError(f'per-sample actions must be (B={self.batch}, N={self.samples}, k, {dim}), '
+                                 f'got {tuple(a.shape)}')
+            a = a.flatten(0, 1)
+        else:
+            raise ValueError(f'actions must be (B, A), (B, k, A) or (B, N, k, A), got {tuple(a.shape)}')
+        if a.shape[1] < 1:
+            raise ValueError('no actions given')
+        if not torch.isfinite(a).all():
+            raise ValueError('actions contain NaN or inf')
+        return a
+
+    def _result(self, decoded: list[dict[str, torch.Tensor]], tokens: torch.Tensor,
+                rewards: list[torch.Tensor | None], k: int) -> RolloutResult:
+        phys = {key: torch.cat([f[key] for f in decoded], dim=1) for key in decoded[0]}
+        shape = (self.batch, self.samples, k)
+        reward = torch.stack(rewards, 1).view(*shape) if rewards[0] is not None else None
+        return RolloutResult(
+            rgb=phys['rgb'].view(*shape, *phys['rgb'].shape[2:]),
+            depth=phys['depth'].view(*shape, *phys['depth'].shape[2:]) if 'depth' in phys else None,
+            mask=phys['mask'].view(*shape, *phys['mask'].shape[2:]) if 'mask' in phys else None,
+            tokens=tokens.view(*shape, self.cfg.dynamics_tokens), reward=reward)
