@@ -9,13 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from msg_adapters import to_depth_m
 from rodyn_ros.config import load_config
 from rodyn_ros.data.bag2dataset import Bag2DatasetConfig, convert, convert_bag, main
 from rodyn_ros.data.bag_source import BagError, MissingTopicError
 from rodyn_ros.data.clip_dataset import ClipDataset
 from rodyn_ros.data.clip_store import ClipStore
-from rodyn_ros.data.resize import resize_depth, resize_mask, resize_rgb
 from rodyn_ros.data.synthetic_bag import TOPICS, Scene, SyntheticSpec, ee_state, intrinsics_for
 
 SMALL = dict(width=160, height=120, duration_s=4.0)
@@ -29,32 +27,50 @@ def assert_report_consistent(report):
     assert report.frames_kept + sum(report.frames_dropped.values()) == report.grid_slots, report.summary()
 
 
-def ground_truth(spec: SyntheticSpec, stamp_ns: int, size=(64, 64)):
-    """What the converter should store for the colour frame with this stamp (no jitter)."""
+def source_frame(spec: SyntheticSpec, stamp_ns: int):
+    """The synthetic input behind the colour frame with this stamp (no jitter): RGB uint8, depth in
+    millimetres (uint16, 0 = no data), robot mask (0/255), at the bag's resolution."""
     t = (stamp_ns - spec.start_ns) / 1e9
-    scene = Scene(intrinsics_for(spec), spec.seed)
     pos, _, grip = ee_state(np.array([t]))
-    rgb, depth, mask = scene.render(pos[0], float(grip[0]))
-    return (resize_rgb(rgb, size), resize_depth(to_depth_m(depth, '16UC1'), size), resize_mask((mask > 0).astype(
-        np.uint8), size))
+    return Scene(intrinsics_for(spec), spec.seed).render(pos[0], float(grip[0]))
 
 
-@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
-def test_clean_bag_content_is_exact(bag_factory, storage):
+def blocks(img: np.ndarray, k: int) -> np.ndarray:
+    """(H, W, ...) -> (H/k, W/k, k*k, ...): the k x k source block behind each output pixel."""
+    h, w = img.shape[:2]
+    b = img.reshape(h // k, k, w // k, k, *img.shape[2:]).swapaxes(1, 2)
+    return b.reshape(h // k, w // k, k * k, *img.shape[2:])
+
+
+# Converted at an integer downscale (4x), so every expected value is plain arithmetic on the source pixels:
+# 160x120 -> 40x30 keeps the aspect (no crop); 160x120 -> 30x30 crops columns 20..139 first.
+@pytest.mark.parametrize('storage,size,x0', [('mcap', (30, 30), 20), ('sqlite3', (40, 30), 0)])
+def test_clean_bag_content_is_exact(bag_factory, storage, size, x0):
     spec = SyntheticSpec(**SMALL, storage=storage, with_mask=True)
-    result = convert_bag(bag_factory(**SMALL, storage=storage, with_mask=True), cfg())
+    result = convert_bag(bag_factory(**SMALL, storage=storage, with_mask=True), cfg(resolution=list(size)))
     r = result.report
     assert_report_consistent(r)
     assert r.frames_kept == 40 and r.episodes == 1 and not r.frames_dropped
     assert r.messages_read[TOPICS['color']] == 120 and r.messages_read[TOPICS['ee_pose']] == 400
     ep = result.episodes[0].arrays
-    assert ep['rgb'].shape == (40, 64, 64, 3) and ep['depth'].dtype == np.float32
+    w, h = size
+    assert ep['rgb'].shape == (40, h, w, 3) and ep['depth'].dtype == np.float32
     assert np.all(np.diff(ep['timestamp']) == 100_000_000)
     for k in (0, 17, 39):
-        rgb, depth, mask = ground_truth(spec, int(ep['timestamp'][k]))
-        np.testing.assert_array_equal(ep['rgb'][k], rgb)
-        np.testing.assert_allclose(ep['depth'][k], depth, equal_nan=True)
-        np.testing.assert_array_equal(ep['robot_mask'][k], mask)
+        rgb, depth_mm, mask = (a[:, x0:x0 + 4 * w] for a in source_frame(spec, int(ep['timestamp'][k])))
+        # colour: the mean of each 4x4 block, rounded either way
+        mean = blocks(rgb.astype(np.float64), 4).mean(axis=2)
+        assert np.abs(ep['rgb'][k] - mean).max() <= 0.5 + 1e-9
+        # depth: millimetres / 1000, averaged over the valid (non-zero) pixels of a block; NaN where fewer
+        # than half of its 16 pixels are valid
+        mm = blocks(depth_mm.astype(np.float64), 4)
+        n_valid = (mm > 0).sum(axis=2)
+        with np.errstate(invalid='ignore', divide='ignore'):
+            want = np.where(n_valid >= 8, mm.sum(axis=2) / 1000.0 / n_valid, np.nan)
+        assert np.isnan(want).any() and np.isfinite(want).mean() > 0.9   # the synthetic holes are there
+        np.testing.assert_allclose(ep['depth'][k], want, rtol=1e-5, equal_nan=True)
+        # mask: nearest neighbour = the top-left pixel of each block, 255 -> 1
+        np.testing.assert_array_equal(ep['robot_mask'][k], (mask[::4, ::4] > 0).astype(np.uint8))
     assert ep['robot_mask_valid'].all() and not ep['object_mask_valid'].any()
     t = (ep['timestamp'] - spec.start_ns) / 1e9
     pos, quat, grip = ee_state(np.round(t * 100) / 100)   # nearest 100 Hz pose sample
@@ -64,8 +80,24 @@ def test_clean_bag_content_is_exact(bag_factory, storage):
     np.testing.assert_allclose(ep['action'][:-1, :7], ep['ee_pose'][1:])
     np.testing.assert_allclose(ep['action'][:-1, 7], ep['gripper'][1:])
     np.testing.assert_allclose(ep['action'][-1], np.r_[ep['ee_pose'][-1], ep['gripper'][-1]])
-    expect = intrinsics_for(spec).center_crop_resize(64, 64).as_array()
-    np.testing.assert_allclose(ep['intrinsics'], np.tile(expect, (40, 1)))
+    # intrinsics by hand: the bag's camera_info has f = 0.95 * 80 / tan(34.5 deg), cx = 80.75, cy = 58.75;
+    # crop shifts cx by x0, a 4x downscale maps pixel centres u + 0.5 -> (u + 0.5) / 4
+    f = 0.95 * 80 / np.tan(np.deg2rad(34.5))
+    expect = [f / 4, f / 4, (80.75 - x0 + 0.5) / 4 - 0.5, (58.75 + 0.5) / 4 - 0.5]
+    np.testing.assert_allclose(ep['intrinsics'], np.tile(expect, (40, 1)), rtol=1e-6)
+
+
+def test_default_resolution_depth_range_and_intrinsics(bag_factory):
+    """At the default 64x64 (crop to 120x120, non-integer scale): every depth value lies between the arm
+    (z of 0.50..0.60 m) and the far edge of the table (800 + 0.05 * 119 mm, truncated: 805 mm), and the
+    intrinsics are the hand-computed crop + 64/120 scale of the bag's camera_info."""
+    ep = convert_bag(bag_factory(**SMALL), cfg()).episodes[0].arrays
+    assert ep['rgb'].shape == (40, 64, 64, 3)
+    assert 0.50 <= np.nanmin(ep['depth']) and np.nanmax(ep['depth']) <= 0.805 + 1e-6
+    assert np.nanmax(ep['depth']) >= 0.800                 # the table is in view
+    f, s = 0.95 * 80 / np.tan(np.deg2rad(34.5)), 64 / 120
+    expect = [f * s, f * s, (80.75 - 20 + 0.5) * s - 0.5, (58.75 + 0.5) * s - 0.5]
+    np.testing.assert_allclose(ep['intrinsics'], np.tile(expect, (40, 1)), rtol=1e-6)
 
 
 def test_sqlite3_and_mcap_give_identical_episodes(bag_factory):
