@@ -167,3 +167,49 @@ def test_meta_stays_valid_json_and_non_finite_rows_are_refused(tmp_path):
     meta = json.loads(text, parse_constant=lambda c: pytest.fail(f'{c} in meta/.zattrs'))
     assert len(meta['episodes']) == 1
     assert ClipStore(path).n_episodes == 1
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path('/proc').glob('[0-9]*/stat'):
+        try:
+            fields = stat.read_text().rsplit(')', 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != 'Z':
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()[0] != 'Z'
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path('/proc').is_dir(), reason='needs /proc')
+def test_workers_die_with_a_killed_parent(bag_factory, tmp_path):
+    bags = [str(bag_factory(**{**SMALL, 'duration_s': 8.0}, seed=s)) for s in range(20, 24)]
+    cmd = [sys.executable, '-m', 'rodyn_ros.data.bag2dataset', *bags, '-o', str(tmp_path / 'w.zarr'),
+           '--workers', '2', '--no-progress']
+    proc = subprocess.Popen(cmd, env={**os.environ, 'PYTHONPATH': str(REPO)}, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    kids: list[int] = []
+    while time.time() < deadline and proc.poll() is None:
+        kids = _children(proc.pid)
+        if len(kids) >= 3:          # two workers and the resource tracker
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None and len(kids) >= 3, 'the workers never started'
+    time.sleep(0.5)                 # past the worker initializer
+    proc.kill()
+    proc.wait()
+    deadline = time.time() + 10
+    while time.time() < deadline and any(_alive(k) for k in kids):
+        time.sleep(0.1)
+    left = [k for k in kids if _alive(k)]
+    for k in left:                  # do not leave them behind if the test fails
+        os.kill(k, 9)
+    assert not left, f'processes {left} outlived their killed parent'
