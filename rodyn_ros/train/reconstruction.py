@@ -98,7 +98,7 @@ def compute_loss(model: Tokenizer, out: dict, inputs: dict[str, torch.Tensor], b
 
 
 def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: bool = True) -> dict[str, Any]:
-    """Train (or resume) into `out`; returns the final validation results and paths."""
+    """Train (or resume) into `out`; returns the final step, validation results, checkpoint path and model."""
     tc = cfg.train
     cadence = engine.Cadence(tc.steps, tc.log_every, tc.val_every, tc.ckpt_every, tc.lr, tc.warmup_steps)
     d = setup_distributed(tc.device)
@@ -201,7 +201,7 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
         validate=validate if val_dl is not None else None, progress=progress,
         postfix=lambda logs, rate: {'loss': f'{logs["loss"]:.4f}', 'img_s': f'{rate:.0f}',
                                     'codes': f'{logs["code_usage/context"]:.2f}'})
-    return {'step': step, 'results': results, 'checkpoint': str(out / 'tokenizer')}
+    return {'step': step, 'results': results, 'checkpoint': str(out / 'tokenizer'), 'model': model}
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
