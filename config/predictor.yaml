@@ -1,16 +1,19 @@
 # rodyn_ros predictor node: defaults of every parameter (ros2 run rodyn_ros predictor --ros-args
-# --params-file config/predictor.yaml, or -p name:=value). Descriptions and ranges are declared in the node.
+# --params-file config/predictor.yaml, or -p name:=value). Types, descriptions, ranges and choices:
+# rodyn_ros/serving/params.py (PredictorParams), declared as read-only ROS parameters with descriptors
+# (`ros2 param describe /rodyn_predictor <name>`). An unknown name, a wrong type or a value out of range stops
+# the node at start-up with a message saying which (exit status 2). Topic defaults: rodyn_ros/conventions.py.
 /**:
   ros__parameters:
-    color_topic: /camera/camera/color/image_raw
+    color_topic: /camera/camera/color/image_raw  # colour image; type per color_type
     color_type: image                 # image (sensor_msgs/Image) | compressed (sensor_msgs/CompressedImage)
-    depth_topic: /camera/camera/aligned_depth_to_color/image_raw
+    depth_topic: /camera/camera/aligned_depth_to_color/image_raw  # depth aligned to colour
     depth_type: image                 # image (16UC1 mm or 32FC1 m) | compressed (compressedDepth)
-    camera_info_topic: /camera/camera/color/camera_info
+    camera_info_topic: /camera/camera/color/camera_info  # CameraInfo of the colour stream
     ee_pose_topic: /end_effector_pose # geometry_msgs/PoseStamped
-    joint_state_topic: /joint_states_host
-    gripper_joint: gripper
-    plan_topic: /rodyn/action_plan
+    joint_state_topic: /joint_states_host  # sensor_msgs/JointState with the gripper
+    gripper_joint: gripper            # name of the gripper joint in that JointState
+    plan_topic: /rodyn/action_plan    # the actions about to be taken (plan_type)
     plan_type: float32_multiarray     # float32_multiarray ([H, 8] in the dataset action space) | pose_array
     mask_topic: /rodyn/robot_mask     # used when mask_source is topic (mono8)
     output_prefix: /rodyn             # publishes <prefix>/future_image, future_depth, future_mask, camera_info,
@@ -21,14 +24,14 @@
     device: cpu                       # cpu | cuda
     torch_threads: 1                  # intra-op threads of the model (0 = torch default); 1 leaves a core to the
                                       # callbacks on small CPUs (measured 2.3x faster in the node on 2 cores)
-    resolution: 64                    # must equal the checkpoint's; checked at start-up
+    resolution: 64                    # must equal the checkpoint's; checked at start-up (8 .. 1024)
     action_space: ee_pose_gripper     # x y z qx qy qz qw gripper; checked against the checkpoint
-    horizon: 8                        # imagined future frames per rollout
+    horizon: 8                        # imagined future frames per rollout: 1 .. the checkpoint's max_future_frames
     samples: 1                        # rollouts per request (batched)
     temperature: 1.0                  # sampling temperature (0 = greedy)
     top_k: 100                        # sample among the k most likely tokens (0 = all)
-    seed: 0
-    rate_hz: 2.0                      # timer-triggered rollouts per second (0 = none)
+    seed: 0                           # sampling seed; rollout n uses seed + n (in rollout_info)
+    rate_hz: 2.0                      # timer-triggered rollouts per second, 0.01 .. 100 (no timer: trigger: plan)
     trigger: both                     # timer | plan | both: what requests a rollout
     no_plan: hold                     # hold (the robot stays where it is) | skip, when no plan is known
     sync_tolerance_s: 0.02            # colour <-> depth / mask stamp tolerance
@@ -39,5 +42,5 @@
     max_request_age_s: 1.0            # a queued request older than this is dropped
     clock_jump_s: 0.5                 # input stamps going back by more than this reset the history
     depth_scale_m: 0.001              # metres per unit of 16UC1 depth
-    diagnostics_period_s: 1.0
-    log_throttle_s: 5.0
+    diagnostics_period_s: 1.0         # period of /diagnostics (s)
+    log_throttle_s: 5.0               # at most one line per repeated warning per this many seconds

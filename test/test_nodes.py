@@ -18,6 +18,7 @@ from sample_paths import SAMPLE_BAG, SAMPLE_DATASET
 from tiny_models import write_tiny_checkpoints
 
 REPO = Path(__file__).resolve().parents[1]
+CAMERA_INFO_IN = '/camera/camera/color/camera_info'
 _domain = [int(os.environ.get('ROS_DOMAIN_ID', '0')) % 50 + 100]
 
 
@@ -61,7 +62,8 @@ class Collector:
         qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         for topic, cls in (('/rodyn/future_image', Image), ('/rodyn/future_depth', Image),
                            ('/rodyn/future_mask', Image), ('/rodyn/camera_info', CameraInfo),
-                           ('/rodyn/rollout_info', String), ('/diagnostics', DiagnosticArray)):
+                           ('/rodyn/rollout_info', String), ('/diagnostics', DiagnosticArray),
+                           (CAMERA_INFO_IN, CameraInfo)):
             self.node.create_subscription(cls, topic, lambda m, t=topic: self.msgs[t].append(m), qos)
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
@@ -120,9 +122,10 @@ def test_player_to_predictor_to_subscriber(tiny):
     pred = spawn(predictor_args(*tiny), domain)
     try:
         time.sleep(3)
-        player = spawn(['rodyn_ros.nodes.player', str(SAMPLE_BAG), '--loop', '--start-delay', '0.5'], domain)
+        player = spawn(['rodyn_ros.nodes.player', str(SAMPLE_BAG), '--ros-args', '-p', 'loop:=true', '-p',
+                        'start_delay_s:=0.5'], domain)
         ok = col.wait(lambda: len(col.msgs['/rodyn/rollout_info']) >= 2 and
-                      len(col.msgs['/rodyn/future_image']) >= 16, 60)
+                      len(col.msgs['/rodyn/future_image']) >= 16 and len(col.msgs[CAMERA_INFO_IN]) >= 1, 60)
         stop(player)
         assert ok, stop(pred)[1][-3000:]
         time.sleep(1.0)
@@ -142,6 +145,14 @@ def test_player_to_predictor_to_subscriber(tiny):
         assert np.isfinite(depth).any()
         info = col.msgs['/rodyn/camera_info'][0]
         assert (info.width, info.height) == (64, 64) and info.k[0] > 0
+        src = col.msgs[CAMERA_INFO_IN][0]               # 320x240: centre crop 240x240 at x0 = 40, then x 64/240
+        assert (src.width, src.height) == (320, 240)
+        s = 64 / 240
+        np.testing.assert_allclose([info.k[0], info.k[4], info.k[2], info.k[5]],
+                                   [src.k[0] * s, src.k[4] * s, (src.k[2] - 40 + 0.5) * s - 0.5,
+                                    (src.k[5] + 0.5) * s - 0.5], rtol=1e-9)
+        infos_at = [stamp(m) for m in col.msgs['/rodyn/camera_info']]
+        assert all(t in infos_at for t in first['stamps_ns'])   # one per step, stamped like the frames
         diag = col.diagnostics()
         assert int(diag['rollouts published']) >= 2 and diag['inference latency p50 (s)'] != 'n/a'
         assert diag['camera_info'] == 'ok' and float(diag['rate color (Hz)']) > 0
@@ -224,7 +235,10 @@ def test_startup_checks_fail_clearly(tiny, tmp_path):
     code, out = stop_after(spawn(predictor_args(tmp_path / 'nothing', tiny[1]), domain))
     assert code == 2 and 'cannot start' in out
     code, out = stop_after(spawn(predictor_args(*tiny, '-p', 'horizon:=9'), domain))
-    assert code == 2 and 'max_future_frames' in out
+    assert code == 2 and 'horizon=9 is outside 1..8, the checkpoint max_future_frames' in out
+    code, out = stop_after(spawn(predictor_args(*tiny, '-p', 'rate_hz:=0', '-p', 'horizn:=3'), domain))
+    assert code == 2 and "unknown parameters: 'horizn' (did you mean 'horizon'?)" in out, out
+    assert 'rate_hz=0.0 is out of range: expected 0.01 <= rate_hz' in out and 'Traceback' not in out
 
 
 def stop_after(proc: subprocess.Popen, timeout: float = 60) -> tuple[int, str]:
@@ -255,3 +269,133 @@ def test_player_publishes_a_dataset_episode_with_plans():
         assert (got['img'][0].width, got['img'][0].encoding) == (64, 'rgb8')
     finally:
         col.close()
+
+
+def test_published_values_equal_an_in_process_prediction(tiny):
+    """Known inputs (a fixed 64x64 image, 900 mm everywhere in 16UC1, a still arm): what the predictor publishes
+    (rgb8, depth in metres, mask 0/255, camera_info) equals PredictorCore run here on the same inputs with the
+    seed the rollout reports; so a scale on the way in (the context must hold 0.9 m) or out shows."""
+    import torch
+    from builtin_interfaces.msg import Time
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import CameraInfo, Image, JointState
+    from std_msgs.msg import Header
+
+    from msg_adapters import Intrinsics, image_to_numpy, intrinsics_to_camera_info, make_header, numpy_to_image
+    from rodyn_ros.model.checkpoint_kinds import load_world_model
+    from rodyn_ros.serving.history import Observation
+    from rodyn_ros.serving.masks import make_mask_source
+    from rodyn_ros.serving.plan import hold_plan
+    from rodyn_ros.serving.predictor_core import PredictorCore
+
+    wm, mask_ckpt = tiny
+    domain = next_domain()
+    col = Collector(domain)
+    pred = spawn(predictor_args(wm, mask_ckpt, '-p', 'trigger:=timer', '-p', 'seed:=5'), domain)
+    rgb = np.random.default_rng(3).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    pose7, grip = np.array([0.4, -0.1, 0.3, 0.0, 0.0, 0.0, 1.0]), 0.02
+    intr = Intrinsics(64, 64, 50.0, 51.0, 31.5, 30.5)
+    pubs = {n: col.publisher(c, t) for n, c, t in (
+        ('color', Image, '/camera/camera/color/image_raw'),
+        ('depth', Image, '/camera/camera/aligned_depth_to_color/image_raw'), ('info', CameraInfo, CAMERA_INFO_IN),
+        ('pose', PoseStamped, '/end_effector_pose'), ('joints', JointState, '/joint_states_host'))}
+    stamp = lambda m: m.header.stamp.sec * 10**9 + m.header.stamp.nanosec  # noqa: E731
+
+    def complete() -> dict | None:
+        for m in col.msgs['/rodyn/rollout_info']:
+            info = json.loads(m.data)
+            if all(sum(stamp(x) in info['stamps_ns'] for x in col.msgs[t]) >= 8 for t in
+                   ('/rodyn/future_image', '/rodyn/future_depth', '/rodyn/future_mask')):
+                return info
+        return None
+
+    try:
+        time.sleep(3)
+        t0 = time.time_ns()
+        for i in range(200):
+            h = make_header(Header, Time, t0 + i * 50_000_000, 'camera_color_optical_frame')
+            pubs['color'].publish(numpy_to_image(rgb, 'rgb8', Image, h))
+            pubs['depth'].publish(numpy_to_image(np.full((64, 64), 900, np.uint16), '16UC1', Image, h))
+            pubs['info'].publish(intrinsics_to_camera_info(intr, CameraInfo, h))
+            base = make_header(Header, Time, t0 + i * 50_000_000, 'base_link')
+            p = PoseStamped(header=base)
+            p.pose.position.x, p.pose.position.y, p.pose.position.z = pose7[:3]
+            p.pose.orientation.w = 1.0
+            pubs['pose'].publish(p)
+            pubs['joints'].publish(JointState(header=base, name=['gripper'], position=[grip]))
+            if complete() is not None:
+                break
+            time.sleep(0.05)
+        time.sleep(0.5)
+        info = complete()
+        assert info is not None, stop(pred)[1][-3000:]
+    finally:
+        code, out = stop(pred)
+        col.close()
+    assert code == 0 and 'Traceback' not in out, out[-3000:]
+
+    def frames(topic):
+        return [image_to_numpy(m) for m in col.msgs[topic] if stamp(m) in info['stamps_ns']][:8]
+
+    # the same prediction in this process: context of T0 identical frames holding 0.9 m, the held plan
+    depth_m = np.full((64, 64), 900, np.float32) * np.float32(0.001)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)                       # as the node (torch_threads: 1)
+    try:
+        model = load_world_model(wm)
+        core = PredictorCore(model, make_mask_source('learned', mask_ckpt), horizon=4, samples=2, temperature=1.0,
+                             top_k=100, seed=info['seed'])
+        context = [Observation(j, rgb, depth_m, pose7, grip) for j in range(core.context_frames)]
+        want = core.predict(context, hold_plan(pose7, grip, 4))
+    finally:
+        torch.set_num_threads(threads)
+    n, hzn = 2, 4
+    img, depth, mask = (np.stack(frames(t)).reshape(n, hzn, 64, 64, *s) for t, s in (
+        ('/rodyn/future_image', (3,)), ('/rodyn/future_depth', ()), ('/rodyn/future_mask', ())))
+    assert np.array_equal(img, want.rgb)
+    assert depth.dtype == np.float32
+    np.testing.assert_allclose(depth, want.depth, rtol=1e-6, atol=1e-6, equal_nan=True)   # metres, as computed
+    assert 0.05 < float(np.nanmedian(depth)) < 20.0, 'depth in metres'
+    assert set(np.unique(mask)) <= {0, 255} and np.array_equal(mask, want.mask * 255)
+    infos = [m for m in col.msgs['/rodyn/camera_info'] if stamp(m) in info['stamps_ns']]
+    assert len(infos) == hzn
+    for m in infos:                                # the published resolution, intrinsics unchanged at 64x64
+        assert (m.width, m.height) == (img.shape[3], img.shape[2]) == (64, 64)
+        np.testing.assert_allclose([m.k[0], m.k[4], m.k[2], m.k[5]], [50.0, 51.0, 31.5, 30.5])
+
+
+def test_parameters_are_declared_typed_with_descriptors():
+    """In-process, no discovery: descriptors from the dataclass, values validated (int -> float), bad names
+    and types rejected with the parameter's name."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from rodyn_ros.nodes.params import declare_typed
+    from rodyn_ros.serving.params import ParamError, PlayerParams
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=int(next_domain()))
+    nodes = []
+    try:
+        def make(*overrides):
+            node = rclpy.create_node('params_probe', context=ctx, automatically_declare_parameters_from_overrides=True,
+                                     parameter_overrides=list(overrides))
+            nodes.append(node)
+            return node
+
+        node = make(Parameter('rate', value=2), Parameter('loop', value=True))
+        p = declare_typed(node, PlayerParams, 'player.yaml')
+        assert p.rate == 2.0 and p.loop is True and p.plan_topic == '/rodyn/action_plan'
+        assert node.get_parameter('rate').value == 2.0 and node.get_parameter('topics').value == ''
+        d = node.describe_parameter('rate')
+        assert d.read_only and 'playback speed' in d.description
+        assert (d.floating_point_range[0].from_value, d.floating_point_range[0].to_value) == (0.01, 100.0)
+        assert node.describe_parameter('plan_horizon').integer_range[0].to_value == 1000
+        with pytest.raises(ParamError, match=r"unknown parameters: 'rat' \(did you mean 'rate'\?\)"):
+            declare_typed(make(Parameter('rat', value=2.0)), PlayerParams, 'player.yaml')
+        with pytest.raises(ParamError, match=r"loop: expected true or false .*got 'yes'"):
+            declare_typed(make(Parameter('loop', value='yes')), PlayerParams, 'player.yaml')
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        ctx.try_shutdown()

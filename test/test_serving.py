@@ -1,6 +1,8 @@
-"""The node's logic without DDS: synchronizer, context history, plans."""
+"""The node's logic without DDS: synchronizer, context history, plans, parameters, checkpoint checks, request
+gating and diagnostics."""
 from __future__ import annotations
 
+from pathlib import Path
 from types import SimpleNamespace as N
 
 import numpy as np
@@ -12,6 +14,7 @@ from rodyn_ros.serving.plan import fit_horizon, hold_plan, plan_from_array, plan
 from rodyn_ros.serving.synchronizer import ApproximateSync, StreamSpec
 
 MS = 1_000_000
+REPO = Path(__file__).resolve().parents[1]
 
 
 def make_sync(**kw):
@@ -88,3 +91,166 @@ def test_plans_from_messages():
     held = hold_plan(np.arange(7.0), 0.5, 4)
     assert held.shape == (4, 8) and (held == held[0]).all()
     assert fit_horizon(held[:2], 5).shape == (5, 8) and fit_horizon(held, 2).shape == (2, 8)
+
+
+# -- parameters ---------------------------------------------------------------------------------------------
+def test_params_defaults_equal_the_yaml_and_every_key_is_documented():
+    from rodyn_ros import conventions as C
+    from rodyn_ros.config import load_yaml
+    from rodyn_ros.serving.params import PlayerParams, PredictorParams, from_ros_yaml, specs
+
+    for cls, name in ((PredictorParams, 'predictor.yaml'), (PlayerParams, 'player.yaml')):
+        path = REPO / 'config' / name
+        block = load_yaml(path)['/**']['ros__parameters']
+        assert list(block) == [s.name for s in specs(cls)], name          # every field, in the same order
+        assert from_ros_yaml(cls, load_yaml(path)) == cls(), name         # same values
+        lines = {ln.split(':')[0].strip(): ln for ln in path.read_text().splitlines() if ln.startswith('    ')}
+        undocumented = [k for k in block if '#' not in lines.get(k, '')]
+        assert not undocumented, (name, undocumented)
+        assert all(s.description for s in specs(cls))
+    p = PredictorParams()
+    assert (p.color_topic, p.depth_topic, p.plan_topic) == (C.COLOR_TOPIC, C.DEPTH_TOPIC, C.ACTION_PLAN_TOPIC)
+    assert (PlayerParams().plan_topic, PlayerParams().ee_pose_topic) == (C.ACTION_PLAN_TOPIC, C.EE_POSE_TOPIC)
+
+
+def test_params_validation_errors_say_what_is_wrong():
+    from rodyn_ros.serving.params import ParamError, PlayerParams, PredictorParams, output_topics, validate
+
+    p = validate(PredictorParams, {'rate_hz': 4, 'horizon': 3})            # an integer is fine for a float
+    assert p.rate_hz == 4.0 and isinstance(p.rate_hz, float) and p.horizon == 3
+    cases = [({'rate_hz': 0.0}, r'rate_hz=0.0 is out of range: expected 0.01 <= rate_hz <= 100'),
+             ({'rate_hz': -20.0}, r'rate_hz=-20.0 is out of range'),
+             ({'horizon': 0}, r'horizon=0 is out of range: expected 1 <= horizon'),
+             ({'horizon': 'abc'}, r"horizon: expected an integer .*got 'abc' \(str\)"),
+             ({'horizon': True}, r'horizon: expected an integer'),
+             ({'resolution': 64.0}, r'resolution: expected an integer .*got 64.0 \(float\)'),
+             ({'trigger': 'always'}, r"trigger='always': expected one of \['timer', 'plan', 'both'\]"),
+             ({'mask_source': 'magic'}, r"expected one of \['topic', 'learned', 'none'\]"),
+             ({'horizn': 3}, r"unknown parameters: 'horizn' \(did you mean 'horizon'\?\)"),
+             ({'color_topic': 5}, r'color_topic: expected a string')]
+    for values, match in cases:
+        with pytest.raises(ParamError, match=match):
+            validate(PredictorParams, values)
+    with pytest.raises(ParamError, match=r"unknown parameters: 'x'.*; parameter horizon=0 .*; parameter trigger="):
+        validate(PredictorParams, {'x': 1, 'horizon': 0, 'trigger': 'y'})      # every problem at once
+    with pytest.raises(ParamError, match='loop: expected true or false'):
+        validate(PlayerParams, {'loop': 'yes'})
+    assert validate(PlayerParams, {'topics': '/a, /b /c'}).topic_list == ['/a', '/b', '/c']
+    assert output_topics('/rodyn')['depth'] == '/rodyn/future_depth'
+    assert output_topics('/robot1/rodyn/')['camera_info'] == '/robot1/rodyn/camera_info'
+
+
+# -- checkpoint compatibility -------------------------------------------------------------------------------
+def facts(**kw):
+    from rodyn_ros.serving.compat import ModelFacts
+    from rodyn_ros.serving.params import ACTION_SPACES
+
+    base = dict(name='ck', resolution=64, max_future_frames=8, context_frames=2,
+                data_info={'rate_hz': 20.0, 'resolution': [64, 64], 'action_names': ACTION_SPACES['ee_pose_gripper']})
+    return ModelFacts(**{**base, **kw})
+
+
+def test_checkpoint_compatibility_checks():
+    from rodyn_ros.serving.compat import IncompatibleCheckpoint, check, frame_dt_s
+    from rodyn_ros.serving.params import PredictorParams
+
+    p = PredictorParams()
+    check(p, facts())
+    assert frame_dt_s(facts()) == pytest.approx(0.05)
+    check(PredictorParams(horizon=1), facts())
+    cases = [(PredictorParams(resolution=128), facts(), 'predicts 64x64 frames but resolution=128'),
+             (PredictorParams(horizon=9), facts(), r'horizon=9 is outside 1..8, the checkpoint max_future_frames'),
+             (p, facts(data_info={'rate_hz': 0}), r'rate_hz is 0, expected a number > 0'),
+             (p, facts(data_info={'rate_hz': -20.0}), r'rate_hz is -20.0'),
+             (p, facts(data_info={}), r'rate_hz is None'),
+             (p, facts(data_info={'rate_hz': 20.0, 'action_names': ['a', 'b']}), r"trained on actions \['a', 'b'\]"),
+             (p, facts(data_info={'rate_hz': 20.0, 'resolution': [32, 32]}), r'trained on \[32, 32\] frames')]
+    for params, f, match in cases:
+        with pytest.raises(IncompatibleCheckpoint, match=match):
+            check(params, f)
+
+
+def test_model_facts_of_a_real_checkpoint(tmp_path):
+    from tiny_models import write_tiny_checkpoints
+
+    from rodyn_ros.model.checkpoint_kinds import load_world_model
+    from rodyn_ros.serving.compat import ModelFacts
+
+    wm, _ = write_tiny_checkpoints(tmp_path, rate_hz=15.0, max_future=6)
+    f = ModelFacts.of(load_world_model(wm), str(wm))
+    assert (f.resolution, f.max_future_frames, f.context_frames, f.data_info['rate_hz']) == (64, 6, 2, 15.0)
+
+
+# -- request gating -----------------------------------------------------------------------------------------
+def gate(**kw):
+    from rodyn_ros.serving.gating import RequestGate
+
+    base = dict(context_frames=2, frame_dt_s=0.1, horizon=4, max_obs_age_s=1.0, max_plan_age_s=2.0,
+                max_request_age_s=1.0, no_plan='hold')
+    return RequestGate(**{**base, **kw})
+
+
+def pose_obs(t_ms, x=0.3):
+    return Observation(t_ms * MS, np.zeros((4, 4, 3), np.uint8), np.ones((4, 4), np.float32),
+                       np.array([x, 0, 0, 0, 0, 0, 1.0]), 0.25, frame_id='cam')
+
+
+def test_gating_staleness_history_plans_and_request_age():
+    from rodyn_ros.serving import gating as G
+
+    h = ContextHistory(keep_s=2.0)
+    g = gate()
+    assert g.request(1000 * MS, h, None, 'timer') == G.Skip(G.NO_OBSERVATION)
+    h.add(pose_obs(1000))
+    assert g.request(1000 * MS, h, None, 'timer') == G.Skip(G.NO_HISTORY)   # one frame, two needed
+    h.add(pose_obs(1100))
+    stale = g.request(2200 * MS, h, None, 'timer')                           # newest is 1.1 s old
+    assert stale.reason == G.STALE and '1.10 s old' in stale.detail
+    req = g.request(1500 * MS, h, None, 'timer')                              # no plan: hold
+    assert isinstance(req, G.Request) and [o.stamp // MS for o in req.context] == [1000, 1100]
+    assert req.plan.shape == (4, 8) and np.allclose(req.plan, [0.3, 0, 0, 0, 0, 0, 1, 0.25])
+    assert (req.created_ns, req.frame_id, req.reason) == (1500 * MS, 'cam', 'timer')
+    plan = G.TimedPlan(np.arange(16, dtype=np.float32).reshape(2, 8), received_ns=1000 * MS)
+    req = g.request(1500 * MS, h, plan, 'plan')                               # fresh plan, extended to H
+    assert np.array_equal(req.plan[:2], plan.plan) and np.array_equal(req.plan[3], plan.plan[1])
+    old = gate(max_obs_age_s=5.0).request(3100 * MS, h, plan, 'plan')
+    assert np.allclose(old.plan, [0.3, 0, 0, 0, 0, 0, 1, 0.25])               # plan 2.1 s old: ignored, hold
+    assert gate(no_plan='skip').request(1500 * MS, h, None, 'timer') == G.Skip(G.NO_PLAN)
+    assert g.still_fresh(req, 2500 * MS) and not g.still_fresh(req, 2501 * MS)
+
+
+# -- diagnostics --------------------------------------------------------------------------------------------
+def test_diagnostics_values_level_and_message():
+    from rodyn_ros.serving.diagnostics import HealthInputs, Level, assemble
+    from rodyn_ros.serving.stats import Latency, RateMeter
+
+    rate = RateMeter(window_s=5.0)
+    for t in range(10):
+        rate.tick(100.0 + t * 0.1)
+    lat, mlat = Latency(), Latency()
+
+    def health(**kw):
+        base = dict(now_ns=10_000 * MS, latest_stamp_ns=9_800 * MS, max_obs_age_s=1.0, rates={'color': rate},
+                    latency=lat, mask_latency=mlat, rollouts=3, has_camera_info=True)
+        return assemble(HealthInputs(**{**base, **kw}), now_mono=101.0)
+
+    h = health()
+    assert (h.level, h.message) == (Level.OK, 'predicting')
+    assert h.values['rate color (Hz)'] == '2.0' and h.values['observation age (s)'] == '0.200'
+    assert h.values['inference latency p50 (s)'] == 'n/a' and h.values['mask extraction p50 (s)'] == 'n/a'
+    assert h.values['rollouts published'] == '3' and h.values['camera_info'] == 'ok'
+    lat.add(0.2), lat.add(0.4), mlat.add(0.01)
+    h = health(dropped={'stale observations': 2, 'not enough history': 1}, sync_dropped={'no depth within 20 ms': 4},
+               bad={'color: bad message': 1}, clock_jumps=2)
+    assert h.values['inference latency p50 (s)'] == '0.300' and h.values['mask extraction p50 (s)'] == '0.0100'
+    assert h.values['requests dropped'] == '3' and h.values['dropped: stale observations'] == '2'
+    assert h.values['sync dropped: no depth within 20 ms'] == '4' and h.values['bad input: color: bad message'] == '1'
+    assert h.values['clock jumps'] == '2'
+    h = health(latest_stamp_ns=None)
+    assert (h.level, h.message, h.values['observation age (s)']) == (Level.ERROR, 'no synchronized input yet', 'none')
+    assert (health(latest_stamp_ns=8_000 * MS).level, health(latest_stamp_ns=8_000 * MS).message) == (
+        Level.WARN, 'inputs stale')
+    h = health(has_camera_info=False, camera_info_topic='/r/camera_info')
+    assert (h.level, h.message, h.values['camera_info']) == (Level.WARN, 'camera_info missing: /r/camera_info not '
+                                                             'published', 'missing')
+    assert int(Level.OK) == 0 and int(Level.WARN) == 1 and int(Level.ERROR) == 2   # DiagnosticStatus values

@@ -2,11 +2,13 @@
 real or scaled speed, plus an action plan built from the recorded future poses, so the predictor runs
 without a robot.
 
-Bags are replayed message by message as recorded (the raw CDR bytes, so every type and field is exactly
-what the drivers sent); header stamps are shifted to the current time (`--restamp`, default on) so the
-predictor's staleness checks see a live stream. Every `--plan-dt` seconds of bag time the player also
-publishes `std_msgs/Float32MultiArray` [H, 8] on `--plan-topic`: the recorded EE pose + gripper at
-t + dt, ..., t + H*dt (the dataset's action space, docs/dataset_format.md).
+SOURCE is the one positional argument; everything else is a ROS parameter (`PlayerParams`, defaults in
+config/player.yaml: `--ros-args -p rate:=2.0 -p loop:=true`). Bags are replayed message by message as recorded
+(the raw CDR bytes, so every type and field is exactly what the drivers sent); header stamps are shifted to the
+current time (`restamp`, default on) so the predictor's staleness checks see a live stream. Every `plan_dt_s`
+seconds of bag time the player also publishes `std_msgs/Float32MultiArray` [H, 8] on `plan_topic`: the
+recorded EE pose + gripper at t + dt, ..., t + H*dt (the dataset's action space, docs/dataset_format.md).
+The former flags (`--rate 2 --loop ...`) are still accepted as shorthands for these parameters.
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import argparse
 import importlib
 import struct
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -21,7 +24,10 @@ import numpy as np
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
+from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
 from msg_adapters import joint_value, pose_to_numpy, stamp_to_ns
@@ -29,6 +35,8 @@ from msg_adapters import joint_value, pose_to_numpy, stamp_to_ns
 from ..conventions import NS
 from ..data import sync
 from ..data.bag_source import BagSource
+from ..serving.params import ParamError, PlayerParams
+from .params import declare_typed
 
 HEADER_FIRST = {'sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage', 'sensor_msgs/msg/CameraInfo',
                 'sensor_msgs/msg/JointState', 'geometry_msgs/msg/PoseStamped', 'geometry_msgs/msg/PoseArray',
@@ -99,13 +107,44 @@ def bag_states(src: BagSource, pose_topic: str, joint_topic: str, gripper_joint:
 
 
 class Player(Node):
-    def __init__(self, args: argparse.Namespace):
-        super().__init__('rodyn_player')
-        self.args = args
+    """Plays `source` once (or in a loop) from a thread while the node spins; `finished` completes at the end."""
+
+    def __init__(self, source: Path, overrides: list[Parameter] | None = None):
+        super().__init__('rodyn_player', automatically_declare_parameters_from_overrides=True,
+                         parameter_overrides=overrides or [])
+        self.p = declare_typed(self, PlayerParams, 'player.yaml')
+        self.source = source
         self.qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.pubs: dict[str, object] = {}
-        self.plan_pub = self.create_publisher(Float32MultiArray, args.plan_topic, 10)
+        self.plan_pub = self.create_publisher(Float32MultiArray, self.p.plan_topic, 10)
         self.published = 0
+        self.stopped = threading.Event()
+        self.finished = Future()
+        self.thread = threading.Thread(target=self._run, name='rodyn-player', daemon=True)
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def _run(self) -> None:
+        try:
+            while not self.stopped.is_set():
+                if self.p.episode >= 0 or self.source.suffix == '.zarr':
+                    self.play_episode(self.source, max(self.p.episode, 0))
+                else:
+                    self.play_bag(self.source)
+                if not self.p.loop or not rclpy.ok():
+                    break
+            self.get_logger().info(f'done: {self.published} messages published')
+        except Exception as exc:  # noqa: BLE001 - reported by main, which then exits non-zero
+            if not self.stopped.is_set():
+                self.finished.set_exception(exc)
+        finally:
+            if not self.finished.done():
+                self.finished.set_result(self.published)
+
+    def stop(self) -> None:
+        self.stopped.set()
+        self.thread.join(timeout=5.0)
 
     def publisher(self, topic: str, msgtype: str):
         if topic not in self.pubs:
@@ -113,7 +152,7 @@ class Player(Node):
         return self.pubs[topic]
 
     def wait(self, target_wall: float) -> bool:
-        while rclpy.ok():
+        while rclpy.ok() and not self.stopped.is_set():
             dt = target_wall - time.monotonic()
             if dt <= 0:
                 return True
@@ -121,13 +160,14 @@ class Player(Node):
         return False
 
     def play_bag(self, path: Path) -> None:
-        a = self.args
+        a = self.p
         with BagSource(path) as src:
             track = bag_states(src, a.ee_pose_topic, a.joint_state_topic, a.gripper_joint) if a.plan_horizon else None
-            topics = [t for t in src.topics if not a.topics or t in a.topics]
+            wanted = a.topic_list
+            topics = [t for t in src.topics if not wanted or t in wanted]
             for t in topics:
                 self.publisher(t, src.topics[t])
-            time.sleep(a.start_delay)   # let subscribers discover us
+            self.stopped.wait(a.start_delay_s)   # let subscribers discover us
             first_recv, wall0 = None, time.monotonic()
             shift = 0
             next_plan = None
@@ -144,9 +184,9 @@ class Player(Node):
                 self.published += 1
                 if track is not None and (next_plan is None or raw.recv_ns >= next_plan):
                     stamp = raw.recv_ns
-                    future = stamp + (np.arange(1, a.plan_horizon + 1) * a.plan_dt * NS).astype(np.int64)
+                    future = stamp + (np.arange(1, a.plan_horizon + 1) * a.plan_dt_s * NS).astype(np.int64)
                     self.plan_pub.publish(plan_message(track.at(future)))
-                    next_plan = stamp + int(a.plan_dt * NS)
+                    next_plan = stamp + int(a.plan_dt_s * NS)
 
     def play_episode(self, store_path: Path, episode: int) -> None:
         from builtin_interfaces.msg import Time
@@ -158,7 +198,7 @@ class Player(Node):
 
         from ..data.clip_store import ClipStore
 
-        a = self.args
+        a = self.p
         store = ClipStore(store_path)
         ep = store.episode(episode)
         dt = 1.0 / store.attrs['rate_hz']
@@ -167,7 +207,7 @@ class Player(Node):
             ('info', a.camera_info_topic, 'sensor_msgs/msg/CameraInfo'),
             ('pose', a.ee_pose_topic, 'geometry_msgs/msg/PoseStamped'),
             ('joints', a.joint_state_topic, 'sensor_msgs/msg/JointState'))}
-        time.sleep(a.start_delay)
+        self.stopped.wait(a.start_delay_s)
         wall0, base = time.monotonic(), time.time_ns()
         w, h = store.resolution
         for t in range(len(ep['rgb'])):
@@ -192,51 +232,61 @@ class Player(Node):
             self.published += 5
 
 
+# The former flags, kept as shorthands: flag -> (parameter, value type); given flags override --ros-args -p.
+LEGACY_FLAGS: dict[str, tuple[str, type]] = {
+    '--episode': ('episode', int), '--rate': ('rate', float), '--start-delay': ('start_delay_s', float),
+    '--plan-topic': ('plan_topic', str), '--plan-horizon': ('plan_horizon', int), '--plan-dt': ('plan_dt_s', float),
+    '--color-topic': ('color_topic', str), '--depth-topic': ('depth_topic', str),
+    '--camera-info-topic': ('camera_info_topic', str), '--ee-pose-topic': ('ee_pose_topic', str),
+    '--joint-state-topic': ('joint_state_topic', str), '--gripper-joint': ('gripper_joint', str)}
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog='player', description=__doc__.split('\n')[0])
-    p.add_argument('source', help='rosbag2 folder / .mcap file, or a clip store (.zarr) with --episode')
-    p.add_argument('--episode', type=int, help='play this episode of a clip store')
-    p.add_argument('--rate', type=float, default=1.0, help='playback speed factor')
-    p.add_argument('--loop', action='store_true')
-    p.add_argument('--no-restamp', dest='restamp', action='store_false',
-                   help='keep the recorded header stamps (the predictor will see them as stale)')
-    p.add_argument('--start-delay', type=float, default=1.0, help='seconds to wait for subscribers')
-    p.add_argument('--topics', nargs='*', help='only these bag topics')
-    p.add_argument('--plan-topic', default='/rodyn/action_plan')
-    p.add_argument('--plan-horizon', type=int, default=8, help='actions per plan (0: publish no plan)')
-    p.add_argument('--plan-dt', type=float, default=0.05, help='seconds between plan steps (the model rate)')
-    p.add_argument('--color-topic', default='/camera/camera/color/image_raw')
-    p.add_argument('--depth-topic', default='/camera/camera/aligned_depth_to_color/image_raw')
-    p.add_argument('--camera-info-topic', default='/camera/camera/color/camera_info')
-    p.add_argument('--ee-pose-topic', default='/end_effector_pose')
-    p.add_argument('--joint-state-topic', default='/joint_states_host')
-    p.add_argument('--gripper-joint', default='gripper')
+    p = argparse.ArgumentParser(prog='player', description=__doc__.split('\n')[0],
+                                epilog='Settings are ROS parameters (config/player.yaml): --ros-args -p name:=value. '
+                                       'The flags below are shorthands for them.')
+    p.add_argument('source', help='rosbag2 folder / .mcap file, or a clip store (.zarr)')
+    for flag, (name, kind) in LEGACY_FLAGS.items():
+        p.add_argument(flag, dest=name, type=kind, default=argparse.SUPPRESS, help=f'= -p {name}:=...')
+    p.add_argument('--loop', dest='loop', action='store_true', default=argparse.SUPPRESS, help='= -p loop:=true')
+    p.add_argument('--no-restamp', dest='restamp', action='store_false', default=argparse.SUPPRESS,
+                   help='= -p restamp:=false')
+    p.add_argument('--topics', dest='topics', nargs='*', default=argparse.SUPPRESS, help='= -p topics:="a b"')
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    ros_args = argv[argv.index('--ros-args'):] if '--ros-args' in argv else []
-    args = build_parser().parse_args(argv[:len(argv) - len(ros_args)])
-    source = Path(args.source)
+def parse_cli(argv: list[str]) -> tuple[Path, list[Parameter]]:
+    """Non-ROS arguments (without the program name) -> the source and parameter overrides from the flags."""
+    ns = vars(build_parser().parse_args(argv))
+    source = Path(ns.pop('source'))
+    if 'topics' in ns:
+        ns['topics'] = ' '.join(ns['topics'])
+    return source, [Parameter(name, value=value) for name, value in ns.items()]
+
+
+def main(args: list[str] | None = None) -> int:
+    """args: the whole command line, program name first (default sys.argv), as for rclpy.init."""
+    argv = sys.argv if args is None else args
+    source, overrides = parse_cli(remove_ros_args(argv)[1:])
     if not source.exists():
         print(f'player: {source} does not exist', file=sys.stderr)
         return 2
-    rclpy.init(args=['player', *ros_args])
-    node = Player(args)
+    rclpy.init(args=argv)
+    node = None
     try:
-        while True:
-            if args.episode is not None or source.suffix == '.zarr':
-                node.play_episode(source, args.episode or 0)
-            else:
-                node.play_bag(source)
-            if not args.loop or not rclpy.ok():
-                break
-        node.get_logger().info(f'done: {node.published} messages published')
+        node = Player(source, overrides)
+        node.start()
+        rclpy.spin_until_future_complete(node, node.finished)
+        node.finished.result()   # re-raises a playback failure
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except ParamError as exc:
+        print(f'player: cannot start: {exc}', file=sys.stderr, flush=True)
+        return 2
     finally:
-        node.destroy_node()
+        if node is not None:
+            node.stop()
+            node.destroy_node()
         rclpy.try_shutdown()
     return 0
 

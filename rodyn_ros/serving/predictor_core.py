@@ -22,6 +22,7 @@ class Prediction:
     mask: np.ndarray           # (N, H, h, w) uint8 {0, 1}
     reward: np.ndarray | None  # (N, H)
     latency_s: float
+    seed: int = 0              # the sampling seed of this rollout (seed parameter + call index)
 
 
 class PredictorCore:
@@ -30,8 +31,14 @@ class PredictorCore:
         self.model, self.masks = model, masks
         self.horizon, self.samples, self.temperature, self.top_k = horizon, samples, temperature, top_k
         self.seed = seed
-        rate = model.data_info.get('rate_hz')
-        self.dt_s = frame_dt_s or (1.0 / rate if rate else 0.1)
+        if frame_dt_s is None:
+            rate = getattr(model, 'data_info', {}).get('rate_hz')
+            if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0:
+                raise ValueError(f'the model data rate_hz is {rate!r}: expected a number > 0 (or pass frame_dt_s)')
+            frame_dt_s = 1.0 / rate
+        elif not frame_dt_s > 0:
+            raise ValueError(f'frame_dt_s must be > 0, got {frame_dt_s!r}')
+        self.dt_s = float(frame_dt_s)
         self.calls = 0
 
     @property
@@ -46,8 +53,9 @@ class PredictorCore:
                'ee_pose': np.stack([o.ee_pose for o in context]).astype(np.float32),
                'gripper': np.array([o.gripper for o in context], np.float32)}
         batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in ctx.items()}
+        seed = self.seed + self.calls
         r = self.model.rollout(batch, torch.from_numpy(plan[None].astype(np.float32)), n_samples=self.samples,
-                               temperature=self.temperature, top_k=self.top_k, seed=self.seed + self.calls)
+                               temperature=self.temperature, top_k=self.top_k, seed=seed)
         self.calls += 1
         base = context[-1].stamp
         stamps = [base + int(round((j + 1) * self.dt_s * NS)) for j in range(self.horizon)]
@@ -57,4 +65,4 @@ class PredictorCore:
         mask = (r.mask[0].cpu().numpy() > 0.5).astype(np.uint8) if r.mask is not None else np.zeros(
             (self.samples, self.horizon, h, w), np.uint8)
         return Prediction(base, stamps, r.rgb[0].cpu().numpy(), depth.astype(np.float32), mask,
-                          None if r.reward is None else r.reward[0].cpu().numpy(), time.perf_counter() - t)
+                          None if r.reward is None else r.reward[0].cpu().numpy(), time.perf_counter() - t, seed)

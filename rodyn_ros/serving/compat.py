@@ -1,0 +1,60 @@
+"""Does a world-model checkpoint fit the predictor's parameters? Checked once at start-up; every mismatch is
+an `IncompatibleCheckpoint` that says what the checkpoint has, what the node was asked for, and what to change.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from .params import ACTION_SPACES, PredictorParams
+
+
+class IncompatibleCheckpoint(ValueError):
+    """The configuration and the checkpoint do not fit; the node cannot start."""
+
+
+@dataclass(frozen=True)
+class ModelFacts:
+    """What the node needs to know about a loaded world model."""
+    name: str                               # the checkpoint prefix, for messages
+    resolution: int                         # the tokenizer's frame size
+    max_future_frames: int
+    context_frames: int
+    data_info: dict[str, Any] = field(default_factory=dict)   # rate_hz, resolution, action_names of the data
+
+    @classmethod
+    def of(cls, model: Any, name: str) -> ModelFacts:
+        return cls(name, int(model.tokenizer.cfg.resolution), int(model.transformer.cfg.max_future_frames),
+                   int(model.context_frames), dict(getattr(model, 'data_info', {}) or {}))
+
+
+def frame_dt_s(facts: ModelFacts) -> float:
+    """Seconds between the model's frames: 1 / the training data's rate (which must be known and positive)."""
+    rate = facts.data_info.get('rate_hz')
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0:
+        raise IncompatibleCheckpoint(f'checkpoint {facts.name}: its data rate_hz is {rate!r}, expected a number > 0 '
+                                     '(the frame rate of the training data, which spaces the context frames)')
+    return 1.0 / float(rate)
+
+
+def check(params: PredictorParams, facts: ModelFacts) -> None:
+    """Raise IncompatibleCheckpoint on the first mismatch between the checkpoint and the parameters."""
+    res = facts.resolution
+    if res != params.resolution:
+        raise IncompatibleCheckpoint(
+            f'checkpoint {facts.name} predicts {res}x{res} frames but resolution={params.resolution}; '
+            f'set -p resolution:={res} or use another checkpoint')
+    data_res = facts.data_info.get('resolution')
+    if data_res is not None and [int(v) for v in data_res] != [res, res]:
+        raise IncompatibleCheckpoint(f'checkpoint {facts.name}: trained on {data_res} frames but its tokenizer '
+                                     f'predicts {res}x{res}')
+    frame_dt_s(facts)
+    names = facts.data_info.get('action_names')
+    want = ACTION_SPACES[params.action_space]
+    if names is not None and list(names) != want:
+        raise IncompatibleCheckpoint(f'checkpoint {facts.name} was trained on actions {list(names)}, the node '
+                                     f'expects {params.action_space} = {want}')
+    if not 1 <= params.horizon <= facts.max_future_frames:
+        raise IncompatibleCheckpoint(
+            f'horizon={params.horizon} is outside 1..{facts.max_future_frames}, the checkpoint max_future_frames '
+            f'(what {facts.name} was trained to imagine); set -p horizon:=<1..{facts.max_future_frames}>')

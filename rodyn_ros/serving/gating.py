@@ -1,0 +1,79 @@
+"""When a rollout request is made and when it is still worth serving: staleness of the inputs, enough history
+at the model's frame interval, the age of the plan and the `no_plan` rule, the age of a queued request.
+
+Pure functions of message times and the node clock (integer nanoseconds); a refusal is a `Skip` whose reason
+is the key counted under `dropped: ...` in /diagnostics.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..conventions import NS
+from .history import ContextHistory, Observation
+from .plan import fit_horizon, hold_plan
+
+NO_OBSERVATION = 'no synchronized observation yet'
+STALE = 'stale observations'
+NO_HISTORY = 'not enough history'
+NO_PLAN = 'no plan (no_plan: skip)'
+SUPERSEDED = 'superseded by a newer request'
+TOO_OLD = 'request too old when served'
+
+
+@dataclass
+class Request:
+    context: list[Observation]
+    plan: np.ndarray          # (horizon, 8)
+    created_ns: int
+    frame_id: str
+    reason: str               # what asked for it: 'timer' | 'plan'
+
+
+@dataclass(frozen=True)
+class Skip:
+    reason: str               # counted under `dropped: <reason>`
+    detail: str = ''          # a line for the log, when worth one
+
+
+@dataclass(frozen=True)
+class TimedPlan:
+    plan: np.ndarray
+    received_ns: int          # node clock when it arrived
+
+
+@dataclass(frozen=True)
+class RequestGate:
+    context_frames: int
+    frame_dt_s: float
+    horizon: int
+    max_obs_age_s: float
+    max_plan_age_s: float
+    max_request_age_s: float
+    no_plan: str = 'hold'     # hold | skip
+
+    def request(self, now_ns: int, history: ContextHistory, plan: TimedPlan | None, reason: str) -> Request | Skip:
+        """A request for the newest context, or why none is made."""
+        latest = history.latest
+        if latest is None:
+            return Skip(NO_OBSERVATION)
+        age_ns = now_ns - latest.stamp
+        if age_ns > self.max_obs_age_s * NS:
+            return Skip(STALE, f'newest synchronized observation is {age_ns / NS:.2f} s old: no rollout '
+                               '(camera, depth, pose or joint state missing?)')
+        ctx = history.context(self.context_frames, self.frame_dt_s)
+        if ctx is None:
+            return Skip(NO_HISTORY)
+        actions = None
+        if plan is not None and now_ns - plan.received_ns <= self.max_plan_age_s * NS:
+            actions = plan.plan
+        if actions is None:
+            if self.no_plan == 'skip':
+                return Skip(NO_PLAN)
+            actions = hold_plan(latest.ee_pose, latest.gripper, self.horizon)
+        return Request(ctx, fit_horizon(actions, self.horizon), now_ns, latest.frame_id, reason)
+
+    def still_fresh(self, req: Request, now_ns: int) -> bool:
+        """False when the request waited longer than `max_request_age_s` (drop it, reason TOO_OLD)."""
+        return now_ns - req.created_ns <= self.max_request_age_s * NS

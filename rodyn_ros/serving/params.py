@@ -1,0 +1,185 @@
+"""Typed parameters of the predictor and the player, validated once: unknown names, wrong types, values out of
+range or not among the choices are `ParamError`s that say what was expected and what was seen.
+
+Each field carries its description and range / choices; the nodes generate their ROS parameter descriptors
+from them (`rodyn_ros.nodes.params`). Defaults here equal config/predictor.yaml and config/player.yaml (the
+files the nodes load; a test keeps them equal), and default topic names come from `rodyn_ros.conventions`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+from .. import conventions as C
+from .masks import SOURCES
+
+# The predictor's outputs are the conventions' topics under `output_prefix` (default: their common namespace).
+OUTPUT_PREFIX = C.OUTPUT_CAMERA_INFO_TOPIC.rsplit('/', 1)[0]                          # '/rodyn'
+ROBOT_MASK_TOPIC = f'{OUTPUT_PREFIX}/robot_mask'   # conventions has no mask topic yet: the one default kept here
+ACTION_SPACES = {'ee_pose_gripper': ['x', 'y', 'z', 'qx', 'qy', 'qz', 'qw', 'gripper']}
+T = TypeVar('T')
+
+
+class ParamError(ValueError):
+    """A parameter value that cannot be used (unknown name, wrong type, out of range, not a choice)."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    name: str
+    type: type            # str | int | float | bool
+    default: Any
+    description: str
+    range: tuple[float, float] | None = None      # inclusive
+    choices: tuple[str, ...] | None = None
+
+
+def param(default: Any, description: str, *, range: tuple[float, float] | None = None,  # noqa: A002
+          choices: tuple[str, ...] | None = None) -> Any:
+    """A dataclass field with the metadata a parameter needs."""
+    return field(default=default, metadata={'description': description, 'range': range, 'choices': choices})
+
+
+def specs(cls: type) -> list[ParamSpec]:
+    hints = typing.get_type_hints(cls)
+    return [ParamSpec(f.name, hints[f.name], f.default, f.metadata['description'], f.metadata['range'],
+                      f.metadata['choices']) for f in dataclasses.fields(cls)]
+
+
+_TYPE_NAMES = {str: 'a string', int: 'an integer', float: 'a number', bool: 'true or false'}
+
+
+def _coerce(spec: ParamSpec, value: Any) -> Any:
+    t = spec.type
+    if t is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)          # `-p rate_hz:=4` arrives as an integer
+    if not isinstance(value, t) or (t is int and isinstance(value, bool)):
+        raise ParamError(f'parameter {spec.name}: expected {_TYPE_NAMES[t]} ({spec.description}), got '
+                         f'{value!r} ({type(value).__name__})')
+    if spec.choices is not None and value not in spec.choices:
+        raise ParamError(f'parameter {spec.name}={value!r}: expected one of {list(spec.choices)}')
+    if spec.range is not None:
+        lo, hi = spec.range
+        if not lo <= value <= hi:
+            raise ParamError(f'parameter {spec.name}={value!r} is out of range: expected {lo:g} <= {spec.name} '
+                             f'<= {hi:g} ({spec.description})')
+    return value
+
+
+def validate(cls: type[T], values: Mapping[str, Any], source: str = 'parameters') -> T:
+    """`cls` built from `values` (missing names keep their defaults); one ParamError lists every problem."""
+    by_name = {s.name: s for s in specs(cls)}
+    errors, good = [], {}
+    unknown = sorted(set(values) - set(by_name))
+    if unknown:
+        hints = []
+        for name in unknown:
+            close = difflib.get_close_matches(name, list(by_name), n=1)
+            hints.append(f'{name!r}' + (f' (did you mean {close[0]!r}?)' if close else ''))
+        errors.append(f'unknown {source}: {", ".join(hints)} (known: {", ".join(by_name)})')
+    for name, v in values.items():
+        if name in by_name:
+            try:
+                good[name] = _coerce(by_name[name], v)
+            except ParamError as exc:
+                errors.append(str(exc))
+    if errors:
+        raise ParamError('; '.join(errors))
+    return cls(**good)
+
+
+def from_ros_yaml(cls: type[T], data: Mapping[str, Any], path: str = 'YAML') -> T:
+    """Validate the `/**: ros__parameters:` block of a parameters file."""
+    try:
+        block = data['/**']['ros__parameters']
+    except (KeyError, TypeError):
+        raise ParamError(f'{path}: expected a `/**: ros__parameters:` block') from None
+    return validate(cls, block, f'parameters in {path}')
+
+
+def output_topics(prefix: str) -> dict[str, str]:
+    """image / depth / mask / camera_info / rollout_info topics under `prefix`."""
+    defaults = {**C.FUTURE_TOPICS, 'camera_info': C.OUTPUT_CAMERA_INFO_TOPIC, 'rollout_info': C.ROLLOUT_INFO_TOPIC}
+    prefix = prefix.rstrip('/')
+    return {k: prefix + t[len(OUTPUT_PREFIX):] for k, t in defaults.items()}
+
+
+def as_dict(params: Any) -> dict[str, Any]:
+    return {f.name: getattr(params, f.name) for f in dataclasses.fields(params)}
+
+
+# -- the predictor ------------------------------------------------------------------------------------------
+IMAGE_TYPES = ('image', 'compressed')
+
+
+@dataclass(frozen=True)
+class PredictorParams:
+    color_topic: str = param(C.COLOR_TOPIC, 'colour image topic')
+    color_type: str = param('image', 'image (sensor_msgs/Image) | compressed (CompressedImage)', choices=IMAGE_TYPES)
+    depth_topic: str = param(C.DEPTH_TOPIC, 'depth aligned to colour (16UC1 mm or 32FC1 m)')
+    depth_type: str = param('image', 'image | compressed (compressedDepth)', choices=IMAGE_TYPES)
+    camera_info_topic: str = param(C.CAMERA_INFO_TOPIC, 'CameraInfo of the colour stream')
+    ee_pose_topic: str = param(C.EE_POSE_TOPIC, 'end-effector pose (geometry_msgs/PoseStamped)')
+    joint_state_topic: str = param(C.JOINT_STATE_TOPIC, 'JointState carrying the gripper joint')
+    gripper_joint: str = param(C.GRIPPER_JOINT, 'name of the gripper joint in the JointState')
+    plan_topic: str = param(C.ACTION_PLAN_TOPIC, 'action plan topic')
+    plan_type: str = param('float32_multiarray', 'float32_multiarray ([H, 8]) | pose_array',
+                           choices=('float32_multiarray', 'pose_array'))
+    mask_topic: str = param(ROBOT_MASK_TOPIC, 'robot mask topic (mono8), for mask_source topic')
+    output_prefix: str = param(OUTPUT_PREFIX, 'namespace of the imagined streams')
+    checkpoint: str = param('', "world-model checkpoint prefix ('' = bundled default)")
+    mask_checkpoint: str = param('', "MaskNet checkpoint prefix ('' = bundled default)")
+    mask_source: str = param('learned', 'learned | topic | none', choices=SOURCES)
+    device: str = param('cpu', 'cpu | cuda', choices=('cpu', 'cuda'))
+    torch_threads: int = param(1, 'intra-op threads of the model, 0 = torch default', range=(0, 256))
+    resolution: int = param(64, 'expected model resolution (checked at start-up)', range=(8, 1024))
+    action_space: str = param('ee_pose_gripper', 'expected action space (checked at start-up)',
+                              choices=tuple(ACTION_SPACES))
+    horizon: int = param(8, "imagined frames per rollout (at most the checkpoint's max_future_frames)",
+                         range=(1, 64))
+    samples: int = param(1, 'rollouts per request', range=(1, 64))
+    temperature: float = param(1.0, 'sampling temperature, 0 = greedy', range=(0.0, 10.0))
+    top_k: int = param(100, 'top-k sampling, 0 = off', range=(0, 100000))
+    seed: int = param(0, 'sampling seed', range=(0, 2 ** 31 - 1))
+    rate_hz: float = param(2.0, 'timer-triggered rollouts per second (trigger timer / both)', range=(0.01, 100.0))
+    trigger: str = param('both', 'timer | plan | both', choices=('timer', 'plan', 'both'))
+    no_plan: str = param('hold', 'hold | skip when no fresh plan is known', choices=('hold', 'skip'))
+    sync_tolerance_s: float = param(0.02, 'colour <-> depth / mask stamp tolerance (s)', range=(0.0, 1.0))
+    state_tolerance_s: float = param(0.05, 'colour <-> pose / joint stamp tolerance (s)', range=(0.0, 1.0))
+    sync_max_wait_s: float = param(0.2, 'max wait for synchronization partners (s)', range=(0.0, 5.0))
+    max_obs_age_s: float = param(1.0, 'newest observation older than this: stale (s)', range=(0.0, 60.0))
+    max_plan_age_s: float = param(2.0, 'older plans are ignored (s)', range=(0.0, 60.0))
+    max_request_age_s: float = param(1.0, 'older queued requests are dropped (s)', range=(0.0, 60.0))
+    clock_jump_s: float = param(0.5, 'a stamp going back this much resets the history (s)', range=(0.0, 60.0))
+    depth_scale_m: float = param(0.001, 'metres per 16UC1 unit', range=(1e-6, 1.0))
+    diagnostics_period_s: float = param(1.0, 'period of /diagnostics (s)', range=(0.05, 60.0))
+    log_throttle_s: float = param(5.0, 'minimum interval between repeated warnings (s)', range=(0.0, 600.0))
+
+
+# -- the player ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PlayerParams:
+    episode: int = param(-1, 'clip-store episode to play (-1: episode 0 of a .zarr source; a bag plays as is)',
+                         range=(-1, 10 ** 9))
+    rate: float = param(1.0, 'playback speed factor (1 = real time)', range=(0.01, 100.0))
+    loop: bool = param(False, 'play the source again and again until stopped')
+    restamp: bool = param(True, 'shift header stamps to now (false: recorded stamps, stale for the predictor)')
+    start_delay_s: float = param(1.0, 'seconds to wait for subscribers before the first message', range=(0.0, 60.0))
+    topics: str = param('', "bag topics to play, comma or space separated ('' = all)")
+    plan_topic: str = param(C.ACTION_PLAN_TOPIC, 'where the plans go (std_msgs/Float32MultiArray [H, 8])')
+    plan_horizon: int = param(8, 'actions per plan (0: publish no plan)', range=(0, 1000))
+    plan_dt_s: float = param(0.05, 'seconds between plan steps (the model rate)', range=(0.001, 10.0))
+    color_topic: str = param(C.COLOR_TOPIC, 'colour topic (clip-store episodes)')
+    depth_topic: str = param(C.DEPTH_TOPIC, 'depth topic (clip-store episodes)')
+    camera_info_topic: str = param(C.CAMERA_INFO_TOPIC, 'camera_info topic (clip-store episodes)')
+    ee_pose_topic: str = param(C.EE_POSE_TOPIC, 'EE pose topic (read from bags for plans, published for episodes)')
+    joint_state_topic: str = param(C.JOINT_STATE_TOPIC, 'joint state topic (bags: plans; episodes: published)')
+    gripper_joint: str = param(C.GRIPPER_JOINT, 'name of the gripper joint in the JointState')
+
+    @property
+    def topic_list(self) -> list[str]:
+        return [t for t in self.topics.replace(',', ' ').split() if t]
