@@ -21,13 +21,10 @@ dynamics decoder blends with), the KV cache. Forgotten: everything older than th
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
-
-if TYPE_CHECKING:
-    from .world_model import WorldModel
 
 CacheMode = Literal['persistent', 'reprefill', 'none']
 CACHE_MODES = ('persistent', 'reprefill', 'none')
@@ -61,9 +58,10 @@ CONTEXT_KEYS = ('rgb', 'depth', 'robot_mask', 'robot_mask_valid', 'ee_pose', 'gr
 
 
 class RolloutSession:
-    """One stepwise rollout of B contexts x N samples (see the module docstring)."""
+    """One stepwise rollout of B contexts x N samples (see the module docstring). `model` is the
+    `WorldModel` (not imported here: world_model.py imports this module)."""
 
-    def __init__(self, model: WorldModel, context: dict[str, torch.Tensor], n_samples: int = 1,
+    def __init__(self, model: torch.nn.Module, context: dict[str, torch.Tensor], n_samples: int = 1,
                  temperature: float = 1.0, top_k: int | None = None, seed: int | None = 0,
                  cache_mode: CacheMode = 'persistent'):
         cfg = model.transformer.cfg
