@@ -301,18 +301,18 @@ def test_published_values_equal_an_in_process_prediction(tiny):
         ('pose', PoseStamped, '/end_effector_pose'), ('joints', JointState, '/joint_states_host'))}
     stamp = lambda m: m.header.stamp.sec * 10**9 + m.header.stamp.nanosec  # noqa: E731
 
-    def complete() -> dict | None:
-        for m in col.msgs['/rodyn/rollout_info']:
-            info = json.loads(m.data)
-            if all(sum(stamp(x) in info['stamps_ns'] for x in col.msgs[t]) >= 8 for t in
-                   ('/rodyn/future_image', '/rodyn/future_depth', '/rodyn/future_mask')):
-                return info
+    def complete() -> dict | None:   # the first rollout, once all its frames are in (later ones may share stamps)
+        if not col.msgs['/rodyn/rollout_info']:
+            return None
+        info = json.loads(col.msgs['/rodyn/rollout_info'][0].data)
+        if all(sum(stamp(x) in info['stamps_ns'] for x in col.msgs[t]) >= 8 for t in
+               ('/rodyn/future_image', '/rodyn/future_depth', '/rodyn/future_mask')):
+            return info
         return None
 
     try:
-        time.sleep(3)
         t0 = time.time_ns()
-        for i in range(200):
+        for i in range(600):                       # from before the predictor is up until a rollout is complete
             h = make_header(Header, Time, t0 + i * 50_000_000, 'camera_color_optical_frame')
             pubs['color'].publish(numpy_to_image(rgb, 'rgb8', Image, h))
             pubs['depth'].publish(numpy_to_image(np.full((64, 64), 900, np.uint16), '16UC1', Image, h))
@@ -325,7 +325,7 @@ def test_published_values_equal_an_in_process_prediction(tiny):
             pubs['joints'].publish(JointState(header=base, name=['gripper'], position=[grip]))
             if complete() is not None:
                 break
-            time.sleep(0.05)
+            time.sleep(max(0.0, (t0 + (i + 1) * 50_000_000 - time.time_ns()) / 1e9))   # 20 Hz, stamps = now
         time.sleep(0.5)
         info = complete()
         assert info is not None, stop(pred)[1][-3000:]
@@ -334,7 +334,7 @@ def test_published_values_equal_an_in_process_prediction(tiny):
         col.close()
     assert code == 0 and 'Traceback' not in out, out[-3000:]
 
-    def frames(topic):
+    def frames(topic):   # the first rollout's: sample-major, in publication order
         return [image_to_numpy(m) for m in col.msgs[topic] if stamp(m) in info['stamps_ns']][:8]
 
     # the same prediction in this process: context of T0 identical frames holding 0.9 m, the held plan
@@ -357,8 +357,8 @@ def test_published_values_equal_an_in_process_prediction(tiny):
     np.testing.assert_allclose(depth, want.depth, rtol=1e-6, atol=1e-6, equal_nan=True)   # metres, as computed
     assert 0.05 < float(np.nanmedian(depth)) < 20.0, 'depth in metres'
     assert set(np.unique(mask)) <= {0, 255} and np.array_equal(mask, want.mask * 255)
-    infos = [m for m in col.msgs['/rodyn/camera_info'] if stamp(m) in info['stamps_ns']]
-    assert len(infos) == hzn
+    infos = [m for m in col.msgs['/rodyn/camera_info'] if stamp(m) in info['stamps_ns']][:hzn]
+    assert sorted(stamp(m) for m in infos) == info['stamps_ns']          # one per step, stamped like the frames
     for m in infos:                                # the published resolution, intrinsics unchanged at 64x64
         assert (m.width, m.height) == (img.shape[3], img.shape[2]) == (64, 64)
         np.testing.assert_allclose([m.k[0], m.k[4], m.k[2], m.k[5]], [50.0, 51.0, 31.5, 30.5])
