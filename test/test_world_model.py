@@ -281,9 +281,30 @@ def test_evaluate_reports_models_and_baselines(trained, tmp_path):
     assert set(res['results']) == {'RoDyn', 'again', 'copy-last-frame', 'tokenizer reconstruction'}
     r = res['results']['RoDyn']
     assert r['best']['psnr'] >= r['mean']['psnr'] and r['best']['depth_absrel'] <= r['mean']['depth_absrel']
-    assert np.isfinite(r['mean']['psnr_robot']) and 'mask_iou' in r['mean']
+    assert np.isfinite(r['mean']['psnr_robot']) and np.isfinite(r['mean']['psnr_object']) and 'mask_iou' in r['mean']
+    # copy-last-frame recomputed independently (plain numpy on the store's arrays, the two windows evaluate
+    # picks: the first and the last of the val split at stride T0 + K)
+    from rodyn_ros.data.clip_dataset import ClipDataset
+
+    ds = ClipDataset(SAMPLE_DATASET, 2, 4, split='val', stride=6)
+    psnr, psnr_obj = [], []
+    for i in (0, len(ds) - 1):
+        w = ds[i]
+        real, last = w['rgb'][2:].astype(np.float64) / 255, w['rgb'][1].astype(np.float64) / 255
+        err = ((real - last) ** 2).mean(-1)                                    # (K, H, W)
+        psnr.append(np.mean([10 * np.log10(1 / max(e.mean(), 1e-10)) for e in err]))
+        obj = w['object_mask'][2:] > 0
+        psnr_obj.append(np.nanmean([min(100.0, 10 * np.log10(1 / max(e[o].mean(), 1e-10))) if o.any() else np.nan
+                                    for e, o in zip(err, obj)]))
+    base = res['results']['copy-last-frame']['mean']
+    assert abs(base['psnr'] - np.mean(psnr)) < 1e-3 and abs(base['psnr_object'] - np.mean(psnr_obj)) < 1e-3
+    f = res['action_following']['RoDyn']
+    assert set(f) >= {'recorded', 'hold', 'mirrored', 'recorded_minus_hold'} and f['windows'] == 2
+    assert abs(f['recorded_minus_hold'] - (f['recorded'] - f['hold'])) < 1e-9
+    assert set(res['tasks']) == {ds.store.episodes[int(ds[i]['episode'])]['task'] for i in (0, len(ds) - 1)}
     table = (tmp_path / 'table.md').read_text()
     assert 'RoDyn (best of 2)' in table and 'copy-last-frame' in table and 'FVD: not implemented' in table
+    assert 'PSNR in object mask' in table and 'Action following' in table
     assert (tmp_path / 'grid.png').is_file() and (tmp_path / 'rollout.gif').is_file()
 
 

@@ -1,7 +1,8 @@
 """`rodyn eval-tokenizer`: reconstruction quality of a tokenizer checkpoint on held-out windows.
 
 Context frames go through (E_c, D_c), future frames through (E_p, D_p); metrics are reported for both:
-PSNR, SSIM (see metrics.py), depth AbsRel / RMSE / delta<1.25 on valid pixels, robot-mask IoU, and LPIPS only
+PSNR, SSIM (see metrics.py), depth AbsRel / RMSE / delta<1.25 on valid pixels, robot-mask IoU, PSNR inside
+the real robot mask and inside the movable-object mask (where the store has one), and LPIPS only
 when backbone and LPIPS weights are given by path (otherwise reported as skipped, never estimated).
 """
 from __future__ import annotations
@@ -22,6 +23,13 @@ from ..viz import frame_tile, grid, save_png
 from . import metrics
 
 KEYS = ['rgb', 'depth', 'robot_mask', 'robot_mask_valid']
+OBJECT_KEYS = ['object_mask', 'object_mask_valid']   # scored where the store has them (rodyn sim writes them)
+
+
+def keys_for(data, keys: list[str] = KEYS) -> list[str]:
+    """`keys` plus the movable-object mask arrays when the clip store at `data` has them."""
+    store_keys = ClipDataset(data, 1, 0, 'all').store.keys
+    return [*keys, *(k for k in OBJECT_KEYS if k in store_keys and k not in keys)]
 
 
 @torch.no_grad()
@@ -53,6 +61,11 @@ def frame_metrics(phys: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
         robot = batch['robot_mask'][:, sl].flatten(0, 1) > 0
         vals['psnr_robot'] = [v for v in metrics.masked_psnr(fake_rgb, real_rgb, robot)[present].tolist()
                               if np.isfinite(v)]
+    if 'object_mask' in batch:   # PSNR inside the movable objects: what a scene-erasing model loses
+        has = batch['object_mask_valid'][:, sl].flatten(0, 1)
+        obj = batch['object_mask'][:, sl].flatten(0, 1) > 0
+        vals['psnr_object'] = [v for v in metrics.masked_psnr(fake_rgb, real_rgb, obj)[has].tolist()
+                               if np.isfinite(v)]
     if lpips_fn is not None:
         vals['lpips'] = lpips_fn(fake_rgb, real_rgb).tolist()
     return vals
@@ -145,8 +158,8 @@ def run(args: argparse.Namespace) -> int:
             return 2
         from .lpips import LPIPS
         lpips_fn = LPIPS(args.lpips_vgg, args.lpips_lin)
-    ds = ClipDataset(args.data, args.context_frames, args.future_frames, split=args.split, keys=KEYS,
-                     stride=args.context_frames + args.future_frames)
+    ds = ClipDataset(args.data, args.context_frames, args.future_frames, split=args.split,
+                     keys=keys_for(args.data), stride=args.context_frames + args.future_frames)
     dl = loader(ds, args.batch_size, d, seed=0, shuffle=False, drop_last=False)
     results = evaluate(model, dl, args.context_frames, d.device, args.max_batches, lpips_fn)
     print(f'{args.checkpoint} on {args.data} [{args.split}]: {len(ds)} windows')

@@ -2,9 +2,13 @@
 
 For every window: T0 real context frames and the recorded actions -> N stochastic rollouts of K frames.
 Reported per model: the mean over the N samples, and the best of N (for each window and metric, the best
-sample: max PSNR / SSIM / IoU, min AbsRel / LPIPS), for PSNR, SSIM, depth AbsRel, mask IoU and PSNR inside
-the real robot mask (where the dynamics are). Baselines in the same run: copy-last-frame, the tokenizer's own
-reconstruction of the real future (the ceiling the world model can reach), and any ablation checkpoints.
+sample: max PSNR / SSIM / IoU, min AbsRel / LPIPS), for PSNR, SSIM, depth AbsRel, mask IoU, PSNR inside the
+real robot mask (where the dynamics are) and inside the movable-object mask (where the store has one: what a
+scene-erasing model loses). Baselines in the same run: copy-last-frame, the tokenizer's own reconstruction of
+the real future (the ceiling the world model can reach), and any ablation checkpoints. The same table per
+task when the episodes name their task (evaluate a store of tasks never trained on to get held-out rows).
+Action following: each window is also rolled out with the current pose held and with the recorded motion
+mirrored about it; the predicted robot mask is scored against the real future mask for all three plans.
 LPIPS only with weight files; FVD is not implemented here (it needs an I3D network) and is reported as such.
 Writes results.json, table.md, grid.png and rollout.gif into --out.
 """
@@ -25,10 +29,23 @@ from ..data.clip_dataset import ClipDataset
 from ..model.checkpoint import CheckpointError
 from ..viz import frame_tile, grid, save_png
 from . import metrics
+from .reconstruction import keys_for
 
 KEYS = ['rgb', 'depth', 'robot_mask', 'robot_mask_valid', 'ee_pose', 'gripper', 'action']
-HIGHER_IS_BETTER = {'psnr': True, 'ssim': True, 'psnr_robot': True, 'mask_iou': True, 'depth_absrel': False,
-                    'lpips': False}
+HIGHER_IS_BETTER = {'psnr': True, 'ssim': True, 'psnr_robot': True, 'psnr_object': True, 'mask_iou': True,
+                    'depth_absrel': False, 'lpips': False}
+PLANS = ('recorded', 'hold', 'mirrored')   # the action-following check (module docstring)
+
+
+def counterfactual_plans(plan: torch.Tensor, state: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The recorded plan (B, H, 8), the current state held (B, 8) and the recorded motion mirrored about it.
+
+    Mirrored: positions p_k -> 2 p_now - p_k; orientation and gripper stay as recorded, so only the
+    direction of travel changes (no out-of-range gripper values, no quaternion arithmetic)."""
+    hold = state[:, None].expand_as(plan).clone()
+    mirrored = plan.clone()
+    mirrored[..., :3] = 2 * state[:, None, :3] - plan[..., :3]
+    return {'recorded': plan, 'hold': hold, 'mirrored': mirrored}
 
 
 def frame_scores(pred: dict[str, torch.Tensor], real: dict[str, torch.Tensor], lpips_fn=None) -> dict[str, float]:
@@ -38,6 +55,10 @@ def frame_scores(pred: dict[str, torch.Tensor], real: dict[str, torch.Tensor], l
     robot = real['robot_mask'] > 0
     if bool(real['robot_mask_valid'].all()) and robot.any():
         out['psnr_robot'] = float(np.nanmean(metrics.masked_psnr(pred['rgb'], real['rgb'], robot).numpy()))
+    if 'object_mask' in real:
+        obj = (real['object_mask'] > 0) & real['object_mask_valid'][:, None, None]
+        if obj.any():
+            out['psnr_object'] = float(np.nanmean(metrics.masked_psnr(pred['rgb'], real['rgb'], obj).numpy()))
     if pred.get('depth') is not None:
         out['depth_absrel'] = float(np.nanmean(metrics.depth_errors(pred['depth'], real['depth'])['absrel'].numpy()))
     if pred.get('mask') is not None and bool(real['robot_mask_valid'].all()):
@@ -64,34 +85,42 @@ def aggregate(per_window: list[list[dict[str, float]]]) -> dict[str, dict[str, f
 @torch.no_grad()
 def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horizon: int = 8, samples: int = 4,
              temperature: float = 1.0, top_k: int | None = None, seed: int = 0, max_windows: int | None = None,
-             stride: int | None = None, lpips_fn=None, progress: bool = True) -> dict[str, Any]:
-    """Scores of every model (name -> WorldModel) and of the baselines on the windows of `split`."""
+             stride: int | None = None, lpips_fn=None, progress: bool = True, action_following: bool = True
+             ) -> dict[str, Any]:
+    """Scores of every model (name -> WorldModel) and of the baselines on the windows of `split`, overall and
+    per task (where the episodes name one), plus the action-following check."""
+    from tqdm import tqdm
+
     first = next(iter(models.values()))
     t0 = first.context_frames
     for name, m in models.items():
         if m.context_frames != t0:
             raise ValueError(f'{name}: {m.context_frames} context frames, the others {t0}')
-    ds = ClipDataset(data, t0, horizon, split=split, keys=KEYS, stride=stride or (t0 + horizon))
+    ds = ClipDataset(data, t0, horizon, split=split, keys=keys_for(data, KEYS), stride=stride or (t0 + horizon))
     if len(ds) == 0:
         raise ValueError(f'no window of {t0 + horizon} frames in the {split} split of {data}')
     idx = list(range(len(ds)))
     if max_windows is not None and len(idx) > max_windows:
         idx = [idx[round(i * (len(idx) - 1) / max(1, max_windows - 1))] for i in range(max_windows)]
     scores: dict[str, list[list[dict[str, float]]]] = defaultdict(list)
+    by_task: dict[str, dict[str, list[list[dict[str, float]]]]] = defaultdict(lambda: defaultdict(list))
+    follow: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     latency: dict[str, list[float]] = defaultdict(list)
     examples = []
-    from tqdm import tqdm
     for n, i in enumerate(tqdm(idx, desc='evaluate', unit='win', disable=not progress)):
         item = ds[i]
-        batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in item.items() if k in KEYS}
-        ctx = {k: v[:, :t0] for k, v in batch.items() if k != 'action'}
+        task = str(ds.store.episodes[int(item['episode'])].get('task', 'all'))
+        batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in item.items() if k not in ('episode', 'start')}
+        ctx = {k: v[:, :t0] for k, v in batch.items() if k in KEYS and k != 'action'}
         plan = batch['action'][:, t0 - 1:t0 - 1 + horizon]
         real = {k: v[0, t0:] for k, v in batch.items()}
         last = {'rgb': batch['rgb'][0, t0 - 1].expand_as(real['rgb']),
                 'depth': batch['depth'][0, t0 - 1].expand_as(real['depth']),
                 'mask': batch['robot_mask'][0, t0 - 1].float().expand_as(real['depth'])}
-        scores['copy-last-frame'].append([frame_scores(last, real, lpips_fn)])
+        window_scores = {'copy-last-frame': [frame_scores(last, real, lpips_fn)]}
         shown = {'real': real}
+        state = torch.cat([batch['ee_pose'][:, t0 - 1].float(), batch['gripper'][:, t0 - 1, None].float()], -1)
+        plans = counterfactual_plans(plan.float(), state)
         for name, model in models.items():
             t = time.perf_counter()
             r = model.rollout(ctx, plan, n_samples=samples, temperature=temperature, top_k=top_k, seed=seed + n)
@@ -103,14 +132,33 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
                 per.append(frame_scores(pred, real, lpips_fn))
                 if s == 0:
                     shown[name] = pred
-            scores[name].append(per)
+            window_scores[name] = per
+            if action_following and r.mask is not None and bool(real['robot_mask_valid'].all()):
+                for kind in PLANS:
+                    rr = r if kind == 'recorded' else model.rollout(
+                        ctx, plans[kind], n_samples=samples, temperature=temperature, top_k=top_k, seed=seed + n)
+                    iou = metrics.mask_iou(rr.mask[0].flatten(0, 1).cpu(),
+                                           real['robot_mask'].repeat(samples, 1, 1)).mean()
+                    follow[name][kind].append(float(iou))
         rec = reconstruct_future(first, batch, t0)
-        scores['tokenizer reconstruction'].append([frame_scores(rec, real, lpips_fn)])
+        window_scores['tokenizer reconstruction'] = [frame_scores(rec, real, lpips_fn)]
+        for name, sc in window_scores.items():
+            scores[name].append(sc)
+            by_task[task][name].append(sc)
         if len(examples) < 4:
             examples.append(shown)
     table = {name: aggregate(s) for name, s in scores.items()}
+    tasks = {task: {name: aggregate(s) for name, s in rows.items()} for task, rows in sorted(by_task.items())}
+    following = {}
+    for name, kinds in follow.items():
+        f = {kind: float(np.mean(v)) for kind, v in kinds.items()}
+        f['recorded_minus_hold'] = f['recorded'] - f['hold']
+        f['recorded_minus_mirrored'] = f['recorded'] - f['mirrored']
+        f['windows'] = len(kinds['recorded'])
+        following[name] = f
     return {'windows': len(idx), 'context_frames': t0, 'horizon': horizon, 'samples': samples,
-            'temperature': temperature, 'top_k': top_k, 'results': table,
+            'temperature': temperature, 'top_k': top_k, 'results': table, 'tasks': tasks,
+            'action_following': following,
             'rollout_seconds': {k: {'mean': float(np.mean(v)), 'p95': float(np.percentile(v, 95))}
                                 for k, v in latency.items()},
             'examples': examples, 'fvd': 'not implemented (needs an I3D network)',
@@ -122,7 +170,7 @@ def reconstruct_future(model, batch: dict[str, torch.Tensor], t0: int) -> dict[s
     """The real future frames through the model's own tokenizer (dynamics pair): the ceiling of a rollout."""
     tok = model.tokenizer
     device = next(tok.parameters()).device
-    inputs = tok.prepare({k: v.to(device) for k, v in batch.items()})
+    inputs = tok.prepare({k: v.to(device) for k, v in batch.items() if k in KEYS})
     enc, memory = tok.encode_context({m: v[:, :t0] for m, v in inputs.items()})
     dyn = tok.encode_dynamics({m: v[:, t0:] for m, v in inputs.items()}, memory)
     phys = tok.to_physical(tok.decode_dynamics(dyn.z_q, memory))
@@ -130,22 +178,48 @@ def reconstruct_future(model, batch: dict[str, torch.Tensor], t0: int) -> dict[s
             'mask': phys['mask'][0].cpu() if 'mask' in phys else None}
 
 
+HEAD = {'psnr': 'PSNR ↑', 'ssim': 'SSIM ↑', 'depth_absrel': 'depth AbsRel ↓', 'mask_iou': 'mask IoU ↑',
+        'psnr_robot': 'PSNR in robot mask ↑', 'psnr_object': 'PSNR in object mask ↑', 'lpips': 'LPIPS ↓'}
+
+
+def _rows(results: dict[str, Any], samples: int, cols: list[str], prefix: str = '', best: bool = True
+          ) -> list[str]:
+    lines = []
+    for name, r in results.items():
+        kinds = [('mean', r['mean'])] if name in ('copy-last-frame', 'tokenizer reconstruction') else [
+            (f'mean of {samples}', r['mean'])] + ([(f'best of {samples}', r['best'])] if best else [])
+        for label, vals in kinds:
+            row = prefix + (name if label == 'mean' else f'{name} ({label})')
+            lines.append(f'| {row} | ' + ' | '.join(f'{vals[c]:.4f}' if c in vals else '-' for c in cols) + ' |')
+    return lines
+
+
 def markdown(report: dict[str, Any]) -> str:
-    cols = ['psnr', 'ssim', 'depth_absrel', 'mask_iou', 'psnr_robot', 'lpips']
-    cols = [c for c in cols if any(c in r['mean'] for r in report['results'].values())]
-    head = {'psnr': 'PSNR ↑', 'ssim': 'SSIM ↑', 'depth_absrel': 'depth AbsRel ↓', 'mask_iou': 'mask IoU ↑',
-            'psnr_robot': 'PSNR in robot mask ↑', 'lpips': 'LPIPS ↓'}
+    cols = [c for c in HEAD if any(c in r['mean'] for r in report['results'].values())]
+    n = report['samples']
     lines = [f'{report["windows"]} held-out windows, T0 = {report["context_frames"]} context frames, '
-             f'{report["horizon"]} imagined frames, N = {report["samples"]} samples '
+             f'{report["horizon"]} imagined frames, N = {n} samples '
              f'(temperature {report["temperature"]}, top-k {report["top_k"]}). FVD: {report["fvd"]}; '
              f'LPIPS: {report["lpips"]}.', '',
-             '| model | ' + ' | '.join(head[c] for c in cols) + ' |', '|' + ' --- |' * (len(cols) + 1)]
-    for name, r in report['results'].items():
-        kinds = [('mean', r['mean'])] if name in ('copy-last-frame', 'tokenizer reconstruction') else [
-            (f'mean of {report["samples"]}', r['mean']), (f'best of {report["samples"]}', r['best'])]
-        for label, vals in kinds:
-            row = name if label == 'mean' else f'{name} ({label})'
-            lines.append(f'| {row} | ' + ' | '.join(f'{vals[c]:.4f}' if c in vals else '-' for c in cols) + ' |')
+             '| model | ' + ' | '.join(HEAD[c] for c in cols) + ' |', '|' + ' --- |' * (len(cols) + 1)]
+    lines += _rows(report['results'], n, cols)
+    if len(report.get('tasks', {})) > 1:
+        lines += ['', 'Per task (mean of N samples):', '',
+                  '| task / model | ' + ' | '.join(HEAD[c] for c in cols) + ' |', '|' + ' --- |' * (len(cols) + 1)]
+        for task, rows in report['tasks'].items():
+            lines += _rows(rows, n, cols, prefix=f'{task}: ', best=False)
+    if report.get('action_following'):
+        lines += ['', 'Action following: predicted-mask IoU against the real future robot mask when the same '
+                  'windows are rolled out with the recorded plan, the current pose held, and the recorded motion '
+                  'mirrored about the current pose (a model that ignores actions scores all three alike).', '',
+                  '| model | recorded | hold | mirrored | recorded - hold | recorded - mirrored |',
+                  '| --- | --- | --- | --- | --- | --- |']
+        for name, f in report['action_following'].items():
+            lines.append(f'| {name} | {f["recorded"]:.4f} | {f["hold"]:.4f} | {f["mirrored"]:.4f} | '
+                         f'{f["recorded_minus_hold"]:.4f} | {f["recorded_minus_mirrored"]:.4f} |')
+    lines += ['', '| model | rollout time (mean) | p95 |', '| --- | --- | --- |']
+    for name, lat in report.get('rollout_seconds', {}).items():
+        lines.append(f'| {name} | {lat["mean"] * 1000:.0f} ms | {lat["p95"] * 1000:.0f} ms |')
     return '\n'.join(lines)
 
 
@@ -195,6 +269,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--lpips-lin')
     p.add_argument('--device', default='auto')
     p.add_argument('--out', required=True, help='folder for results.json, table.md, grid.png, rollout.gif')
+    p.add_argument('--no-action-following', action='store_true',
+                   help='skip the hold / mirrored-plan rollouts (3x fewer rollouts)')
     p.add_argument('--no-progress', action='store_true')
     return p
 
@@ -220,7 +296,8 @@ def run(args: argparse.Namespace) -> int:
         from .lpips import LPIPS
         lpips_fn = LPIPS(args.lpips_vgg, args.lpips_lin)
     report = evaluate(models, args.data, args.split, args.horizon, args.samples, args.temperature, args.top_k,
-                      args.seed, args.max_windows, lpips_fn=lpips_fn, progress=not args.no_progress)
+                      args.seed, args.max_windows, lpips_fn=lpips_fn, progress=not args.no_progress,
+                      action_following=not args.no_action_following)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     png, gif = save_visuals(report, out)

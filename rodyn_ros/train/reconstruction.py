@@ -19,7 +19,7 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 
 from ..config import from_dict, to_dict
 from ..data.clip_dataset import ClipDataset
-from ..eval.reconstruction import KEYS, evaluate, save_grid
+from ..eval.reconstruction import KEYS, evaluate, keys_for, save_grid
 from ..model import checkpoint as ckpt
 from ..model.checkpoint_kinds import TOKENIZER as KIND
 from ..model.checkpoint_kinds import save_tokenizer, state_tensors
@@ -105,8 +105,8 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
     out = Path(out)
     torch.manual_seed(tc.seed + d.rank)
     train_ds = ClipDataset(data, tc.context_frames, tc.future_frames, 'train', tc.val_fraction, tc.seed, keys=KEYS)
-    val_ds = ClipDataset(data, tc.context_frames, tc.future_frames, 'val', tc.val_fraction, tc.seed, keys=KEYS,
-                         stride=tc.context_frames + tc.future_frames)
+    val_ds = ClipDataset(data, tc.context_frames, tc.future_frames, 'val', tc.val_fraction, tc.seed,
+                         keys=keys_for(data), stride=tc.context_frames + tc.future_frames)
     start_step, start_epoch = 0, 0
     last = out / 'last'
     resume = ckpt.paths(last)[1].is_file()
