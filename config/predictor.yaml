@@ -42,5 +42,12 @@
     max_request_age_s: 1.0            # a queued request older than this is dropped
     clock_jump_s: 0.5                 # input stamps going back by more than this reset the history
     depth_scale_m: 0.001              # metres per unit of 16UC1 depth
+    max_position_m: 10.0              # workspace bound: an EE pose / plan step with |x|, |y| or |z| beyond (m): rejected
+    quat_norm_tol: 0.01               # quaternion norm within 1 +- this: normalized; beyond (zero, garbage): rejected
+    max_abs_gripper: 1000.0           # |gripper| of joint states and plans beyond this: rejected (A1 stroke in mm)
+    max_depth_m: 20.0                 # depth pixels outside [0, this] m become invalid (NaN); D435i range ~0.3-10 m
+    max_future_stamp_s: 1.0           # an input stamped more than this ahead of the node clock: rejected
+    health_window_s: 10.0             # bad inputs within this window (s) make /diagnostics WARN
+    error_after_failures: 3           # this many failed rollouts in a row make /diagnostics ERROR
     diagnostics_period_s: 1.0         # period of /diagnostics (s)
     log_throttle_s: 5.0               # at most one line per repeated warning per this many seconds

@@ -22,3 +22,4 @@ GRIPPER_JOINT = 'gripper'
 FUTURE_TOPICS = {'image': '/rodyn/future_image', 'depth': '/rodyn/future_depth', 'mask': '/rodyn/future_mask'}
 OUTPUT_CAMERA_INFO_TOPIC = '/rodyn/camera_info'
 ROLLOUT_INFO_TOPIC = '/rodyn/rollout_info'
+ROBOT_MASK_TOPIC = '/rodyn/robot_mask'  # mono8 robot mask from an external segmentation node (mask_source: topic)

@@ -254,3 +254,122 @@ def test_diagnostics_values_level_and_message():
     assert (h.level, h.message, h.values['camera_info']) == (Level.WARN, 'camera_info missing: /r/camera_info not '
                                                              'published', 'missing')
     assert int(Level.OK) == 0 and int(Level.WARN) == 1 and int(Level.ERROR) == 2   # DiagnosticStatus values
+
+
+# -- input limits (issue 11, items 4 and 10) ----------------------------------------------------------------
+def pose_msg(x=0.3, y=0.0, z=0.2, q=(0.0, 0.0, 0.0, 1.0)):
+    return N(pose=N(position=N(x=x, y=y, z=z), orientation=N(x=q[0], y=q[1], z=q[2], w=q[3])))
+
+
+def test_limits_reject_absurd_poses_and_normalize_near_unit_quaternions():
+    from rodyn_ros.serving.limits import InputLimits, OutOfRange, check_gripper, check_pose
+
+    lim = InputLimits()
+    np.testing.assert_allclose(check_pose(pose_msg(), lim), [0.3, 0, 0.2, 0, 0, 0, 1])
+    for bad in (pose_msg(x=1e300), pose_msg(z=-10.5), pose_msg(y=3e38)):
+        with pytest.raises(OutOfRange, match=r'beyond the workspace bound of 10 m per axis \(max_position_m\)'):
+            check_pose(bad, lim)
+    assert check_pose(pose_msg(x=9.99), lim)[0] == pytest.approx(9.99)
+    near = check_pose(pose_msg(q=(0.0, 0.0, 0.0, 1.005)), lim)                  # within quat_norm_tol: normalized
+    assert np.linalg.norm(near[3:]) == pytest.approx(1.0, abs=1e-12)
+    for q in ((0.0, 0.0, 0.0, 0.0), (1e300, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.05)):
+        with pytest.raises(OutOfRange, match='norm'):
+            check_pose(pose_msg(q=q), lim)
+    with pytest.raises(MessageFormatError, match='non-finite'):
+        check_pose(pose_msg(x=float('inf')), lim)
+    assert check_gripper(999.0, lim) == 999.0
+    for g in (1e300, -1001.0, float('nan')):
+        with pytest.raises(OutOfRange, match='max_abs_gripper'):
+            check_gripper(g, lim)
+    custom = InputLimits(max_position_m=1.0)
+    with pytest.raises(OutOfRange, match='bound of 1 m'):
+        check_pose(pose_msg(x=1.5), custom)
+
+
+def test_limits_reject_absurd_plans_and_normalize_their_quaternions():
+    from rodyn_ros.serving.limits import InputLimits, OutOfRange, check_plan
+
+    lim = InputLimits()
+    good = hold_plan(np.array([0.3, 0, 0.2, 0, 0, 0, 1.002]), 0.5, 4)
+    out = check_plan(good, lim)
+    assert out.dtype == np.float32 and np.allclose(np.linalg.norm(out[:, 3:7], axis=1), 1.0, atol=1e-6)
+    np.testing.assert_allclose(out[:, :3], good[:, :3])
+    np.testing.assert_allclose(out[:, 7], 0.5)
+    huge = plan_from_array(N(data=[3e38] * 16, layout=N(dim=[N(size=2), N(size=8)])))   # finite in float32
+    with pytest.raises(OutOfRange, match='plan position'):
+        check_plan(huge, lim)
+    bad_q = good.copy()
+    bad_q[2, 3:7] = 3e38
+    with pytest.raises(OutOfRange, match='plan orientation'):
+        check_plan(bad_q, lim)
+    bad_q[2, 3:7] = 0.0
+    with pytest.raises(OutOfRange, match='not a unit quaternion'):
+        check_plan(bad_q, lim)
+    bad_g = good.copy()
+    bad_g[1, 7] = 2000.0
+    with pytest.raises(OutOfRange, match='plan gripper'):
+        check_plan(bad_g, lim)
+
+
+def test_limits_depth_outside_the_range_becomes_invalid():
+    from rodyn_ros.serving.limits import InputLimits, clean_depth
+
+    d = np.array([[0.0, 0.5, 19.9, 20.0], [20.01, 1e30, -0.1, np.nan], [np.inf, -np.inf, 3.0, 1.0]], np.float32)
+    out, n = clean_depth(d, InputLimits())
+    assert n == 5
+    expect_nan = np.array([[0, 0, 0, 0], [1, 1, 1, 1], [1, 1, 0, 0]], bool)
+    assert np.array_equal(np.isnan(out), expect_nan)
+    assert np.array_equal(out[~expect_nan], d[~expect_nan])
+    same, n = clean_depth(np.full((2, 2), 0.9, np.float32), InputLimits())
+    assert n == 0 and (same == np.float32(0.9)).all()
+
+
+def test_limits_future_stamps():
+    from rodyn_ros.serving.limits import InputLimits, too_far_ahead
+
+    lim, now = InputLimits(max_future_stamp_s=1.0), 1_000_000 * MS
+    assert not too_far_ahead(now + 1000 * MS, now, lim) and too_far_ahead(now + 1001 * MS, now, lim)
+    assert too_far_ahead(now + 3600 * 1000 * MS, now, lim) and not too_far_ahead(now - 3600 * 1000 * MS, now, lim)
+    assert not too_far_ahead(now, 0, lim)                     # clock not running yet (sim time): no check
+
+
+def test_event_window_counts_recent_events_only():
+    from rodyn_ros.serving.stats import EventWindow
+
+    w = EventWindow(window_s=10.0)
+    w.add('a', 100.0), w.add('a', 105.0), w.add('b', 109.0)
+    assert w.counts(now=109.5) == {'a': 2, 'b': 1}
+    assert w.counts(now=112.0) == {'a': 1, 'b': 1} and w.counts(now=200.0) == {}
+
+
+def test_diagnostics_warn_on_recent_bad_inputs_and_error_on_failing_rollouts():
+    from rodyn_ros.serving.diagnostics import HealthInputs, Level, RolloutHealth, assemble
+    from rodyn_ros.serving.stats import Latency
+
+    def health(**kw):
+        base = dict(now_ns=10_000 * MS, latest_stamp_ns=9_800 * MS, max_obs_age_s=1.0, rates={}, latency=Latency(),
+                    mask_latency=Latency(), rollouts=3, has_camera_info=True)
+        return assemble(HealthInputs(**{**base, **kw}), now_mono=101.0)
+
+    h = health(bad={'ee_pose: out of range': 40}, recent_bad={})          # long ago: OK again
+    assert (h.level, h.message) == (Level.OK, 'predicting') and h.values['rollouts failed'] == '0'
+    h = health(bad={'ee_pose: out of range': 40, 'plan: out of range': 2},
+               recent_bad={'ee_pose: out of range': 7, 'plan: out of range': 1}, window_s=10.0)
+    assert h.level == Level.WARN
+    assert h.message == 'bad inputs in the last 10 s: ee_pose: out of range x7, plan: out of range x1'
+    assert h.values['bad inputs in the last 10 s'] == '8' and h.values['bad input: ee_pose: out of range'] == '40'
+    f = RolloutHealth()
+    f.fail(RuntimeError('probability tensor contains either `inf`, `nan` or element < 0'))
+    f.fail(RuntimeError('probability tensor contains either `inf`, `nan` or element < 0'))
+    h = health(failures=f, error_after_failures=3)
+    assert h.level == Level.OK and h.values['rollouts failed in a row'] == '2'    # two in a row: not yet
+    f.fail(RuntimeError('probability tensor contains either `inf`, `nan` or element < 0'))
+    h = health(failures=f, error_after_failures=3, recent_bad={'x': 1})
+    assert h.level == Level.ERROR and h.message.startswith('rollouts failing: the last 3 failed: RuntimeError: '
+                                                           'probability tensor')
+    assert h.values['rollouts failed'] == '3' and 'probability tensor' in h.values['last rollout error']
+    f.ok()                                                                   # a published rollout: healthy again
+    h = health(failures=f)
+    assert h.level == Level.OK and h.values['rollouts failed'] == '3' and h.values['rollouts failed in a row'] == '0'
+    stale = health(latest_stamp_ns=8_000 * MS, recent_bad={'x': 1})
+    assert stale.message == 'inputs stale'                                   # staleness first

@@ -2,7 +2,8 @@
 real or scaled speed, plus an action plan built from the recorded future poses, so the predictor runs
 without a robot.
 
-SOURCE is the one positional argument; everything else is a ROS parameter (`PlayerParams`, defaults in
+SOURCE is the one positional argument (default: the packaged sample bag, samples/metaworld_push_bag, from the
+source tree or share/rodyn_ros); everything else is a ROS parameter (`PlayerParams`, defaults in
 config/player.yaml: `--ros-args -p rate:=2.0 -p loop:=true`). Bags are replayed message by message as recorded
 (the raw CDR bytes, so every type and field is exactly what the drivers sent); header stamps are shifted to the
 current time (`restamp`, default on) so the predictor's staleness checks see a live stream. Every `plan_dt_s`
@@ -34,7 +35,9 @@ from msg_adapters import joint_value, pose_to_numpy, stamp_to_ns
 
 from ..conventions import NS
 from ..data import sync
-from ..data.bag_source import BagSource
+from ..data.bag_source import BagError, BagSource
+from ..data.clip_store import ClipStoreError
+from ..paths import sample_path
 from ..serving.params import ParamError, PlayerParams
 from .params import declare_typed
 
@@ -82,10 +85,12 @@ class StateTrack:
 
 
 def bag_states(src: BagSource, pose_topic: str, joint_topic: str, gripper_joint: str) -> StateTrack | None:
+    """The recorded EE pose + gripper track; a message that does not deserialize (bad CDR) or is malformed is
+    skipped (the plan uses the samples around it), never fatal."""
     poses, grips = [], []
     for raw in src.messages([pose_topic, joint_topic]):
-        msg = src.deserialize(raw)
         try:
+            msg = src.deserialize(raw)
             if raw.topic == pose_topic:
                 pos, quat = pose_to_numpy(msg)
                 poses.append((stamp_to_ns(msg.header.stamp), np.r_[pos, quat]))
@@ -134,7 +139,8 @@ class Player(Node):
                     self.play_bag(self.source)
                 if not self.p.loop or not rclpy.ok():
                     break
-            self.get_logger().info(f'done: {self.published} messages published')
+            if self.context.ok():   # after Ctrl-C the context is shut down: rosout would fail
+                self.get_logger().info(f'done: {self.published} messages published')
         except Exception as exc:  # noqa: BLE001 - reported by main, which then exits non-zero
             if not self.stopped.is_set():
                 self.finished.set_exception(exc)
@@ -162,6 +168,10 @@ class Player(Node):
     def play_bag(self, path: Path) -> None:
         a = self.p
         with BagSource(path) as src:
+            if not src.topics:
+                raise BagError(f'{path}: no readable topics ({src.status.damage or "empty bag"})')
+            if src.status.damage:
+                self.get_logger().warning(f'{path}: {src.status.damage}')
             track = bag_states(src, a.ee_pose_topic, a.joint_state_topic, a.gripper_joint) if a.plan_horizon else None
             wanted = a.topic_list
             topics = [t for t in src.topics if not wanted or t in wanted]
@@ -245,7 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog='player', description=__doc__.split('\n')[0],
                                 epilog='Settings are ROS parameters (config/player.yaml): --ros-args -p name:=value. '
                                        'The flags below are shorthands for them.')
-    p.add_argument('source', help='rosbag2 folder / .mcap file, or a clip store (.zarr)')
+    p.add_argument('source', nargs='?', default=None,
+                   help='rosbag2 folder / .mcap file, or a clip store (.zarr); default: the packaged sample bag')
     for flag, (name, kind) in LEGACY_FLAGS.items():
         p.add_argument(flag, dest=name, type=kind, default=argparse.SUPPRESS, help=f'= -p {name}:=...')
     p.add_argument('--loop', dest='loop', action='store_true', default=argparse.SUPPRESS, help='= -p loop:=true')
@@ -258,7 +269,8 @@ def build_parser() -> argparse.ArgumentParser:
 def parse_cli(argv: list[str]) -> tuple[Path, list[Parameter]]:
     """Non-ROS arguments (without the program name) -> the source and parameter overrides from the flags."""
     ns = vars(build_parser().parse_args(argv))
-    source = Path(ns.pop('source'))
+    given = ns.pop('source')
+    source = Path(given) if given else sample_path()
     if 'topics' in ns:
         ns['topics'] = ' '.join(ns['topics'])
     return source, [Parameter(name, value=value) for name, value in ns.items()]
@@ -267,7 +279,11 @@ def parse_cli(argv: list[str]) -> tuple[Path, list[Parameter]]:
 def main(args: list[str] | None = None) -> int:
     """args: the whole command line, program name first (default sys.argv), as for rclpy.init."""
     argv = sys.argv if args is None else args
-    source, overrides = parse_cli(remove_ros_args(argv)[1:])
+    try:
+        source, overrides = parse_cli(remove_ros_args(argv)[1:])
+    except FileNotFoundError as exc:   # no SOURCE and no packaged sample bag
+        print(f'player: no source given and {exc}', file=sys.stderr)
+        return 2
     if not source.exists():
         print(f'player: {source} does not exist', file=sys.stderr)
         return 2
@@ -282,6 +298,9 @@ def main(args: list[str] | None = None) -> int:
         pass
     except ParamError as exc:
         print(f'player: cannot start: {exc}', file=sys.stderr, flush=True)
+        return 2
+    except (BagError, ClipStoreError) as exc:   # not a bag / not a store / unreadable: like a missing path
+        print(f'player: cannot play {source}: {exc}', file=sys.stderr, flush=True)
         return 2
     finally:
         if node is not None:

@@ -31,7 +31,6 @@ from msg_adapters import (
     joint_value,
     make_header,
     numpy_to_image,
-    pose_to_numpy,
     stamp_to_ns,
 )
 
@@ -40,16 +39,23 @@ from ..model.checkpoint import CheckpointError
 from ..paths import model_path
 from ..serving import compat
 from ..serving.compat import IncompatibleCheckpoint, ModelFacts
-from ..serving.diagnostics import HealthInputs, assemble
+from ..serving.diagnostics import HealthInputs, RolloutHealth, assemble
 from ..serving.gating import SUPERSEDED, TOO_OLD, Request, RequestGate, Skip, TimedPlan
 from ..serving.history import ContextHistory, Observation
+from ..serving.limits import InputLimits, OutOfRange, check_gripper, check_plan, check_pose, clean_depth, too_far_ahead
 from ..serving.masks import make_mask_source
 from ..serving.params import ParamError, PredictorParams, output_topics
 from ..serving.plan import plan_from_array, plan_from_pose_array
 from ..serving.predictor_core import PredictorCore
-from ..serving.stats import Latency, RateMeter
+from ..serving.stats import EventWindow, Latency, RateMeter
 from ..serving.synchronizer import ApproximateSync, StreamSpec
 from .params import declare_typed
+
+
+def _reason(exc: MessageFormatError) -> str:
+    """The counted kind of a rejected message: 'out of range' for a limit (serving/limits.py), else
+    'bad message'."""
+    return 'out of range' if isinstance(exc, OutOfRange) else 'bad message'
 
 
 class PredictorNode(Node):
@@ -67,7 +73,10 @@ class PredictorNode(Node):
         self.gate = RequestGate(self.core.context_frames, dt, p.horizon, p.max_obs_age_s, p.max_plan_age_s,
                                 p.max_request_age_s, p.no_plan)
         self.history = ContextHistory(keep_s=max(2.0, 3 * self.core.context_frames * dt), jump_s=p.clock_jump_s)
+        self.limits = InputLimits.of(p)
         self.bad: Counter = Counter()
+        self.recent_bad = EventWindow(p.health_window_s)
+        self.failures = RolloutHealth()
         self.dropped: Counter = Counter()
         self.rates = {k: RateMeter() for k in ('color', 'depth', 'camera_info', 'ee_pose', 'joint_state', 'plan',
                                                'mask')}
@@ -135,6 +144,7 @@ class PredictorNode(Node):
     # -- input callbacks (light: decode, synchronize, remember) --------------------------------------------
     def _warn(self, key: str, text: str) -> None:
         self.bad[key] += 1
+        self.recent_bad.add(key)
         self.get_logger().warning(text, throttle_duration_sec=self.p.log_throttle_s)
 
     def _now_ns(self) -> int:
@@ -160,6 +170,11 @@ class PredictorNode(Node):
             depth, src = decode_depth(msg, self.size, self.p.depth_scale_m)
         except MessageFormatError as exc:
             return self._warn('depth: bad message', f'depth frame skipped: {exc}')
+        depth, n_out = clean_depth(depth, self.limits)
+        if n_out:
+            self._warn(f'depth: pixels outside [0, {self.limits.max_depth_m:g}] m (made invalid)',
+                       f'depth frame: {n_out} pixel(s) outside [0, {self.limits.max_depth_m:g}] m (max_depth_m) '
+                       'made invalid')
         if not np.isfinite(depth).any():
             self._warn('depth: all invalid', 'depth frame has no valid pixel (NaN / 0 everywhere)')
         self._add('depth', stamp_to_ns(msg.header.stamp), (depth, src))
@@ -183,19 +198,22 @@ class PredictorNode(Node):
     def on_pose(self, msg) -> None:
         self.rates['ee_pose'].tick()
         try:
-            pos, quat = pose_to_numpy(msg)
+            pose = check_pose(msg, self.limits)
         except MessageFormatError as exc:
-            return self._warn('ee_pose: bad message', f'EE pose skipped: {exc}')
-        self._add('ee_pose', stamp_to_ns(msg.header.stamp), np.concatenate([pos, quat]))
+            return self._warn(f'ee_pose: {_reason(exc)}', f'EE pose skipped: {exc}')
+        self._add('ee_pose', stamp_to_ns(msg.header.stamp), pose)
 
     def on_joints(self, msg) -> None:
         self.rates['joint_state'].tick()
         try:
-            g = joint_value(msg, self.p.gripper_joint)
+            g = check_gripper(joint_value(msg, self.p.gripper_joint), self.limits)
         except MessageFormatError as exc:
-            return self._warn('joint_state: bad message', f'joint state skipped: {exc}')
+            return self._warn(f'joint_state: {_reason(exc)}', f'joint state skipped: {exc}')
+        stamp = stamp_to_ns(msg.header.stamp)
+        if self._future('gripper', stamp):
+            return
         self.last_gripper = g
-        self._add('gripper', stamp_to_ns(msg.header.stamp), g)
+        self._add('gripper', stamp, g)
 
     def on_plan(self, msg) -> None:
         self.rates['plan'].tick()
@@ -203,15 +221,27 @@ class PredictorNode(Node):
             if self.p.plan_type == 'float32_multiarray':
                 plan = plan_from_array(msg)
             else:
-                plan = plan_from_pose_array(msg, self.last_gripper)
+                plan = plan_from_pose_array(msg, self.last_gripper, self.limits.quat_norm_tol)
+            plan = check_plan(plan, self.limits)
         except MessageFormatError as exc:
-            return self._warn('plan: bad message', f'action plan ignored: {exc}')
+            return self._warn(f'plan: {_reason(exc)}', f'action plan ignored: {exc}')
         with self.lock:
             self.plan = TimedPlan(plan, self._now_ns())
         if self.p.trigger in ('plan', 'both'):
             self.request('plan')
 
+    def _future(self, stream: str, stamp: int) -> bool:
+        """True (counted, logged) when `stamp` is more than max_future_stamp_s ahead of the node clock."""
+        now = self._now_ns()
+        if not too_far_ahead(stamp, now, self.limits):
+            return False
+        self._warn(f'{stream}: stamp in the future', f'{stream} message stamped {(stamp - now) / 1e9:.3f} s ahead of '
+                   f'the node clock (max_future_stamp_s = {self.limits.max_future_stamp_s:g}): rejected')
+        return True
+
     def _add(self, stream: str, stamp: int, value: Any) -> None:
+        if stream != 'gripper' and self._future(stream, stamp):   # the gripper is checked before last_gripper
+            return
         for s in self.sync.add(stream, stamp, value):
             (rgb, src, frame_id), (depth, dsrc) = s.values['color'], s.values['depth']
             if dsrc != src:
@@ -252,8 +282,10 @@ class PredictorNode(Node):
                 pred = self.core.predict(req.context, req.plan)
             except Exception as exc:  # noqa: BLE001 - a failed rollout must not kill the node
                 self.dropped['inference error'] += 1
+                self.failures.fail(exc)
                 self.get_logger().error(f'rollout failed: {exc!r}', throttle_duration_sec=self.p.log_throttle_s)
                 continue
+            self.failures.ok()
             self.latency.add(pred.latency_s)
             if rclpy.ok():
                 self._publish(pred, req)
@@ -291,7 +323,9 @@ class PredictorNode(Node):
             mask_latency=self.core.masks.latency, rollouts=self.rollouts, has_camera_info=bool(self.intrinsics),
             dropped=dict(self.dropped), sync_dropped=dict(self.sync.dropped), bad=dict(self.bad),
             clock_jumps=max(self.history.clock_jumps, self.sync.clock_jumps),
-            camera_info_topic=self.topics['camera_info']))
+            camera_info_topic=self.topics['camera_info'], recent_bad=self.recent_bad.counts(),
+            window_s=self.p.health_window_s, failures=self.failures,
+            error_after_failures=self.p.error_after_failures))
         status = DiagnosticStatus(level=bytes([int(health.level)]), name='rodyn_predictor', message=health.message,
                                   hardware_id='rodyn',
                                   values=[KeyValue(key=k, value=v) for k, v in health.values.items()])

@@ -19,7 +19,6 @@ from .masks import SOURCES
 
 # The predictor's outputs are the conventions' topics under `output_prefix` (default: their common namespace).
 OUTPUT_PREFIX = C.OUTPUT_CAMERA_INFO_TOPIC.rsplit('/', 1)[0]                          # '/rodyn'
-ROBOT_MASK_TOPIC = f'{OUTPUT_PREFIX}/robot_mask'   # conventions has no mask topic yet: the one default kept here
 ACTION_SPACES = {'ee_pose_gripper': ['x', 'y', 'z', 'qx', 'qy', 'qz', 'qw', 'gripper']}
 T = TypeVar('T')
 
@@ -129,7 +128,7 @@ class PredictorParams:
     plan_topic: str = param(C.ACTION_PLAN_TOPIC, 'action plan topic')
     plan_type: str = param('float32_multiarray', 'float32_multiarray ([H, 8]) | pose_array',
                            choices=('float32_multiarray', 'pose_array'))
-    mask_topic: str = param(ROBOT_MASK_TOPIC, 'robot mask topic (mono8), for mask_source topic')
+    mask_topic: str = param(C.ROBOT_MASK_TOPIC, 'robot mask topic (mono8), for mask_source topic')
     output_prefix: str = param(OUTPUT_PREFIX, 'namespace of the imagined streams')
     checkpoint: str = param('', "world-model checkpoint prefix ('' = bundled default)")
     mask_checkpoint: str = param('', "MaskNet checkpoint prefix ('' = bundled default)")
@@ -156,6 +155,19 @@ class PredictorParams:
     max_request_age_s: float = param(1.0, 'older queued requests are dropped (s)', range=(0.0, 60.0))
     clock_jump_s: float = param(0.5, 'a stamp going back this much resets the history (s)', range=(0.0, 60.0))
     depth_scale_m: float = param(0.001, 'metres per 16UC1 unit', range=(1e-6, 1.0))
+    max_position_m: float = param(10.0, 'workspace bound: |x|, |y|, |z| of EE poses and plans (m); beyond: rejected',
+                                  range=(0.01, 1e4))
+    quat_norm_tol: float = param(0.01, 'quaternions with | |q| - 1 | within this are normalized, others rejected',
+                                 range=(1e-6, 0.5))
+    max_abs_gripper: float = param(1000.0, '|gripper| of joint states and plans; beyond: rejected',
+                                   range=(1e-3, 1e6))
+    max_depth_m: float = param(20.0, 'depth pixels outside [0, this] (m) are made invalid (NaN)', range=(0.1, 1e3))
+    max_future_stamp_s: float = param(1.0, 'inputs stamped further ahead of the node clock are rejected (s)',
+                                      range=(0.0, 3600.0))
+    health_window_s: float = param(10.0, 'bad inputs within this window make /diagnostics WARN (s)',
+                                   range=(0.1, 3600.0))
+    error_after_failures: int = param(3, '/diagnostics goes ERROR after this many failed rollouts in a row',
+                                      range=(1, 10000))
     diagnostics_period_s: float = param(1.0, 'period of /diagnostics (s)', range=(0.05, 60.0))
     log_throttle_s: float = param(5.0, 'minimum interval between repeated warnings (s)', range=(0.0, 600.0))
 

@@ -30,11 +30,11 @@ def plan_from_array(msg: Any, action_dim: int = 8) -> np.ndarray:
     return plan
 
 
-def plan_from_pose_array(msg: Any, gripper: float) -> np.ndarray:
+def plan_from_pose_array(msg: Any, gripper: float, quat_norm_tol: float = 1e-3) -> np.ndarray:
     """geometry_msgs/PoseArray (e.g. the A1's /arm_target_trajectory); the gripper holds its current value."""
     if not msg.poses:
         raise MessageFormatError('poses', 'empty PoseArray')
-    rows = [np.r_[np.concatenate(pose_to_numpy(p)), gripper] for p in msg.poses]
+    rows = [np.r_[np.concatenate(pose_to_numpy(p, tol=quat_norm_tol)), gripper] for p in msg.poses]
     return np.asarray(rows, dtype=np.float32)
 
 

@@ -42,3 +42,23 @@ class Latency:
 
     def percentile(self, q: float) -> float | None:
         return float(np.percentile(self.values, q)) if self.values else None
+
+
+class EventWindow:
+    """How often each kind of event happened in the last `window_s` seconds (monotonic clock), bounded."""
+
+    def __init__(self, window_s: float = 10.0, maxlen: int = 10_000):
+        self.window = window_s
+        self.events: deque[tuple[float, str]] = deque(maxlen=maxlen)
+
+    def add(self, key: str, now: float | None = None) -> None:
+        self.events.append((time.monotonic() if now is None else now, key))
+
+    def counts(self, now: float | None = None) -> dict[str, int]:
+        now = time.monotonic() if now is None else now
+        while self.events and now - self.events[0][0] > self.window:
+            self.events.popleft()
+        out: dict[str, int] = {}
+        for _, k in self.events:
+            out[k] = out.get(k, 0) + 1
+        return out
