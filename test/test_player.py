@@ -1,0 +1,81 @@
+"""The player against hostile sources (issue 11, item 7): real bags written with rosbags holding a message
+that does not deserialize, and paths that are not bags. Runs the player as a real process."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+REPO = Path(__file__).resolve().parents[1]
+POSE, JOINTS = '/end_effector_pose', '/joint_states_host'
+
+
+def write_bag(path: Path, n: int = 30, bad_pose: tuple[int, ...] = (), storage: str = 'mcap') -> Path:
+    """n poses + joint states at 100 Hz; the poses at `bad_pose` are raw bytes that are not CDR."""
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    T = ts.types
+    plugin = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}[storage]
+    t0 = 1_700_000_000 * 10**9
+    with Writer(path, version=9, storage_plugin=plugin) as w:
+        cp = w.add_connection(POSE, 'geometry_msgs/msg/PoseStamped', typestore=ts)
+        cj = w.add_connection(JOINTS, 'sensor_msgs/msg/JointState', typestore=ts)
+        for i in range(n):
+            t = t0 + i * 10_000_000
+            hdr = T['std_msgs/msg/Header'](stamp=T['builtin_interfaces/msg/Time'](sec=t // 10**9, nanosec=t % 10**9),
+                                           frame_id='base_link')
+            pose = T['geometry_msgs/msg/Pose'](position=T['geometry_msgs/msg/Point'](x=0.3 + 0.001 * i, y=0.0, z=0.2),
+                                               orientation=T['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0,
+                                                                                             w=1.0))
+            raw = (b'\x07\x07garbage, not CDR' if i in bad_pose else
+                   ts.serialize_cdr(T['geometry_msgs/msg/PoseStamped'](header=hdr, pose=pose),
+                                    'geometry_msgs/msg/PoseStamped'))
+            w.write(cp, t, raw)
+            js = T['sensor_msgs/msg/JointState'](header=hdr, name=['gripper'], position=np.array([0.01]),
+                                                 velocity=np.array([], float), effort=np.array([], float))
+            w.write(cj, t + 1000, ts.serialize_cdr(js, 'sensor_msgs/msg/JointState'))
+    return path
+
+
+_domain = [int(os.environ.get('ROS_DOMAIN_ID', '0')) % 50 + 170]
+
+
+def play(source: Path, *params: str, timeout: float = 60) -> tuple[int, str]:
+    _domain[0] += 1
+    env = {**os.environ, 'ROS_DOMAIN_ID': str(_domain[0]), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+           'PYTHONPATH': str(REPO), 'OMP_NUM_THREADS': '1', 'PYTHONUNBUFFERED': '1'}
+    r = subprocess.run([sys.executable, '-m', 'rodyn_ros.nodes.player', str(source), '--ros-args', '-p',
+                        'start_delay_s:=0.0', '-p', 'rate:=20.0', *params], env=env, capture_output=True, text=True,
+                       timeout=timeout)
+    return r.returncode, r.stdout + r.stderr
+
+
+def test_player_survives_a_message_that_does_not_deserialize(tmp_path):
+    """One pose is not CDR (`Invalid or unsupported CDR encapsulation` in the plan pre-scan): the player skips
+    it for plans, still replays every message as recorded, and exits 0."""
+    bag = write_bag(tmp_path / 'bad_cdr', bad_pose=(5,))
+    code, out = play(bag)
+    assert code == 0 and 'Traceback' not in out, out[-3000:]
+    assert 'done: 60 messages published' in out, out[-3000:]
+
+
+def test_player_exits_2_without_traceback_on_paths_that_are_not_bags(tmp_path):
+    text = tmp_path / 'notes.txt'
+    text.write_text('not a bag\n')
+    garbage = tmp_path / 'garbage.mcap'
+    garbage.write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    folder = tmp_path / 'empty_folder'
+    folder.mkdir()
+    bad_meta = tmp_path / 'bad_meta'
+    bad_meta.mkdir()
+    (bad_meta / 'metadata.yaml').write_bytes(b'\xff\xfe\x00\x81garbage')
+    for path in (text, garbage, folder, bad_meta):
+        code, out = play(path)
+        assert code == 2 and 'Traceback' not in out, (path.name, out[-3000:])
+        assert f'player: cannot play {path}' in out, (path.name, out[-3000:])
+    code, out = play(tmp_path / 'missing')
+    assert code == 2 and 'does not exist' in out
