@@ -15,10 +15,18 @@
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <!-- rosdep keys (rosdistro rosdep/python.yaml). In the documented venv (requirements/ros.txt) its pinned
+       wheels shadow these Ubuntu packages; zarr, numcodecs, rosbags, mcap, safetensors and torch 2.13 have no
+       rosdep key (Ubuntu's python3-torch is not the pinned build) and come from requirements/ros.txt only. -->
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>python3-pil</exec_depend>
+  <!-- launch/predictor.launch.py -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

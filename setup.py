@@ -29,6 +29,8 @@ ROS = [
 ]
 # Meta-World demonstrations (`rodyn sim`); rendering also needs an offscreen GL (see Makefile: system-deps).
 SIM = ['metaworld==3.1.1', 'mujoco==3.3.0', 'packaging==26.4']
+# The kinematic robot mask (mask_source: kinematic) needs MuJoCo only; its pin is SIM's.
+KINEMATIC = [r for r in SIM if r.startswith('mujoco==')]
 TEST = ['pytest==9.2.0', 'pytest-timeout==2.4.0', 'ruff==0.17.7', 'scipy==1.17.1',
         'scikit-image==0.26.0']  # the reference SSIM the tests compare against
 
@@ -41,10 +43,13 @@ setup(
         (f'share/{PACKAGE}', ['package.xml']),
         (f'share/{PACKAGE}/config', glob('config/*.yaml')),
         (f'share/{PACKAGE}/models/default', glob('models/default/*.json') + glob('models/default/*.safetensors')),
+        (f'share/{PACKAGE}/launch', glob('launch/*.launch.py')),
+        # the player's default source (`ros2 run rodyn_ros player` with no argument)
+        (f'share/{PACKAGE}/samples/metaworld_push_bag', glob('samples/metaworld_push_bag/*')),
     ],
     python_requires='>=3.10',
     install_requires=CORE,
-    extras_require={'ros': ROS, 'sim': SIM, 'test': TEST},
+    extras_require={'ros': ROS, 'sim': SIM, 'kinematic': KINEMATIC, 'test': TEST},
     zip_safe=True,
     maintainer='rodyn_ros maintainers',
     maintainer_email='maintainers@rodyn-ros.dev',

@@ -9,7 +9,7 @@ _SOURCE_ROOT = Path(__file__).resolve().parents[1]
 
 
 def share_dirs() -> list[Path]:
-    """Candidate roots holding `config/`, most specific first."""
+    """Candidate roots holding `config/`, `models/`, `launch/` and `samples/`, most specific first."""
     dirs = [_SOURCE_ROOT]
     try:   # a colcon / full ROS install
         from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
@@ -45,3 +45,24 @@ def model_path(name: str) -> Path:
             return p
     raise FileNotFoundError(f'bundled checkpoint models/{name} not found; looked in: '
                             + ', '.join(str(p) for p in tried))
+
+
+DEFAULT_BAG = 'metaworld_push_bag'
+
+
+def sample_path(name: str = DEFAULT_BAG) -> Path:
+    """Packaged sample data `samples/<name>` (a file or a folder, e.g. the sample bag); FileNotFoundError if absent."""
+    tried = [d / 'samples' / name for d in share_dirs()]
+    for p in tried:
+        if p.exists():
+            return p
+    raise FileNotFoundError(f'samples/{name} not found; looked in: ' + ', '.join(str(p) for p in tried))
+
+
+def launch_path(name: str = 'predictor.launch.py') -> Path:
+    """A packaged launch file `launch/<name>`; FileNotFoundError if absent."""
+    tried = [d / 'launch' / name for d in share_dirs()]
+    for p in tried:
+        if p.is_file():
+            return p
+    raise FileNotFoundError(f'launch/{name} not found; looked in: ' + ', '.join(str(p) for p in tried))

@@ -1,7 +1,9 @@
 """The package installs the way colcon's ament_python build installs it, so `ros2 run rodyn_ros ...` works."""
 from __future__ import annotations
 
+import ast
 import os
+import re
 import subprocess
 import sys
 import sysconfig
@@ -28,6 +30,13 @@ def test_colcon_style_install_layout(tmp_path):
         assert not (prefix / 'bin' / name).exists()
     assert (prefix / 'share/rodyn_ros/config/predictor.yaml').is_file()
     assert (prefix / 'share/rodyn_ros/models/default/world_model.safetensors').is_file()
+    assert (prefix / 'share/rodyn_ros/launch/predictor.launch.py').is_file()     # ros2 launch rodyn_ros ...
+    bag = prefix / 'share/rodyn_ros/samples/metaworld_push_bag'                   # the player's default source
+    assert (bag / 'metadata.yaml').is_file() and list(bag.glob('*.mcap'))
+    # `ros2 run` executes lib/rodyn_ros/<exe> through its shebang: the Python that ran the build (hence
+    # README: build with the venv's `python -m colcon build`, so that its packages are the ones imported)
+    shebang = (prefix / 'lib/rodyn_ros/predictor').read_text().splitlines()[0]
+    assert shebang == f'#!{sys.executable}', shebang
     exe = prefix / 'lib/rodyn_ros/bag2dataset'
     site = Path(sysconfig.get_path('purelib', vars={'base': str(prefix)}))
     assert (site / 'msg_adapters' / '__init__.py').is_file()
@@ -37,8 +46,42 @@ def test_colcon_style_install_layout(tmp_path):
     # the installed copy (not the checkout) runs a conversion with its packaged default config
     # (-S: no site-packages, so the editable install of the checkout cannot shadow the installed copy)
     where = subprocess.run([sys.executable, '-S', '-c', 'import rodyn_ros.paths as p; print(p.__file__); '
-                            'print(p.config_path("bag2dataset.yaml")); print(p.model_path("default/world_model"))'],
+                            'print(p.config_path("bag2dataset.yaml")); print(p.model_path("default/world_model")); '
+                            'print(p.sample_path()); print(p.launch_path())'],
                            capture_output=True, text=True, env=env, cwd=tmp_path, timeout=60)
-    module, config, model = where.stdout.split()
+    module, config, model, sample, launch = where.stdout.split()
     assert module.startswith(str(prefix)) and config == str(prefix / 'share/rodyn_ros/config/bag2dataset.yaml')
     assert model == str(prefix / 'share/rodyn_ros/models/default/world_model')
+    assert sample == str(bag) and launch == str(prefix / 'share/rodyn_ros/launch/predictor.launch.py')
+
+
+def _setup_lists() -> dict[str, list[str]]:
+    """The dependency lists of setup.py (CORE, SIM, ...), read without running it."""
+    tree = ast.parse((REPO / 'setup.py').read_text())
+    return {t.id: ast.literal_eval(n.value) for n in tree.body if isinstance(n, ast.Assign)
+            for t in n.targets if isinstance(t, ast.Name) and isinstance(n.value, ast.List)}
+
+
+def _requirements(name: str) -> list[str]:
+    lines = (REPO / 'requirements' / name).read_text().splitlines()
+    return [re.sub(r'\s+#.*$', '', x).strip() for x in lines if x.strip() and not x.lstrip().startswith('#')]
+
+
+def test_ros_requirements_pin_exactly_setup_py_core():
+    """requirements/ros.txt (the venv beside a ROS install) = setup.py's CORE, pin for pin, plus only the
+    setuptools window that torch (>=77.0.3) and colcon-core (<80) both accept."""
+    reqs = _requirements('ros.txt')
+    pins = [r for r in reqs if '==' in r]
+    assert sorted(pins) == sorted(_setup_lists()['CORE'])
+    assert [r for r in reqs if '==' not in r] == ['setuptools>=77.0.3,<80']
+    assert _requirements('kinematic.txt') == [r for r in _setup_lists()['SIM'] if r.startswith('mujoco==')]
+
+
+def test_package_xml_declares_rosdep_keys():
+    import xml.etree.ElementTree as ET
+
+    deps = {e.text for e in ET.parse(REPO / 'package.xml').getroot().iter('exec_depend')}
+    # rosdistro rosdep/python.yaml keys (each has an ubuntu entry) for CORE packages Ubuntu ships
+    assert {'python3-numpy', 'python3-yaml', 'python3-opencv', 'python3-tqdm', 'python3-pil'} <= deps
+    assert {'rclpy', 'sensor_msgs', 'geometry_msgs', 'std_msgs', 'diagnostic_msgs', 'launch', 'launch_ros',
+            'ament_index_python'} <= deps

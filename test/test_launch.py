@@ -1,0 +1,141 @@
+"""launch/predictor.launch.py, the player's packaged default bag and its clean Ctrl-C.
+
+The launch file is checked two ways: always by parsing it (`ast`: it defines generate_launch_description and
+declares exactly the arguments its docstring documents, with the config's topic defaults), and, where ROS 2's
+`launch` / `launch_ros` are importable (a full ROS install; not on PyPI), by loading and describing it.
+"""
+from __future__ import annotations
+
+import ast
+import importlib.util
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from rodyn_ros import paths
+from rodyn_ros.serving.params import PredictorParams, specs
+
+REPO = Path(__file__).resolve().parents[1]
+LAUNCH = REPO / 'launch' / 'predictor.launch.py'
+
+
+def _tree() -> ast.Module:
+    return ast.parse(LAUNCH.read_text(), filename=str(LAUNCH))
+
+
+def _documented_args() -> set[str]:
+    """Argument names in the docstring's `Arguments` block (names at the start of an indented line)."""
+    doc = ast.get_docstring(_tree())
+    block = doc.split('Arguments', 1)[1].split('\n\n', 1)[0]
+    names = set()
+    for line in block.splitlines()[1:]:
+        m = re.match(r'^  ([a-z_][a-z_, ]*?)(?::|\s{2,}|$)', line)
+        if m:
+            names.update(n.strip() for n in m.group(1).split(',') if n.strip())
+    return names
+
+
+def _topics_literal() -> dict[str, tuple[str, str]]:
+    for node in _tree().body:
+        if isinstance(node, ast.Assign) and any(getattr(t, 'id', None) == 'TOPICS' for t in node.targets):
+            return ast.literal_eval(node.value)
+    raise AssertionError('TOPICS not found')
+
+
+def _declared_args() -> set[str]:
+    names = set()
+    for node in ast.walk(_tree()):
+        if isinstance(node, ast.Call) and getattr(node.func, 'id', None) == 'DeclareLaunchArgument':
+            first = node.args[0]
+            if isinstance(first, ast.Constant):
+                names.add(first.value)
+            else:   # DeclareLaunchArgument(name, ...) for name in TOPICS
+                names.update(_topics_literal())
+    return names
+
+
+def test_launch_file_parses_and_declares_what_it_documents():
+    tree = _tree()
+    funcs = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
+    assert 'generate_launch_description' in funcs
+    documented = _documented_args()
+    assert {'params_file', 'player', 'bag', 'loop', 'output_prefix', 'color_topic'} <= documented
+    assert _declared_args() == documented
+
+
+def test_launch_topic_defaults_are_the_config_defaults():
+    config = yaml.safe_load(paths.config_path('predictor.yaml').read_text())['/**']['ros__parameters']
+    known = {s.name for s in specs(PredictorParams)}
+    for name, (default, _) in _topics_literal().items():
+        assert name in known, name
+        assert config[name] == default, name
+
+
+def _ros_launch():
+    """launch + launch_ros from a ROS install, or skip (the repo's launch/ folder is no such package)."""
+    launch = pytest.importorskip('launch_ros', reason='launch_ros is not importable (no full ROS 2 install)')
+    try:
+        from launch import LaunchDescription  # noqa: F401
+    except ImportError:
+        pytest.skip('launch is not importable (no full ROS 2 install)')
+    return launch
+
+
+def test_launch_file_loads_and_describes(monkeypatch):
+    _ros_launch()
+    import launch.actions
+
+    import launch
+
+    LaunchDescription, DeclareLaunchArgument = launch.LaunchDescription, launch.actions.DeclareLaunchArgument
+
+    spec = importlib.util.spec_from_file_location('predictor_launch', LAUNCH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    monkeypatch.setattr(module, '_share', lambda: REPO)    # the checkout stands in for share/rodyn_ros
+    ld = module.generate_launch_description()
+    assert isinstance(ld, LaunchDescription)
+    declared = {a.name for a in ld.entities if isinstance(a, DeclareLaunchArgument)}
+    assert declared == _documented_args()
+    defaults = {a.name: ''.join(s.describe() for s in a.default_value) for a in ld.entities
+                if isinstance(a, DeclareLaunchArgument)}
+    assert 'predictor.yaml' in defaults['params_file'] and 'metaworld_push_bag' in defaults['bag']
+    nodes = [e for e in ld.entities if type(e).__name__ == 'Node']
+    assert len(nodes) == 2
+
+
+def test_player_defaults_to_the_packaged_sample_bag():
+    from rodyn_ros.nodes.player import parse_cli
+
+    source, overrides = parse_cli([])
+    assert source == paths.sample_path('metaworld_push_bag') and source.is_dir()
+    assert any(p.suffix == '.mcap' for p in source.iterdir())
+    assert overrides == []
+    assert parse_cli(['x.mcap'])[0] == Path('x.mcap')
+
+
+def test_player_without_argument_plays_and_stops_cleanly_on_ctrl_c():
+    """No SOURCE: the sample bag plays; SIGINT: exit 0 and no rosout error (nothing logged after shutdown)."""
+    env = {**os.environ, 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+           'ROS_DOMAIN_ID': str(int(os.environ.get('ROS_DOMAIN_ID', '0')) % 50 + 160)}
+    proc = subprocess.Popen([sys.executable, '-m', 'rodyn_ros.nodes.player', '--ros-args', '-p', 'loop:=true',
+                             '-p', 'start_delay_s:=0.0'], env=env, cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        time.sleep(6)        # imports + opening the bag + some playback
+        assert proc.poll() is None, proc.communicate()[0]
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, out
+    assert 'Failed to publish log message' not in out and 'context is invalid' not in out, out
