@@ -399,3 +399,73 @@ def test_parameters_are_declared_typed_with_descriptors():
         for n in nodes:
             n.destroy_node()
         ctx.try_shutdown()
+
+
+def test_absurd_values_and_future_stamps_are_rejected_counted_and_shown(tiny):
+    """Issue 11, items 4 and 10: a pose of 1e300, a gripper of 1e300, a plan of 3e38, depth of 1e30 and colour
+    frames stamped an hour ahead arrive among good inputs. They are rejected (depth pixels made invalid) and
+    counted, /diagnostics goes WARN naming them, rollouts go on (none fails) and no output is stamped in the
+    future."""
+    from builtin_interfaces.msg import Time
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import Image, JointState
+    from std_msgs.msg import Float32MultiArray, Header, MultiArrayDimension
+
+    from msg_adapters import make_header, numpy_to_image
+
+    domain = next_domain()
+    col = Collector(domain)
+    pred = spawn(predictor_args(*tiny, '-p', 'mask_source:=none', '-p', 'health_window_s:=5.0'), domain)
+    color = col.publisher(Image, '/camera/camera/color/image_raw')
+    depth = col.publisher(Image, '/camera/camera/aligned_depth_to_color/image_raw')
+    pose = col.publisher(PoseStamped, '/end_effector_pose')
+    joints = col.publisher(JointState, '/joint_states_host')
+    plans = col.node.create_publisher(Float32MultiArray, '/rodyn/action_plan', 10)
+    rgb = np.random.default_rng(1).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    d = np.full((64, 64), 0.9, np.float32)
+    d[20:30, 20:30] = 1e30
+
+    def pose_msg(t_ns, x):
+        p = PoseStamped(header=make_header(Header, Time, t_ns, 'base_link'))
+        p.pose.position.x, p.pose.position.z, p.pose.orientation.w = x, 0.2, 1.0
+        return p
+
+    huge = Float32MultiArray(data=[3e38] * 32)
+    huge.layout.dim = [MultiArrayDimension(size=4, stride=32), MultiArrayDimension(size=8, stride=8)]
+    keys = {'bad input: ee_pose: out of range', 'bad input: joint_state: out of range', 'bad input: plan: out of range',
+            'bad input: color: stamp in the future', 'bad input: depth: pixels outside [0, 20] m (made invalid)'}
+
+    def reported() -> bool:
+        dg = col.diagnostics()
+        return (keys <= set(dg) and int(dg['rollouts published']) >= 2 and dg['_level'] == 1
+                and dg['_message'].startswith('bad inputs in the last 5 s'))
+
+    try:
+        for i in range(900):
+            if i % 20 == 0 and reported():
+                break
+            t = time.time_ns()
+            h = make_header(Header, Time, t, 'camera_color_optical_frame')
+            color.publish(numpy_to_image(rgb, 'rgb8', Image, h))
+            depth.publish(numpy_to_image(d, '32FC1', Image, h))
+            color.publish(numpy_to_image(rgb, 'rgb8', Image, make_header(Header, Time, t + 3600 * 10**9,
+                                                                         'camera_color_optical_frame')))
+            base = make_header(Header, Time, t, 'base_link')
+            pose.publish(pose_msg(t, 1e300 if i % 4 == 3 else 0.3))      # the absurd one at the frame's stamp
+            joints.publish(JointState(header=base, name=['gripper'], position=[1e300 if i % 4 == 3 else 0.01]))
+            if i % 5 == 0:
+                plans.publish(huge)
+            time.sleep(0.05)
+        ok = reported()
+        diag = col.diagnostics()
+        assert ok, (json.dumps(diag), stop(pred)[1][-3000:])
+        assert diag['rollouts failed'] == '0' and diag['last rollout error'] == 'none'
+        assert pred.poll() is None
+    finally:
+        code, out = stop(pred)
+        col.close()
+    assert code == 0 and 'Traceback' not in out and 'rollout failed' not in out, out[-3000:]
+    assert 'beyond the workspace bound of 10 m' in out and 'ahead of the node clock' in out
+    late = time.time_ns() + 10**9
+    infos = [json.loads(m.data) for m in col.msgs['/rodyn/rollout_info']]
+    assert infos and all(max(i['stamps_ns']) < late for i in infos)

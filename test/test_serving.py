@@ -373,3 +373,52 @@ def test_diagnostics_warn_on_recent_bad_inputs_and_error_on_failing_rollouts():
     assert h.level == Level.OK and h.values['rollouts failed'] == '3' and h.values['rollouts failed in a row'] == '0'
     stale = health(latest_stamp_ns=8_000 * MS, recent_bad={'x': 1})
     assert stale.message == 'inputs stale'                                   # staleness first
+
+
+def test_published_depth_is_nan_exactly_where_the_validity_logit_says_invalid(tmp_path):
+    """Issue 11: the tokenizer's validity logit (> 0, i.e. probability > 0.5, and depth > 0) decides which
+    imagined depth pixels are valid. Through the real tiny model, PredictorCore and the 32FC1 message, the
+    published depth is NaN exactly there: forced validity logits in a known pattern come out unchanged."""
+    import torch
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import Header
+    from tiny_models import write_tiny_checkpoints
+
+    from msg_adapters import image_to_numpy, numpy_to_image
+    from rodyn_ros.model.checkpoint_kinds import load_world_model
+    from rodyn_ros.serving.masks import make_mask_source
+    from rodyn_ros.serving.predictor_core import PredictorCore
+
+    wm, _ = write_tiny_checkpoints(tmp_path)
+    model = load_world_model(wm)
+    tok = model.tokenizer
+    real_decode = tok.decode_dynamics
+    seen = []
+
+    def decode(z_q, memory):          # the real decoder, then validity logits of a known pattern
+        out = real_decode(z_q, memory)
+        d = out['depth'].clone()
+        h, w = d.shape[-2:]
+        yy, xx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing='ij')
+        logit = torch.where((yy // 8 + xx // 8) % 2 == 0, 2.0, -2.0)
+        logit[0, :5] = torch.tensor([0.0, 1e-3, -1e-3, 0.5, -0.5])   # 0 is invalid (threshold: logit > 0)
+        d[:, :, 1] = logit
+        d[:, :, 0] = 1.0                # standardized depth 1 -> 1.2 + 0.3 = 1.5 m: positive everywhere
+        seen.append(logit)
+        return {**out, 'depth': d}
+
+    tok.decode_dynamics = decode
+    core = PredictorCore(model, make_mask_source('none'), horizon=3, samples=2, seed=1)
+    rng = np.random.default_rng(0)
+    context = [Observation(j, rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+                           np.where(rng.random((64, 64)) < 0.31, np.nan, 0.9).astype(np.float32),
+                           np.array([0.3, 0, 0.2, 0, 0, 0, 1.0]), 0.01) for j in range(core.context_frames)]
+    pred = core.predict(context, hold_plan(context[-1].ee_pose, 0.01, 3))
+    invalid = (seen[0] <= 0).numpy()
+    assert 0.3 < invalid.mean() < 0.7
+    for s in range(2):
+        for j in range(3):
+            msg = numpy_to_image(pred.depth[s, j], '32FC1', Image, Header(frame_id='cam'))
+            back = image_to_numpy(msg)
+            assert back.dtype == np.float32 and np.array_equal(np.isnan(back), invalid), (s, j)
+            np.testing.assert_allclose(back[~invalid], 1.5, rtol=1e-6)

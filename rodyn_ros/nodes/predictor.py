@@ -8,7 +8,9 @@ replaces an unserved one, counted as dropped) and a worker thread serves it. See
 from __future__ import annotations
 
 import json
+import math
 import threading
+import time
 from collections import Counter
 from typing import Any
 
@@ -76,6 +78,7 @@ class PredictorNode(Node):
         self.limits = InputLimits.of(p)
         self.bad: Counter = Counter()
         self.recent_bad = EventWindow(p.health_window_s)
+        self.last_logged: dict[str, float] = {}
         self.failures = RolloutHealth()
         self.dropped: Counter = Counter()
         self.rates = {k: RateMeter() for k in ('color', 'depth', 'camera_info', 'ee_pose', 'joint_state', 'plan',
@@ -145,7 +148,10 @@ class PredictorNode(Node):
     def _warn(self, key: str, text: str) -> None:
         self.bad[key] += 1
         self.recent_bad.add(key)
-        self.get_logger().warning(text, throttle_duration_sec=self.p.log_throttle_s)
+        now = time.monotonic()          # throttled per kind (rclpy throttles per call site: one kind hid others)
+        if now - self.last_logged.get(key, -math.inf) >= self.p.log_throttle_s:
+            self.last_logged[key] = now
+            self.get_logger().warning(text)
 
     def _now_ns(self) -> int:
         return self.get_clock().now().nanoseconds
