@@ -4,12 +4,19 @@ Loading never unpickles. Every problem — a missing or truncated file, a checks
 version or checkpoint kind, parameters that differ in name or shape from the model — raises
 `CheckpointError` naming what differs. Files are written to a temporary name and renamed, so an interrupted
 save never replaces a good checkpoint with a broken one.
+
+The sidecar is not trusted: it must be a JSON object whose `config` is a mapping; the configs it holds are
+range-checked by their dataclasses (`model/limits.py`); and before a module is built for real, `check_header`
+builds it on the `meta` device (no memory) and compares every tensor name and shape with the safetensors
+file's own header (read alone: 8-byte length + JSON, no tensor data), so a sidecar that lies about the model
+cannot make the loader allocate more than the file holds.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +28,8 @@ from ..config import ConfigError, from_dict
 
 FORMAT = 'rodyn_checkpoint'
 FORMAT_VERSION = 1
+MAX_SIDECAR_BYTES = 16 << 20       # a sidecar is a few KB; anything past this is not one
+MAX_HEADER_BYTES = 100 << 20       # safetensors' own limit on its JSON header
 
 
 class CheckpointError(RuntimeError):
@@ -61,10 +70,18 @@ def read_meta(prefix: str | Path, kind: str | None = None) -> dict[str, Any]:
     tpath, jpath = paths(prefix)
     if not jpath.is_file() or not tpath.is_file():
         raise CheckpointError(f'checkpoint {Path(prefix)}: expected {tpath.name} and {jpath.name} in {tpath.parent}')
+    if jpath.stat().st_size > MAX_SIDECAR_BYTES:
+        raise CheckpointError(f'{jpath}: {jpath.stat().st_size} bytes, too large for a checkpoint sidecar')
     try:
         meta = json.loads(jpath.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
         raise CheckpointError(f'{jpath}: not valid JSON ({exc})') from exc
+    if not isinstance(meta, dict):
+        raise CheckpointError(f'{jpath}: expected a JSON object, got {type(meta).__name__}')
+    if not isinstance(meta.get('config'), dict):
+        raise CheckpointError(f'{jpath}: "config" must be a mapping, got {type(meta.get("config")).__name__}')
+    if not isinstance(meta.get('extra', {}), dict):
+        raise CheckpointError(f'{jpath}: "extra" must be a mapping, got {type(meta.get("extra")).__name__}')
     if meta.get('format') != FORMAT:
         raise CheckpointError(f'{jpath}: format {meta.get("format")!r}, expected {FORMAT!r}')
     if meta.get('format_version') != FORMAT_VERSION:
@@ -93,11 +110,107 @@ def load(prefix: str | Path, kind: str | None = None, device: str = 'cpu'
 
 def config_of(cls: type, meta: dict[str, Any], prefix: str | Path, key: str | None = None) -> Any:
     """The dataclass config `cls` stored in a checkpoint's sidecar (under `key`), or CheckpointError."""
+    where = f'{prefix} {key or ""} config'.replace('  ', ' ')
+    config = meta.get('config') if isinstance(meta, dict) else None
+    data = config if key is None or not isinstance(config, dict) else config.get(key)
+    if not isinstance(data, dict):
+        raise CheckpointError(f'{where}: expected a mapping, got {type(data).__name__}')
     try:
-        data = meta['config'] if key is None else meta['config'][key]
-        return from_dict(cls, data, where=f'{prefix} {key or ""} config'.replace('  ', ' '))
-    except (ConfigError, KeyError, TypeError) as exc:
-        raise CheckpointError(f'{prefix}: the stored config does not fit this code: {exc!r}') from exc
+        return from_dict(cls, data, where=where)
+    except (ConfigError, KeyError, TypeError, ValueError, ArithmeticError, AttributeError, RecursionError) as exc:
+        # ValueError: out-of-range values (the dataclasses' __post_init__); ArithmeticError: ZeroDivision /
+        # Overflow from values no check foresaw
+        raise CheckpointError(f'{prefix}: the stored config does not fit this code: {exc}') from exc
+
+
+def read_header(prefix: str | Path) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """{tensor name: (dtype, shape)} from a safetensors file's header alone (no tensor data is read):
+    8 bytes little-endian header length, then that many bytes of JSON. CheckpointError when it is not a
+    consistent safetensors header (offsets must tile the data that follows it exactly)."""
+    tpath, _ = paths(prefix)
+    try:
+        size = tpath.stat().st_size
+        with tpath.open('rb') as f:
+            head = f.read(8)
+            if len(head) < 8:
+                raise CheckpointError(f'{tpath}: {size} bytes, too short for a safetensors file')
+            n = int.from_bytes(head, 'little')
+            if n > MAX_HEADER_BYTES or 8 + n > size:
+                raise CheckpointError(f'{tpath}: header length {n} does not fit a file of {size} bytes')
+            header = json.loads(f.read(n))
+    except OSError as exc:
+        raise CheckpointError(f'{tpath}: unreadable ({exc})') from exc
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        raise CheckpointError(f'{tpath}: safetensors header is not valid JSON ({exc})') from exc
+    if not isinstance(header, dict):
+        raise CheckpointError(f'{tpath}: safetensors header is not a JSON object')
+    out: dict[str, tuple[str, tuple[int, ...]]] = {}
+    spans = []
+    for name, entry in header.items():
+        if name == '__metadata__':
+            continue
+        try:
+            dtype, shape, (lo, hi) = str(entry['dtype']), tuple(entry['shape']), entry['data_offsets']
+            if not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in (*shape, lo, hi)):
+                raise ValueError('shape and offsets must be non-negative integers')
+            if lo > hi:
+                raise ValueError('data_offsets decrease')
+        except (TypeError, KeyError, ValueError) as exc:
+            raise CheckpointError(f'{tpath}: safetensors header entry {name!r} is malformed ({exc})') from exc
+        out[name] = (dtype, shape)
+        spans.append((lo, hi))
+    data_bytes = size - 8 - n
+    end = 0
+    for lo, hi in sorted(spans):
+        if lo != end:
+            raise CheckpointError(f'{tpath}: safetensors tensors do not tile the data (gap or overlap at {lo})')
+        end = hi
+    if end != data_bytes:
+        raise CheckpointError(f'{tpath}: safetensors header describes {end} data bytes, the file holds {data_bytes}')
+    return out
+
+
+def _numel(shape: tuple[int, ...]) -> int:
+    n = 1
+    for d in shape:
+        n *= d
+    return n
+
+
+def check_header(prefix: str | Path, builders: dict[str, Callable[[], torch.nn.Module]]) -> None:
+    """Before anything is allocated: build each module on the meta device (shapes only, no memory) and
+    require its state-dict names and shapes, under its key prefix, to match the tensor file's header.
+
+    builders: {key prefix: () -> module}, e.g. {'model.': lambda: Tokenizer(cfg)}. A sidecar config that
+    disagrees with the tensors it ships with (a lying width, depth, codebook size ...) is a CheckpointError
+    naming the first differences, and nothing larger than the file is ever built."""
+    tpath, _ = paths(prefix)
+    header = read_header(prefix)
+    file_elems = sum(_numel(shape) for _, shape in header.values())
+    implied: dict[str, tuple[int, ...]] = {}
+    for key, build in builders.items():
+        try:
+            with torch.device('meta'):
+                module = build()
+        except (ValueError, TypeError, ArithmeticError, RuntimeError) as exc:
+            raise CheckpointError(f'{prefix}: the stored config does not build a model: {exc}') from exc
+        for name, t in module.state_dict().items():
+            implied[key + name] = tuple(t.shape)
+    total = sum(_numel(s) for s in implied.values())
+    own = {k: v for k, v in header.items() if any(k.startswith(p) for p in builders)}
+    missing = sorted(set(implied) - set(own))
+    unexpected = sorted(set(own) - set(implied))
+    reshaped = [f'{k}: file {own[k][1]} vs config {implied[k]}' for k in sorted(set(implied) & set(own))
+                if tuple(own[k][1]) != implied[k]]
+    if missing or unexpected or reshaped or total > file_elems:
+        parts = [f'the config implies {total:,} values, the file holds {file_elems:,}'] if total > file_elems else []
+        if missing:
+            parts.append(f'missing {missing[:5]}{" ..." if len(missing) > 5 else ""}')
+        if unexpected:
+            parts.append(f'unexpected {unexpected[:5]}{" ..." if len(unexpected) > 5 else ""}')
+        if reshaped:
+            parts.append('shape differs: ' + '; '.join(reshaped[:5]))
+        raise CheckpointError(f'{tpath}: the sidecar config does not match the tensor file: ' + ', '.join(parts))
 
 
 def load_into(module: torch.nn.Module, tensors: dict[str, torch.Tensor], prefix: str = '') -> None:

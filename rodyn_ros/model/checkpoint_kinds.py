@@ -4,6 +4,11 @@ transformer, self-contained: what the node and `rodyn evaluate` load) and `mask_
 Each kind is a `checkpoint.save` file pair whose sidecar config says how to build the module before its
 tensors are loaded strictly. Training writes them, everything else reads them; nothing here imports the
 training code.
+
+Loading order (so a tampered sidecar is a CheckpointError, never a traceback or a huge allocation): the
+sidecar is read and its configs validated (`ckpt.config_of`), the modules they describe are built on the
+meta device and compared with the tensor file's header (`ckpt.check_header`), and only then are the
+checksum verified, the tensors read, and the modules built and loaded.
 """
 from __future__ import annotations
 
@@ -36,8 +41,10 @@ def save_tokenizer(prefix: str | Path, model: Tokenizer, run_config: dict[str, A
 
 def load_tokenizer(prefix: str | Path, device: torch.device | str = 'cpu') -> Tokenizer:
     """A trained tokenizer from `tokenizer` (or `last`) checkpoint files, in eval mode."""
-    meta, tensors = ckpt.load(prefix, TOKENIZER)
-    model = Tokenizer(ckpt.config_of(TokenizerConfig, meta, prefix, 'model'))
+    cfg = ckpt.config_of(TokenizerConfig, ckpt.read_meta(prefix, TOKENIZER), prefix, 'model')
+    ckpt.check_header(prefix, {'model.': lambda: Tokenizer(cfg)})
+    _, tensors = ckpt.load(prefix, TOKENIZER)
+    model = Tokenizer(cfg)
     ckpt.load_into(model, tensors, prefix='model.')
     return model.to(device).eval()
 
@@ -59,9 +66,16 @@ def save_world_model(prefix: str | Path, tokenizer: Tokenizer, transformer: Worl
 
 def load_world_model(prefix: str | Path, device: torch.device | str = 'cpu') -> WorldModel:
     """A self-contained world-model checkpoint (tokenizer + transformer), in eval mode."""
+    meta = ckpt.read_meta(prefix, WORLD_MODEL)
+    tok_cfg = ckpt.config_of(TokenizerConfig, meta, prefix, 'tokenizer')
+    tr_cfg = ckpt.config_of(TransformerConfig, meta, prefix, 'model')
+    data_info = meta['config'].get('data', {})
+    if not isinstance(data_info, dict):
+        raise ckpt.CheckpointError(f'{prefix}: config "data" must be a mapping, got {type(data_info).__name__}')
+    ckpt.check_header(prefix, {'tokenizer.': lambda: Tokenizer(tok_cfg),
+                               'transformer.': lambda: WorldTransformer(tr_cfg)})
     meta, tensors = ckpt.load(prefix, WORLD_MODEL)
-    tok = Tokenizer(ckpt.config_of(TokenizerConfig, meta, prefix, 'tokenizer'))
-    tr = WorldTransformer(ckpt.config_of(TransformerConfig, meta, prefix, 'model'))
+    tok, tr = Tokenizer(tok_cfg), WorldTransformer(tr_cfg)
     ckpt.load_into(tok, tensors, 'tokenizer.')
     ckpt.load_into(tr, tensors, 'transformer.')
     try:
@@ -69,7 +83,7 @@ def load_world_model(prefix: str | Path, device: torch.device | str = 'cpu') -> 
     except ValueError as exc:
         raise ckpt.CheckpointError(f'{prefix}: {exc}') from exc
     wm = wm.to(device).eval()
-    wm.data_info = dict(meta['config'].get('data', {}))   # rate_hz, resolution, action space of the training data
+    wm.data_info = dict(data_info)   # rate_hz, resolution, action space of the training data
     return wm
 
 
@@ -79,7 +93,9 @@ def save_mask_net(prefix: str | Path, net: MaskNet, extra: dict[str, Any] | None
 
 
 def load_mask_net(prefix: str | Path, device: torch.device | str = 'cpu') -> MaskNet:
-    meta, tensors = ckpt.load(prefix, MASK_NET)
-    net = MaskNet(ckpt.config_of(MaskNetConfig, meta, prefix))
+    cfg = ckpt.config_of(MaskNetConfig, ckpt.read_meta(prefix, MASK_NET), prefix)
+    ckpt.check_header(prefix, {'model.': lambda: MaskNet(cfg)})
+    _, tensors = ckpt.load(prefix, MASK_NET)
+    net = MaskNet(cfg)
     ckpt.load_into(net, tensors, 'model.')
     return net.to(device).eval()

@@ -20,6 +20,17 @@ class MaskNetConfig:
     depth_mean: float = 1.0
     depth_std: float = 0.5
 
+    def __post_init__(self) -> None:
+        from . import limits as L  # bounds documented there
+        L.check_int('resolution', self.resolution, 8, L.MAX_RESOLUTION)
+        if self.resolution % 8:   # three 2x poolings, then upsampling back onto the skips
+            raise ValueError(f'resolution {self.resolution} is not a multiple of 8')
+        L.check_int('channels', self.channels, 4, L.MAX_CHANNELS)
+        if self.channels % 4:     # GroupNorm(4, channels)
+            raise ValueError(f'channels {self.channels} is not a multiple of 4')
+        L.check_float('depth_mean', self.depth_mean, -L.MAX_ABS_VALUE, L.MAX_ABS_VALUE)
+        L.check_float('depth_std', self.depth_std, 0.0, L.MAX_ABS_VALUE, lo_open=True)
+
 
 def _block(cin: int, cout: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.GroupNorm(4, cout), nn.SiLU(),

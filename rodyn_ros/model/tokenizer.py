@@ -61,6 +61,29 @@ class TokenizerConfig:
     depth_std: float = 0.5
 
     def __post_init__(self) -> None:
+        from . import limits as L  # bounds documented there; checked first so nothing below can divide by 0
+        if not isinstance(self.modalities, (list, tuple)):
+            raise ValueError(f'modalities must be a list, got {self.modalities!r}')
+        if self.fusion not in ('rd', 'naive_concat'):
+            raise ValueError(f"fusion must be 'rd' or 'naive_concat', got {self.fusion!r}")
+        L.check_int('resolution', self.resolution, 1, L.MAX_RESOLUTION)
+        L.check_int('patch', self.patch, 1, self.resolution)
+        L.check_int('dynamics_grid', self.dynamics_grid, 1, L.MAX_RESOLUTION)
+        L.check_int('width', self.width, 1, L.MAX_WIDTH)
+        L.check_int('heads', self.heads, 1, min(L.MAX_HEADS, self.width))
+        for name in ('stem_depth', 'encoder_depth', 'decoder_depth'):
+            L.check_int(name, getattr(self, name), 0, L.MAX_LAYERS)
+        L.check_float('mlp_ratio', self.mlp_ratio, 0.0, L.MAX_MLP_RATIO, lo_open=True)
+        if int(self.width * self.mlp_ratio) < 1:
+            raise ValueError(f'width {self.width} * mlp_ratio {self.mlp_ratio} gives an empty MLP')
+        L.check_int('code_dim', self.code_dim, 1, L.MAX_CODE_DIM)
+        L.check_int('context_codebook', self.context_codebook, 1, L.MAX_CODEBOOK)
+        L.check_int('dynamics_codebook', self.dynamics_codebook, 1, L.MAX_CODEBOOK)
+        L.check_float('commit_beta', self.commit_beta, 0.0, L.MAX_ABS_VALUE)
+        L.check_int('restart_every', self.restart_every, 0, 10 ** 9)
+        L.check_int('refine_channels', self.refine_channels, 0, L.MAX_CHANNELS)
+        L.check_float('depth_mean', self.depth_mean, -L.MAX_ABS_VALUE, L.MAX_ABS_VALUE)
+        L.check_float('depth_std', self.depth_std, 0.0, L.MAX_ABS_VALUE, lo_open=True)
         bad = [m for m in self.modalities if m not in MODALITIES]
         if bad or not self.modalities or 'rgb' not in self.modalities or len(set(self.modalities)) != len(
                 self.modalities):
@@ -72,6 +95,9 @@ class TokenizerConfig:
                              f'{self.dynamics_grid}')
         if self.width % self.heads:
             raise ValueError(f'width {self.width} is not divisible by heads {self.heads}')
+        if self.context_grid ** 2 * len(self.modalities) > L.MAX_TOKENS:
+            raise ValueError(f'context grid {self.context_grid}x{self.context_grid} gives more than '
+                             f'{L.MAX_TOKENS} tokens per frame')
 
     @property
     def context_grid(self) -> int:

@@ -47,6 +47,29 @@ class TransformerConfig:
     action_std: list[float] = field(default_factory=lambda: [1.0] * 8)
 
     def __post_init__(self) -> None:
+        from . import limits as L  # bounds documented there; checked first so nothing below can divide by 0
+        L.check_int('width', self.width, 1, L.MAX_WIDTH)
+        L.check_int('depth', self.depth, 1, L.MAX_LAYERS)
+        L.check_int('heads', self.heads, 1, min(L.MAX_HEADS, self.width))
+        L.check_float('mlp_ratio', self.mlp_ratio, 0.0, L.MAX_MLP_RATIO, lo_open=True)
+        if int(self.width * self.mlp_ratio) < 1:
+            raise ValueError(f'width {self.width} * mlp_ratio {self.mlp_ratio} gives an empty MLP')
+        L.check_float('dropout', self.dropout, 0.0, 0.99)
+        L.check_int('mask_size', self.mask_size, 1, L.MAX_RESOLUTION)
+        L.check_float('reward_scale', self.reward_scale, 0.0, L.MAX_ABS_VALUE, lo_open=True)
+        L.check_float('rope_base', self.rope_base, 1.0, 1e12, lo_open=True)
+        L.check_int('max_future_frames', self.max_future_frames, 1, L.MAX_FRAMES)
+        L.check_int('context_frames', self.context_frames, 1, L.MAX_FRAMES)
+        L.check_int('context_tokens', self.context_tokens, 1, L.MAX_TOKENS)
+        L.check_int('dynamics_tokens', self.dynamics_tokens, 1, L.MAX_TOKENS)
+        L.check_int('context_vocab', self.context_vocab, 1, L.MAX_CODEBOOK)
+        L.check_int('dynamics_vocab', self.dynamics_vocab, 1, L.MAX_CODEBOOK)
+        L.check_int('action_dim', self.action_dim, 1, L.MAX_ACTION_DIM)
+        L.check_floats('action_mean', self.action_mean, -L.MAX_ABS_VALUE, L.MAX_ABS_VALUE)
+        L.check_floats('action_std', self.action_std, 0.0, L.MAX_ABS_VALUE)
+        if self.max_len > L.MAX_SEQUENCE:
+            raise ValueError(f'sequence length {self.max_len} (context_frames * (context_tokens + 1) + '
+                             f'max_future_frames * (dynamics_tokens + 1)) exceeds {L.MAX_SEQUENCE}')
         if self.width % self.heads or (self.width // self.heads) % 2:
             raise ValueError(f'width {self.width} / heads {self.heads} must give an even head size')
         if len(self.action_mean) != self.action_dim or len(self.action_std) != self.action_dim:
