@@ -20,7 +20,15 @@
                                       # rollout_info; diagnostics go to /diagnostics
     checkpoint: ''                    # world-model checkpoint prefix; '' = the bundled default
     mask_checkpoint: ''               # MaskNet checkpoint prefix; '' = the bundled default
-    mask_source: learned              # learned | topic | none (masks marked absent)
+    mask_source: learned              # learned | topic | kinematic | none (masks marked absent)
+    # mask_source kinematic (docs/node.md): the arm's model posed by joint_state_topic, seen from camera_pose
+    robot_model: ''                   # URDF or MJCF file of the arm (MuJoCo compiles both; meshes STL / OBJ)
+    robot_mesh_dir: ''                # URDF meshes ('' = meshes/ beside or above the URDF, else the URDF's folder)
+    robot_root_body: ''               # body whose subtree is the robot ('' = all bodies of the model)
+    joint_name_map: ''                # 'state_name:model_joint, ...' ('' = the JointState uses the model's names)
+    camera_pose: ''                   # 'x y z qx qy qz qw': camera optical frame (x right, y down, z forward) in
+                                      # the model's root frame: the numbers of a static transform root -> optical
+    mask_occlusion_m: 0.03            # drop robot pixels the observed depth puts this much nearer (0 = off)
     device: cpu                       # cpu | cuda
     torch_threads: 1                  # intra-op threads of the model (0 = torch default); 1 leaves a core to the
                                       # callbacks on small CPUs (measured 2.3x faster in the node on 2 cores)

@@ -80,8 +80,10 @@ def test_learned_source_from_a_checkpoint(tmp_path):
 def test_mask_source_choices_fail_clearly():
     with pytest.raises(ValueError, match="mask_source 'learned' needs mask_checkpoint"):
         make_mask_source('learned', None)
-    with pytest.raises(ValueError, match=r"mask_source must be one of \('topic', 'learned', 'none'\)"):
+    with pytest.raises(ValueError, match=r"mask_source must be one of \('topic', 'learned', 'kinematic', 'none'\)"):
         make_mask_source('segment-anything')
+    with pytest.raises(ValueError, match="mask_source 'kinematic' needs"):
+        make_mask_source('kinematic')
 
 
 class RecordingModel:

@@ -125,7 +125,7 @@ def test_params_validation_errors_say_what_is_wrong():
              ({'horizon': True}, r'horizon: expected an integer'),
              ({'resolution': 64.0}, r'resolution: expected an integer .*got 64.0 \(float\)'),
              ({'trigger': 'always'}, r"trigger='always': expected one of \['timer', 'plan', 'both'\]"),
-             ({'mask_source': 'magic'}, r"expected one of \['topic', 'learned', 'none'\]"),
+             ({'mask_source': 'magic'}, r"expected one of \['topic', 'learned', 'kinematic', 'none'\]"),
              ({'horizn': 3}, r"unknown parameters: 'horizn' \(did you mean 'horizon'\?\)"),
              ({'color_topic': 5}, r'color_topic: expected a string')]
     for values, match in cases:

@@ -137,7 +137,7 @@ class PredictorNode(Node):
         compat.check(p, facts)
         mask_ckpt = p.mask_checkpoint or (str(model_path('default/mask_net')) if p.mask_source == 'learned'
                                           else None)
-        masks = make_mask_source(p.mask_source, mask_ckpt, p.device)
+        masks = make_mask_source(p.mask_source, mask_ckpt, p.device, params=p)
         self.core = PredictorCore(model, masks, p.horizon, p.samples, p.temperature, p.top_k or None, p.seed,
                                   frame_dt_s=compat.frame_dt_s(facts))
         res = facts.resolution
@@ -200,6 +200,8 @@ class PredictorNode(Node):
         except MessageFormatError as exc:
             return self._warn('camera_info: bad message', f'camera_info skipped: {exc}')
         self.intrinsics[(intr.width, intr.height)] = intr
+        if hasattr(self.core.masks, 'add_intrinsics'):    # mask_source kinematic projects with them
+            self.core.masks.add_intrinsics(intr)
 
     def on_pose(self, msg) -> None:
         self.rates['ee_pose'].tick()
@@ -219,6 +221,8 @@ class PredictorNode(Node):
         if self._future('gripper', stamp):
             return
         self.last_gripper = g
+        if hasattr(self.core.masks, 'add_joint_state'):   # mask_source kinematic poses the arm with them
+            self.core.masks.add_joint_state(stamp, list(msg.name), list(msg.position))
         self._add('gripper', stamp, g)
 
     def on_plan(self, msg) -> None:

@@ -2,13 +2,18 @@
 
 - `topic`: masks from an external segmentation node, synchronized with the colour frames like any input;
 - `learned`: the small MaskNet trained by `rodyn train-mask` (shipped with the default checkpoint);
+- `kinematic`: the arm's own model posed by its joint states and seen from the camera's extrinsics and
+  intrinsics (`kinematic_mask.KinematicMask`; needs mujoco): exact, no learning, any arm with a URDF / MJCF;
 - `none`: the documented fallback when neither is available: masks are marked absent (mask_valid = false),
   exactly as for bags without a mask topic; the tokenizer then sees no mask and P_mask an empty one.
 """
 from __future__ import annotations
 
+import threading
 import time
+from collections import deque
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -16,7 +21,7 @@ import torch
 from .history import Observation
 from .stats import Latency
 
-SOURCES = ('topic', 'learned', 'none')
+SOURCES = ('topic', 'learned', 'kinematic', 'none')
 
 
 class MaskSource:
@@ -63,13 +68,74 @@ class LearnedMaskSource(MaskSource):
         return (prob > 0.5).astype(np.uint8), np.ones(len(obs), bool)
 
 
-def make_mask_source(kind: str, checkpoint: str | Path | None = None, device: str = 'cpu') -> MaskSource:
+class KinematicMaskSource(MaskSource):
+    """Masks rendered from the robot model: the joint state nearest each context frame (within
+    `tolerance_s`) poses it, the frame's camera_info (centre-crop-resized to the model resolution) projects it.
+    A frame with no such joint state or no camera_info yet gets mask_valid = false."""
+    name = 'kinematic'
+
+    def __init__(self, renderer: Any, tolerance_s: float = 0.05, occlusion_m: float = 0.03):
+        super().__init__()
+        self.renderer = renderer            # a kinematic_mask.KinematicMask
+        self.tol_ns = int(tolerance_s * 1e9)
+        self.occlusion_m = occlusion_m
+        self.lock = threading.Lock()
+        self.joints: deque[tuple[int, list[str], list[float]]] = deque(maxlen=1024)
+        self.intrinsics: dict[tuple[int, int], Any] = {}   # source (w, h) -> msg_adapters.Intrinsics
+
+    def add_joint_state(self, stamp_ns: int, names: list[str], positions: list[float]) -> None:
+        with self.lock:
+            self.joints.append((stamp_ns, list(names), list(positions)))
+
+    def add_intrinsics(self, intr: Any) -> None:
+        with self.lock:
+            self.intrinsics[(intr.width, intr.height)] = intr
+
+    def _nearest(self, stamp: int) -> tuple[list[str], list[float]] | None:
+        with self.lock:
+            best = min(self.joints, key=lambda j: abs(j[0] - stamp), default=None)
+        return None if best is None or abs(best[0] - stamp) > self.tol_ns else (best[1], best[2])
+
+    def _masks(self, obs):
+        h, w = obs[0].rgb.shape[:2]
+        masks, valid = np.zeros((len(obs), h, w), np.uint8), np.zeros(len(obs), bool)
+        for i, o in enumerate(obs):
+            joints, intr = self._nearest(o.stamp), self.intrinsics.get(tuple(o.src_size))
+            if joints is None or intr is None:
+                continue
+            self.renderer.set_joints(*joints)
+            masks[i] = self.renderer.render(intr.center_crop_resize(w, h), o.depth, self.occlusion_m)[0]
+            valid[i] = True
+        return masks, valid
+
+
+def kinematic_source(params: Any) -> KinematicMaskSource:
+    """The kinematic source from PredictorParams (robot_model, robot_root_body, robot_mesh_dir, joint_name_map,
+    camera_pose, state_tolerance_s, mask_occlusion_m); KinematicMaskError says what is wrong."""
+    from .kinematic_mask import KinematicMask, KinematicMaskError, parse_joint_map, parse_pose
+
+    if not params.robot_model:
+        raise KinematicMaskError("mask_source 'kinematic' needs robot_model (a URDF or MJCF file)")
+    if not params.camera_pose:
+        raise KinematicMaskError("mask_source 'kinematic' needs camera_pose ('x y z qx qy qz qw' of the camera's "
+                                 'optical frame in the robot model root frame)')
+    renderer = KinematicMask(params.robot_model, parse_pose(params.camera_pose), parse_joint_map(params.joint_name_map),
+                             params.robot_root_body, params.robot_mesh_dir or None)
+    return KinematicMaskSource(renderer, params.state_tolerance_s, params.mask_occlusion_m)
+
+
+def make_mask_source(kind: str, checkpoint: str | Path | None = None, device: str = 'cpu',
+                     params: Any = None) -> MaskSource:
     if kind == 'topic':
         return TopicMaskSource()
     if kind == 'learned':
         if not checkpoint:
             raise ValueError("mask_source 'learned' needs mask_checkpoint")
         return LearnedMaskSource(checkpoint, device)
+    if kind == 'kinematic':
+        if params is None:
+            raise ValueError("mask_source 'kinematic' needs the predictor parameters (robot_model, camera_pose ...)")
+        return kinematic_source(params)
     if kind == 'none':
         return MaskSource()
     raise ValueError(f'mask_source must be one of {SOURCES}, got {kind!r}')
