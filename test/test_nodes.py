@@ -178,7 +178,11 @@ def test_bad_inputs_are_reported_and_never_crash(tiny):
     pose = col.publisher(PoseStamped, '/end_effector_pose')
     joints = col.publisher(JointState, '/joint_states_host')
     try:
-        time.sleep(3)
+        # the node is up (its /diagnostics arrive) and has discovered our publishers: on a loaded machine a
+        # fixed sleep was not enough and every frame went out before the node subscribed
+        assert col.wait(lambda: bool(col.diagnostics()), 60), stop(pred)[1][-3000:]
+        assert col.wait(lambda: all(p.get_subscription_count() > 0 for p in (color, depth, pose, joints)), 20)
+        time.sleep(0.5)
         rng = np.random.default_rng(0)
 
         def frame(t_ns, size=(80, 60), enc='rgb8', nan_depth=False, with_pose=True):
@@ -239,6 +243,11 @@ def test_startup_checks_fail_clearly(tiny, tmp_path):
     code, out = stop_after(spawn(predictor_args(*tiny, '-p', 'rate_hz:=0', '-p', 'horizn:=3'), domain))
     assert code == 2 and "unknown parameters: 'horizn' (did you mean 'horizon'?)" in out, out
     assert 'rate_hz=0.0 is out of range: expected 0.01 <= rate_hz' in out and 'Traceback' not in out
+    # issue 11 item 5: a negative rate (once a node that never predicted) and a horizon beyond the range
+    code, out = stop_after(spawn(predictor_args(*tiny, '-p', 'rate_hz:=-20', '-p', 'horizon:=1000'), domain))
+    assert code == 2 and 'Traceback' not in out, out
+    assert 'rate_hz=-20.0 is out of range: expected 0.01 <= rate_hz <= 100' in out, out
+    assert 'horizon=1000 is out of range: expected 1 <= horizon <= 64' in out, out
 
 
 def stop_after(proc: subprocess.Popen, timeout: float = 60) -> tuple[int, str]:
