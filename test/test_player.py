@@ -73,7 +73,9 @@ def test_player_exits_2_without_traceback_on_paths_that_are_not_bags(tmp_path):
     bad_meta = tmp_path / 'bad_meta'
     bad_meta.mkdir()
     (bad_meta / 'metadata.yaml').write_bytes(b'\xff\xfe\x00\x81garbage')
-    for path in (text, garbage, folder, bad_meta):
+    not_a_store = tmp_path / 'clips.zarr'
+    not_a_store.mkdir()
+    for path in (text, garbage, folder, bad_meta, not_a_store):
         code, out = play(path)
         assert code == 2 and 'Traceback' not in out, (path.name, out[-3000:])
         assert f'player: cannot play {path}' in out, (path.name, out[-3000:])
