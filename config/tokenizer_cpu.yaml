@@ -28,12 +28,13 @@ loss:
   robot_weight: 1.0                # robot pixels weigh 1 + robot_weight in the reconstruction terms
   perceptual: 0.0                  # > 0 needs perceptual_weights (torchvision vgg16 .pth / .safetensors)
   perceptual_weights: null
+  content: 0.5                     # the same terms on the blend's new content alone (reference: true; keeps it learning)
   adversarial: 0.0                 # PatchGAN hinge loss; off at 64x64
   adversarial_start: 2000
 train:
   context_frames: 2                # T0
-  future_frames: 2                 # future frames per training window
-  batch_size: 16                   # per process
+  future_frames: 4                 # future frames per training window (offsets 1..4 from the reference frame)
+  batch_size: 12                   # windows per process (12 x 6 frames)
   lr: 4.0e-4
   weight_decay: 0.01
   warmup_steps: 100

@@ -29,6 +29,7 @@ loss:
   robot_weight: 1.0
   perceptual: 0.0                  # set 0.1 with perceptual_weights: /path/to/vgg16.pth
   perceptual_weights: null
+  content: 0.5                     # the same terms on the blend's new content alone (reference: true; keeps it learning)
   adversarial: 0.0
   adversarial_start: 20000
 train:

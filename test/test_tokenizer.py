@@ -232,3 +232,28 @@ def test_ddp_world_size_one_trains_resumes_and_evaluates(tmp_path):
     other = subprocess.run([*base, '--config', str(_tiny_yaml(tmp_path / 'b.yaml', 6)), '--set', 'model.width=16'],
                            env=env, capture_output=True, text=True, timeout=300)
     assert other.returncode != 0 and 'another model config' in other.stderr
+
+
+def test_reference_content_loss_trains_the_pre_blend_content():
+    """With reference: true and loss.content > 0 the loss has a term on the new content alone, and it carries
+    gradient to the content heads even where the gate copies the reference."""
+    torch.manual_seed(0)
+    cfg = TokenizerRunConfig(model=TokenizerConfig(**{**TINY, 'reference': True}), loss=LossConfig(content=0.5),
+                             train=TrainConfig(context_frames=2, future_frames=2))
+    model = Tokenizer(cfg.model)
+    for m in cfg.model.modalities:   # gate shut: the blended output ignores the content heads
+        torch.nn.init.constant_(model.dynamics_decoder.gate_heads[m].bias, 40.0)
+    batch = sample_batch()
+    inputs = model.prepare(batch)
+    out = model(inputs, 2)
+    loss, logs = compute_loss(model, out, inputs, batch, cfg)
+    assert logs['dynamics/content'] > 0
+    loss.backward()
+    assert float(model.dynamics_decoder.heads['rgb'].weight.grad.abs().sum()) > 0
+    no_content = TokenizerRunConfig(model=cfg.model, loss=LossConfig(content=0.0), train=cfg.train)
+    model.zero_grad()
+    out = model(inputs, 2)
+    loss, logs = compute_loss(model, out, inputs, batch, no_content)
+    assert 'dynamics/content' not in logs
+    loss.backward()
+    assert float(model.dynamics_decoder.heads['rgb'].weight.grad.abs().sum()) < 1e-6

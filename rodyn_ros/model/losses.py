@@ -26,6 +26,7 @@ class LossConfig:
     perceptual_weights: str | None = None   # path to torchvision vgg16 weights (.pth / .safetensors)
     adversarial: float = 0.0        # PatchGAN hinge loss on RGB; off by default at 64x64
     adversarial_start: int = 2000   # step at which the discriminator starts
+    content: float = 0.0            # the reconstruction terms again on the reference blend's new content alone
 
     def __post_init__(self) -> None:
         if self.perceptual > 0 and not self.perceptual_weights:

@@ -263,9 +263,10 @@ class Decoder(nn.Module):
         return x.reshape(b, ch, g * p, g * p)
 
     def forward(self, z_q: torch.Tensor, memory: torch.Tensor | None = None,
-                reference: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+                reference: dict[str, torch.Tensor] | None = None, return_content: bool = False):
         """reference: per modality (B, OUT_CHANNELS, H, W) in decoder-output space (see `reference_outputs`),
-        required when this decoder blends (a dynamics decoder with cfg.reference)."""
+        required when this decoder blends (a dynamics decoder with cfg.reference). With return_content, also
+        the new content before the blend (for the training loss that keeps that path learning)."""
         cfg = self.cfg
         if self.blend and reference is None:
             raise ValueError('this dynamics decoder blends with the newest context frame and needs its reference')
@@ -284,10 +285,11 @@ class Decoder(nn.Module):
             chunks = {m: x[:, i] for i, m in enumerate(cfg.modalities)}
         else:
             chunks = {m: x for m in cfg.modalities}
-        out = {}
+        out, content = {}, {}
         for m, xm in chunks.items():
             img = self._unpatchify(self.heads[m](xm), OUT_CHANNELS[m])
             img = img + self.refine[m](img) if self.refine is not None else img
+            content[m] = img
             if self.blend:
                 ref = reference[m].to(img.dtype)
                 logit = self._unpatchify(self.gate_heads[m](xm), 1)
@@ -295,7 +297,7 @@ class Decoder(nn.Module):
                 g = torch.sigmoid(logit)
                 img = g * ref + (1 - g) * img
             out[m] = img
-        return out
+        return (out, content) if return_content else out
 
 
 def reference_outputs(inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -415,11 +417,15 @@ class Tokenizer(nn.Module):
         z_e, _ = self.dynamics_encoder(x, self._expand_memory(memory, k))
         return self._encoded(self.dynamics_vq(z_e), b, k)
 
-    def decode_dynamics(self, z_q: torch.Tensor, memory: ContextMemory) -> dict[str, torch.Tensor]:
+    def decode_dynamics(self, z_q: torch.Tensor, memory: ContextMemory, return_content: bool = False):
+        """Future frames (B, K, ...) per modality; with return_content also the pre-blend content."""
         b, k = z_q.shape[:2]
-        out = self.dynamics_decoder(self._streams(z_q), self._expand_memory(memory, k),
-                                    self._expand_reference(memory, k))
-        return {m: v.view(b, k, *v.shape[1:]) for m, v in out.items()}
+        out, content = self.dynamics_decoder(self._streams(z_q), self._expand_memory(memory, k),
+                                             self._expand_reference(memory, k), return_content=True)
+        out = {m: v.view(b, k, *v.shape[1:]) for m, v in out.items()}
+        if return_content:
+            return out, {m: v.view(b, k, *v.shape[1:]) for m, v in content.items()}
+        return out
 
     # -- token ids (what the world model predicts) -----------------------------------------------------
     def context_embed(self, ids: torch.Tensor) -> torch.Tensor:
@@ -452,8 +458,10 @@ class Tokenizer(nn.Module):
         out = {'context': rec_c, 'context_enc': enc_c}
         if next(iter(fut.values())).shape[1] > 0:
             enc_d = self.encode_dynamics(fut, memory)
-            out['dynamics'] = self.decode_dynamics(enc_d.z_q, memory)
+            out['dynamics'], content = self.decode_dynamics(enc_d.z_q, memory, return_content=True)
             out['dynamics_enc'] = enc_d
+            if self.cfg.reference:
+                out['dynamics_content'] = content
         return out
 
     def to_physical(self, out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

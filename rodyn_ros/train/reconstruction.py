@@ -82,6 +82,12 @@ def compute_loss(model: Tokenizer, out: dict, inputs: dict[str, torch.Tensor], b
         pred = {m: v.flatten(0, 1).float() for m, v in out[part].items()}
         target = _frames(inputs, sl)
         terms = reconstruction_losses(pred, target, robot[:, sl].flatten(0, 1), lc)
+        if lc.content > 0 and f'{part}_content' in out:
+            # The blend's new content must reconstruct the frame by itself as well: where the gate copies the
+            # reference its gradient is small, and without this term the content path stops learning.
+            content = {m: v.flatten(0, 1).float() for m, v in out[f'{part}_content'].items()}
+            c_terms = reconstruction_losses(content, target, robot[:, sl].flatten(0, 1), lc)
+            terms['content'] = sum(getattr(lc, name) * value for name, value in c_terms.items())
         enc = out[f'{part}_enc']
         terms['vq'] = enc.vq_loss
         if perceptual is not None:
