@@ -98,12 +98,20 @@ def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.T
 
 
 class KVCache:
-    """Per-layer keys and values of everything fed so far (B, H, max_len, D), written in place."""
+    """Keys and values of everything fed so far, written in place: one (B, H, max_len, D) tensor per layer
+    for keys (`k[layer]`) and one for values (`v[layer]`). Separate tensors per layer (not one tensor sliced per
+    layer) let a compiled fixed-shape decode step (`fast_decode`) update each layer's cache in place without
+    copying it."""
 
     def __init__(self, layers: int, batch: int, heads: int, max_len: int, head_dim: int, device, dtype):
-        self.k = torch.zeros(layers, batch, heads, max_len, head_dim, device=device, dtype=dtype)
-        self.v = torch.zeros_like(self.k)
+        shape = (batch, heads, max_len, head_dim)
+        self.k = [torch.zeros(shape, device=device, dtype=dtype) for _ in range(layers)]
+        self.v = [torch.zeros(shape, device=device, dtype=dtype) for _ in range(layers)]
         self.length = 0
+
+    @property
+    def max_len(self) -> int:
+        return self.k[0].shape[2]
 
     def reset(self) -> None:
         self.length = 0
@@ -127,9 +135,10 @@ class CausalAttention(nn.Module):
                                                dropout_p=self.dropout if self.training else 0.0)
         else:
             start = cache.length
-            cache.k[layer, :, :, start:start + n] = k
-            cache.v[layer, :, :, start:start + n] = v
-            keys, values = cache.k[layer, :, :, :start + n], cache.v[layer, :, :, :start + n]
+            ck, cv = cache.k[layer], cache.v[layer]
+            ck[:, :, start:start + n] = k
+            cv[:, :, start:start + n] = v
+            keys, values = ck[:, :, :start + n], cv[:, :, :start + n]
             if n == 1:
                 y = F.scaled_dot_product_attention(q, keys, values)
             else:   # a chunk after a cached prefix: causal within the chunk, full view of the prefix
