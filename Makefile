@@ -38,7 +38,7 @@ $(STAMP): setup.py
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	# torch first and exactly pinned: it resolves to the CPU build on local disk, not a multi-GB CUDA build.
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[ros,sim,test]'
+	$(PY) -m pip install --quiet -e '.[ros,sim,test,gym]'
 	@rm -f $(VENV)/.installed-*
 	@touch $@
 

@@ -31,6 +31,8 @@ ROS = [
 SIM = ['metaworld==3.1.1', 'mujoco==3.3.0', 'packaging==26.4']
 # The kinematic robot mask (mask_source: kinematic) needs MuJoCo only; its pin is SIM's.
 KINEMATIC = [r for r in SIM if r.startswith('mujoco==')]
+# Gymnasium environments over the world model (rodyn_ros.envs).
+GYM = ['gymnasium==1.4.0']
 TEST = ['pytest==9.2.0', 'pytest-timeout==2.4.0', 'ruff==0.17.7', 'scipy==1.17.1',
         'scikit-image==0.26.0']  # the reference SSIM the tests compare against
 
@@ -49,7 +51,7 @@ setup(
     ],
     python_requires='>=3.10',
     install_requires=CORE,
-    extras_require={'ros': ROS, 'sim': SIM, 'kinematic': KINEMATIC, 'test': TEST},
+    extras_require={'ros': ROS, 'sim': SIM, 'kinematic': KINEMATIC, 'test': TEST, 'gym': GYM},
     zip_safe=True,
     maintainer='rodyn_ros maintainers',
     maintainer_email='maintainers@rodyn-ros.dev',
