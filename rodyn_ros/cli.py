@@ -16,6 +16,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .data.bag_source import BagError
     from .data.clip_store import ClipStoreError
     from .eval import reconstruction as eval_tokenizer
+    from .eval import rewards as eval_rewards
     from .eval import rollouts as eval_world_model
     from .model.checkpoint import CheckpointError
     from .sim import cli as sim_cli
@@ -40,6 +41,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                        'train the learned robot-mask extractor the predictor node uses'),
         'evaluate': (eval_world_model.build_parser, eval_world_model.run,
                      'imagined vs real futures on held-out windows, with baselines and ablations'),
+        'eval-rewards': (eval_rewards.build_parser, eval_rewards.run,
+                         'the reward head: predicted vs real step reward on held-out windows'),
         'export': (export.build_parser, export.run, 'copy a checkpoint for shipping (optionally float16)'),
     }
     for name, (build, _, help_text) in commands.items():

@@ -271,6 +271,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--out', required=True, help='folder for results.json, table.md, grid.png, rollout.gif')
     p.add_argument('--no-action-following', action='store_true',
                    help='skip the hold / mirrored-plan rollouts (3x fewer rollouts)')
+    p.add_argument('--no-rewards', action='store_true',
+                   help='skip the reward-head section (predicted vs real step reward, rodyn_ros.eval.rewards)')
     p.add_argument('--no-progress', action='store_true')
     return p
 
@@ -302,8 +304,14 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     png, gif = save_visuals(report, out)
     table = markdown(report)
-    (out / 'table.md').write_text(table + '\n')
     payload = {k: v for k, v in report.items() if k != 'examples'}
+    if not args.no_rewards:
+        from . import rewards
+        payload['reward'] = rewards.evaluate_rewards(models['RoDyn'], args.data, args.split, args.horizon,
+                                                     args.max_windows, seed=args.seed, top_k=args.top_k,
+                                                     temperature=args.temperature)
+        table += '\n\n' + rewards.markdown(payload['reward'])
+    (out / 'table.md').write_text(table + '\n')
     payload['checkpoints'] = {'RoDyn': args.checkpoint, **dict(s.split('=', 1) for s in args.ablation)}
     (out / 'results.json').write_text(json.dumps(payload, indent=2))
     print(table)
