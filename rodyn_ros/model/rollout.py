@@ -63,7 +63,7 @@ class RolloutSession:
 
     def __init__(self, model: torch.nn.Module, context: dict[str, torch.Tensor], n_samples: int = 1,
                  temperature: float = 1.0, top_k: int | None = None, seed: int | None = 0,
-                 cache_mode: CacheMode = 'persistent'):
+                 cache_mode: CacheMode = 'persistent', compiled: bool | None = None):
         cfg = model.transformer.cfg
         if cache_mode not in CACHE_MODES:
             raise ValueError(f'cache_mode {cache_mode!r} is not one of {CACHE_MODES}')
@@ -78,6 +78,12 @@ class RolloutSession:
         self.model, self.cfg = model, cfg
         self.batch, self.samples = context['rgb'].shape[0], n_samples
         self.temperature, self.top_k, self.cache_mode = temperature, top_k, cache_mode
+        # The single-token steps: eager `WorldTransformer.step`, or the compiled fixed-shape step
+        # (`fast_decode`): compiled=None follows `fast_decode.enable(model)`, True / False force it.
+        from . import fast_decode
+        dec = fast_decode.decoder_of(model) if compiled is None else (
+            fast_decode.get_decoder(model) if compiled else None)
+        self.decoder = dec if cache_mode != 'none' else None
         self.device = next(model.parameters()).device
         self.generator = torch.Generator(device='cpu').manual_seed(seed) if seed is not None else None
         self.frames_done = 0       # imagined frames since start (all windows)
@@ -187,7 +193,7 @@ class RolloutSession:
         tr, cfg = self.model.transformer, self.cfg
         s = tr.transition(action, self.next_mask if cfg.mask_guidance else None)
         chunk = s if self.pending is None else torch.cat([self.pending, s], dim=1)
-        h = self._feed(chunk)
+        h = self._feed(chunk, incremental=True)
         reward = tr.predict_reward(h)
         if self.cache_mode == 'reprefill' and self.window_frames > 0:
             self.cache.reset()
@@ -200,15 +206,18 @@ class RolloutSession:
             ids = self._sample(logits)
             ids_all[:, j] = ids
             if j < cfg.dynamics_tokens - 1:
-                h = self._feed(tr.embed_dynamics(ids[:, None], j))
+                h = self._feed(tr.embed_dynamics(ids[:, None], j), incremental=True)
         self.pending = tr.embed_dynamics(ids_all[:, -1:], cfg.dynamics_tokens - 1)
         return ids_all, reward
 
-    def _feed(self, x: torch.Tensor) -> torch.Tensor:
-        """Feed embedded tokens; returns the hidden state of the last one."""
+    def _feed(self, x: torch.Tensor, incremental: bool = False) -> torch.Tensor:
+        """Feed embedded tokens; returns the hidden state of the last one. `incremental`: one or two tokens
+        after the cached prefix (the compiled step takes those when the session has one; prefills stay eager)."""
         self.seq.append(x)
         if self.cache_mode == 'none':
             return self.model.transformer.hidden(torch.cat(self.seq, 1))[:, -1]
+        if incremental and self.decoder is not None:
+            return self.decoder(x, self.cache)
         return self.model.transformer.step(x, self.cache)
 
     def _sample(self, logits: torch.Tensor) -> torch.Tensor:
