@@ -303,9 +303,28 @@ def test_evaluate_reports_models_and_baselines(trained, tmp_path):
     assert abs(f['recorded_minus_hold'] - (f['recorded'] - f['hold'])) < 1e-9
     assert set(res['tasks']) == {ds.store.episodes[int(ds[i]['episode'])]['task'] for i in (0, len(ds) - 1)}
     table = (tmp_path / 'table.md').read_text()
-    assert 'RoDyn (best of 2)' in table and 'copy-last-frame' in table and 'FVD: not implemented' in table
+    assert 'RoDyn (best of 2)' in table and 'copy-last-frame' in table and 'FVD: not computed' in table
     assert 'PSNR in object mask' in table and 'Action following' in table
     assert (tmp_path / 'grid.png').is_file() and (tmp_path / 'rollout.gif').is_file()
+
+
+def test_evaluate_computes_fvd_with_i3d_weights_given_by_path(trained, tmp_path):
+    from safetensors.torch import save_file
+
+    from rodyn_ros.eval.fvd import I3D, load_i3d
+    from rodyn_ros.eval.rollouts import evaluate, markdown
+
+    torch.manual_seed(0)
+    path = tmp_path / 'i3d.safetensors'
+    save_file({k: v.contiguous() for k, v in I3D().state_dict().items()}, str(path))
+    root, _ = trained
+    report = evaluate({'RoDyn': load_world_model(root / 'ar' / 'world_model')}, SAMPLE_DATASET, horizon=4,
+                      samples=1, max_windows=3, progress=False, action_following=False, i3d=load_i3d(path),
+                      i3d_size=32)
+    fvd = report['fvd']
+    assert set(fvd) == {'RoDyn', 'copy-last-frame', 'tokenizer reconstruction'}
+    assert all(np.isfinite(v) and v >= -1e-6 for v in fvd.values())
+    assert '| RoDyn | ' in markdown(report) and 'FVD (I3D features' in markdown(report)
 
 
 def test_bundled_default_checkpoint_loads_and_rolls_out():

@@ -9,7 +9,8 @@ the real future (the ceiling the world model can reach), and any ablation checkp
 task when the episodes name their task (evaluate a store of tasks never trained on to get held-out rows).
 Action following: each window is also rolled out with the current pose held and with the recorded motion
 mirrored about it; the predicted robot mask is scored against the real future mask for all three plans.
-LPIPS only with weight files; FVD is not implemented here (it needs an I3D network) and is reported as such.
+LPIPS and FVD only with weight files given by path (`--lpips-*`, `--i3d-weights`); otherwise reported as not
+computed, never estimated.
 Writes results.json, table.md, grid.png and rollout.gif into --out.
 """
 from __future__ import annotations
@@ -85,8 +86,8 @@ def aggregate(per_window: list[list[dict[str, float]]]) -> dict[str, dict[str, f
 @torch.no_grad()
 def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horizon: int = 8, samples: int = 4,
              temperature: float = 1.0, top_k: int | None = None, seed: int = 0, max_windows: int | None = None,
-             stride: int | None = None, lpips_fn=None, progress: bool = True, action_following: bool = True
-             ) -> dict[str, Any]:
+             stride: int | None = None, lpips_fn=None, progress: bool = True, action_following: bool = True,
+             i3d=None, i3d_size: int = 224) -> dict[str, Any]:
     """Scores of every model (name -> WorldModel) and of the baselines on the windows of `split`, overall and
     per task (where the episodes name one), plus the action-following check."""
     from tqdm import tqdm
@@ -106,6 +107,7 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
     by_task: dict[str, dict[str, list[list[dict[str, float]]]]] = defaultdict(lambda: defaultdict(list))
     follow: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     latency: dict[str, list[float]] = defaultdict(list)
+    clips: dict[str, list[torch.Tensor]] = defaultdict(list)   # rgb clips for FVD (first sample of each model)
     examples = []
     for n, i in enumerate(tqdm(idx, desc='evaluate', unit='win', disable=not progress)):
         item = ds[i]
@@ -142,6 +144,10 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
                     follow[name][kind].append(float(iou))
         rec = reconstruct_future(first, batch, t0)
         window_scores['tokenizer reconstruction'] = [frame_scores(rec, real, lpips_fn)]
+        if i3d is not None:
+            for name, clip in (('real', real['rgb']), ('copy-last-frame', last['rgb']),
+                               ('tokenizer reconstruction', rec['rgb']), *((k, shown[k]['rgb']) for k in models)):
+                clips[name].append(clip.contiguous())
         for name, sc in window_scores.items():
             scores[name].append(sc)
             by_task[task][name].append(sc)
@@ -161,8 +167,18 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
             'action_following': following,
             'rollout_seconds': {k: {'mean': float(np.mean(v)), 'p95': float(np.percentile(v, 95))}
                                 for k, v in latency.items()},
-            'examples': examples, 'fvd': 'not implemented (needs an I3D network)',
+            'examples': examples, 'fvd': fvd_table(i3d, clips, i3d_size) if i3d is not None else
+            'not computed (needs --i3d-weights, an I3D safetensors file)',
             'lpips': 'computed' if lpips_fn is not None else 'skipped (no weights given)'}
+
+
+def fvd_table(i3d, clips: dict[str, list[torch.Tensor]], size: int = 224) -> dict[str, float]:
+    """FVD of every row's clips against the real future clips (one clip per window; see eval/fvd.py)."""
+    from .fvd import fvd_from_features, i3d_features
+
+    real = i3d_features(i3d, torch.stack(clips['real']), size=size)
+    return {name: fvd_from_features(real, i3d_features(i3d, torch.stack(c), size=size))
+            for name, c in clips.items() if name != 'real'}
 
 
 @torch.no_grad()
@@ -197,9 +213,11 @@ def _rows(results: dict[str, Any], samples: int, cols: list[str], prefix: str = 
 def markdown(report: dict[str, Any]) -> str:
     cols = [c for c in HEAD if any(c in r['mean'] for r in report['results'].values())]
     n = report['samples']
+    fvd = report['fvd']
+    fvd_note = 'see the FVD table' if isinstance(fvd, dict) else fvd
     lines = [f'{report["windows"]} held-out windows, T0 = {report["context_frames"]} context frames, '
              f'{report["horizon"]} imagined frames, N = {n} samples '
-             f'(temperature {report["temperature"]}, top-k {report["top_k"]}). FVD: {report["fvd"]}; '
+             f'(temperature {report["temperature"]}, top-k {report["top_k"]}). FVD: {fvd_note}; '
              f'LPIPS: {report["lpips"]}.', '',
              '| model | ' + ' | '.join(HEAD[c] for c in cols) + ' |', '|' + ' --- |' * (len(cols) + 1)]
     lines += _rows(report['results'], n, cols)
@@ -217,6 +235,9 @@ def markdown(report: dict[str, Any]) -> str:
         for name, f in report['action_following'].items():
             lines.append(f'| {name} | {f["recorded"]:.4f} | {f["hold"]:.4f} | {f["mirrored"]:.4f} | '
                          f'{f["recorded_minus_hold"]:.4f} | {f["recorded_minus_mirrored"]:.4f} |')
+    if isinstance(fvd, dict):
+        lines += ['', f'FVD (I3D features, one clip per window, {report["windows"]} clips; lower is better):', '',
+                  '| model | FVD ↓ |', '| --- | --- |'] + [f'| {k} | {v:.1f} |' for k, v in fvd.items()]
     lines += ['', '| model | rollout time (mean) | p95 |', '| --- | --- | --- |']
     for name, lat in report.get('rollout_seconds', {}).items():
         lines.append(f'| {name} | {lat["mean"] * 1000:.0f} ms | {lat["p95"] * 1000:.0f} ms |')
@@ -267,6 +288,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--max-windows', type=int, help='evaluate at most this many windows (evenly spread)')
     p.add_argument('--lpips-vgg')
     p.add_argument('--lpips-lin')
+    p.add_argument('--i3d-weights', help='I3D weights (.safetensors) for FVD; without them FVD is not computed')
     p.add_argument('--device', default='auto')
     p.add_argument('--out', required=True, help='folder for results.json, table.md, grid.png, rollout.gif')
     p.add_argument('--no-action-following', action='store_true',
@@ -293,13 +315,21 @@ def run(args: argparse.Namespace) -> int:
     except CheckpointError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2
+    i3d = None
+    if args.i3d_weights:
+        from .fvd import load_i3d
+        try:
+            i3d = load_i3d(args.i3d_weights, d.device)
+        except CheckpointError as exc:
+            print(f'error: {exc}', file=sys.stderr)
+            return 2
     lpips_fn = None
     if args.lpips_vgg and args.lpips_lin:
         from .lpips import LPIPS
         lpips_fn = LPIPS(args.lpips_vgg, args.lpips_lin)
     report = evaluate(models, args.data, args.split, args.horizon, args.samples, args.temperature, args.top_k,
                       args.seed, args.max_windows, lpips_fn=lpips_fn, progress=not args.no_progress,
-                      action_following=not args.no_action_following)
+                      action_following=not args.no_action_following, i3d=i3d)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     png, gif = save_visuals(report, out)
