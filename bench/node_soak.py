@@ -5,8 +5,10 @@
 The predictor runs as its own process (as with `ros2 run`); this process publishes the inputs (a rendered
 synthetic scene, see rodyn_ros/data/synthetic_bag.py) and listens to /rodyn/rollout_info. Reported:
 end-to-end latency (receipt of a rollout here minus the capture stamp of the newest frame it used) p50 / p95,
-inference latency inside the node, rollouts per second, and the predictor's resident memory over time
-(growth after a warm-up minute).
+inference latency inside the node, rollouts per second, the predictor's resident memory over time
+(growth after a warm-up minute), and the share of imagined frames (/rodyn/.../image) whose stamp is still in
+the future when they arrive here (a prediction, not a replay). --compiled starts the predictor with
+compiled_decode:=true (its warm-up is waited for before the clock starts).
 """
 from __future__ import annotations
 
@@ -41,6 +43,8 @@ def main() -> None:
     p.add_argument('--seconds', type=float, default=180.0)
     p.add_argument('--checkpoint', default='')
     p.add_argument('--samples', type=int, default=1)
+    p.add_argument('--compiled', action='store_true', help='predictor with compiled_decode:=true')
+    p.add_argument('--torch-threads', type=int, default=None, help='predictor torch_threads (default: its own)')
     args = p.parse_args()
 
     import rclpy
@@ -62,6 +66,10 @@ def main() -> None:
            'rate_hz:=2.0', '-p', f'samples:={args.samples}']
     if args.checkpoint:
         cmd += ['-p', f'checkpoint:={args.checkpoint}']
+    if args.compiled:
+        cmd += ['-p', 'compiled_decode:=true']
+    if args.torch_threads is not None:
+        cmd += ['-p', f'torch_threads:={args.torch_threads}']
     pred = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=domain)
@@ -74,6 +82,10 @@ def main() -> None:
             'joints': node.create_publisher(JointState, C.JOINT_STATE_TOPIC, qos)}
     plan_pub = node.create_publisher(Float32MultiArray, C.ACTION_PLAN_TOPIC, 10)
     e2e, infer, received = [], [], []
+    ahead = []   # per imagined frame received: its stamp minus the receipt time (s); > 0 = still in the future
+
+    def on_image(msg):
+        ahead.append((msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec - time.time_ns()) / 1e9)
 
     def on_info(msg):
         info = json.loads(msg.data)
@@ -83,6 +95,9 @@ def main() -> None:
 
     node.create_subscription(String, C.ROLLOUT_INFO_TOPIC, on_info, QoSProfile(depth=50,
                                                                                 reliability=ReliabilityPolicy.RELIABLE))
+    from rodyn_ros.serving.params import OUTPUT_PREFIX, output_topics
+    node.create_subscription(Image, output_topics(OUTPUT_PREFIX)['image'], on_image,
+                             QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE))
     exe = SingleThreadedExecutor(context=ctx)
     exe.add_node(node)
     stop = threading.Event()
@@ -102,7 +117,7 @@ def main() -> None:
         frames.append(scene.render(pos[0], float(grip[0])))
     print(f'predictor pid {pred.pid}; publishing 30 Hz 640x480 rgb8 + 16UC1, 100 Hz pose/joints, 10 Hz plans '
           f'for {args.seconds:.0f} s', flush=True)
-    time.sleep(5)
+    time.sleep(60 if args.compiled else 5)   # node start (+ the compile warm-up)
     start = time.monotonic()
     memory = []
     k = 0
@@ -150,6 +165,10 @@ def main() -> None:
         print(f'end-to-end latency: p50 {np.percentile(e2e, 50) * 1e3:.0f} ms, p95 {np.percentile(e2e, 95) * 1e3:.0f} '
               f'ms; inference in the node: p50 {np.percentile(infer, 50) * 1e3:.0f} ms, p95 '
               f'{np.percentile(infer, 95) * 1e3:.0f} ms')
+    if ahead:
+        a = np.array(ahead)
+        print(f'imagined frames received: {len(a)}; still in the future on receipt: {np.mean(a > 0) * 100:.1f}% '
+              f'(stamp - receipt: p50 {np.median(a) * 1e3:+.0f} ms, max {a.max() * 1e3:+.0f} ms)')
     warm = min(60.0, memory[-1][0] / 2) if memory else 0.0
     after = [m for t, m in memory if t >= warm]
     print('predictor RSS (MB) every 10 s: ' + ' '.join(f'{m:.0f}' for _, m in memory))

@@ -1,6 +1,12 @@
 """Benchmark: world-model rollout latency and the two speed-ups the design relies on, measured side by side.
 
     .venv/bin/python bench/rollout.py [--checkpoint runs/ar/world_model] [--repeats 10] [--device cpu|cuda]
+    .venv/bin/python bench/rollout.py --checkpoint models/default/world_model --compiled both --threads 2
+
+--compiled both: eager vs the compiled fixed-shape decode step (rodyn_ros.model.fast_decode), batch 1 and 4
+samples, interleaved repeat by repeat in this one process (ratios are what to compare on a loaded machine);
+the compile (warm-up) time is printed. --compiled on / off: only that step. --skip-variants: no cache /
+fusion variant rows (the quick latency run).
 
 1. persistent KV cache vs re-prefilling the whole prefix for every new frame (iVideoGPT) vs no cache at all;
 2. RD tokens (one fused grid per frame) vs naive concat (a grid per modality: 3x the tokens);
@@ -11,8 +17,10 @@ weights); with it, the trained model is timed and the variants are derived from 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -24,10 +32,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import setup, timings  # noqa: E402
 
 from rodyn_ros.config import load_config  # noqa: E402
+from rodyn_ros.model import fast_decode  # noqa: E402
 from rodyn_ros.model.checkpoint_kinds import load_world_model  # noqa: E402
 from rodyn_ros.model.tokenizer import Tokenizer, count_parameters  # noqa: E402
 from rodyn_ros.model.transformer import WorldTransformer  # noqa: E402
-from rodyn_ros.model.world_model import WorldModel  # noqa: E402
+from rodyn_ros.model.world_model import RolloutSession, WorldModel  # noqa: E402
 from rodyn_ros.paths import config_path  # noqa: E402
 from rodyn_ros.train.ar import ARRunConfig  # noqa: E402
 from rodyn_ros.train.reconstruction import TokenizerRunConfig  # noqa: E402
@@ -62,6 +71,49 @@ def time_rollout(wm: WorldModel, mode: str, repeats: int, samples: int = 1, hori
                                          cache_mode=mode), device, repeats)
 
 
+def interleaved(fns: dict[str, object], device, repeats: int) -> dict[str, list[float]]:
+    """Seconds per call of each fn(i), the variants alternating call by call after one warm-up each."""
+    for fn in fns.values():
+        fn(-1)
+    out: dict[str, list[float]] = {k: [] for k in fns}
+    for i in range(repeats):
+        for k, fn in fns.items():
+            if device.type == 'cuda':
+                torch.cuda.synchronize()
+            t = time.perf_counter()
+            fn(i)
+            if device.type == 'cuda':
+                torch.cuda.synchronize()
+            out[k].append(time.perf_counter() - t)
+    return out
+
+
+def compare_compiled(wm: WorldModel, which: str, repeats: int, horizon: int = 8) -> None:
+    device = next(wm.parameters()).device
+    ctx, plan = inputs(wm.tokenizer.cfg.resolution, horizon, device)
+    modes = {'off': [False], 'on': [True], 'both': [False, True]}[which]
+    for samples in (1, 4):
+        if True in modes:
+            t = time.perf_counter()
+            fast_decode.warm_up(wm, samples)
+            dec = fast_decode.get_decoder(wm)
+            print(f'  compile / warm-up for {samples} sample(s): {time.perf_counter() - t:.1f} s'
+                  + (f' -- FAILED, eager fallback: {dec.failed}' if dec.failed else ''))
+
+        def one(compiled, samples=samples):
+            def fn(r):   # WorldModel.rollout with the decode step chosen per session
+                return RolloutSession(wm, ctx, samples, 1.0, 100, max(r, 0), 'persistent', compiled).step(plan)
+            return fn
+        fns = {('compiled' if c else 'eager'): one(c) for c in modes}
+        res = interleaved(fns, device, repeats)
+        for k, ts in res.items():
+            print(f'  {horizon}-frame rollout, {samples} sample(s), {k:8s}: {fmt(ts)}')
+        if len(res) == 2:
+            e, c = statistics.median(res['eager']), statistics.median(res['compiled'])
+            same = torch.equal(fns['eager'](0).tokens, fns['compiled'](0).tokens)
+            print(f'  {samples} sample(s): compiled speed-up {e / c:.2f}x (p50), tokens identical (seed 0): {same}')
+
+
 def fmt(ts: list[float]) -> str:
     return f'p50 {statistics.median(ts) * 1e3:7.1f} ms  p95 {np.percentile(ts, 95) * 1e3:7.1f} ms'
 
@@ -72,12 +124,22 @@ def main() -> None:
     p.add_argument('--repeats', type=int, default=10)
     p.add_argument('--device', default='cuda' if torch.cuda.is_available() else 'cpu')
     p.add_argument('--threads', type=int, default=0)
+    p.add_argument('--compiled', choices=('off', 'on', 'both'), default=None,
+                   help='eager vs compiled decode step at batch 1 and 4 samples (interleaved)')
+    p.add_argument('--skip-variants', action='store_true', help='skip the cache-mode and fusion rows')
     args = p.parse_args()
     device = setup(args.device, args.threads)
     default = load_world_model(args.checkpoint, device) if args.checkpoint else build('rd', device=device)
     print(f'default model: tokenizer {count_parameters(default.tokenizer) / 1e6:.2f}M, transformer '
           f'{count_parameters(default.transformer) / 1e6:.2f}M params; tokens per frame: context '
           f'{default.tokenizer.cfg.context_tokens}, future {default.tokenizer.cfg.dynamics_tokens}')
+    print(f'load: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} {os.getloadavg()[2]:.2f} (1/5/15 min)')
+    if args.compiled:
+        with torch.inference_mode():
+            compare_compiled(default, args.compiled, args.repeats)
+        print(f'load after: {os.getloadavg()[0]:.2f}')
+    if args.skip_variants:
+        return
     with torch.inference_mode():
         res = {m: time_rollout(default, m, args.repeats if m != 'none' else max(2, args.repeats // 4))
                for m in ('persistent', 'reprefill', 'none')}

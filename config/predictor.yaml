@@ -32,6 +32,10 @@
     device: cpu                       # cpu | cuda
     torch_threads: 1                  # intra-op threads of the model (0 = torch default); 1 leaves a core to the
                                       # callbacks on small CPUs (measured 2.3x faster in the node on 2 cores)
+    compiled_decode: false            # torch.compile the one-token decode step at start-up (warm-up 15-45 s on
+                                      # the 2-core CPU, needs a C++ compiler; eager fallback, logged, if it fails).
+                                      # ~1.3-1.5x faster rollouts; logits differ from eager by float rounding
+                                      # (~1e-6), so a sampled token may rarely differ (docs/node.md, speed)
     resolution: 64                    # must equal the checkpoint's; checked at start-up (8 .. 1024)
     action_space: ee_pose_gripper     # x y z qx qy qz qw gripper; checked against the checkpoint
     horizon: 8                        # imagined future frames per rollout: 1 .. the checkpoint's max_future_frames

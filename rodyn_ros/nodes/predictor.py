@@ -85,6 +85,8 @@ class PredictorNode(Node):
                                                'mask')}
         self.latency = Latency()
         self.rollouts = 0
+        self.frames_published = 0   # imagined frames published, and how many were stamped after the clock then
+        self.frames_ahead = 0
         self.intrinsics: dict[tuple[int, int], Any] = {}
         self.src_size: tuple[int, int] | None = None
         self.plan: TimedPlan | None = None
@@ -141,8 +143,15 @@ class PredictorNode(Node):
         self.core = PredictorCore(model, masks, p.horizon, p.samples, p.temperature, p.top_k or None, p.seed,
                                   frame_dt_s=compat.frame_dt_s(facts))
         res = facts.resolution
+        decode = 'eager decode'
+        if p.compiled_decode:
+            from ..model import fast_decode
+            secs = fast_decode.warm_up(model, p.samples)   # compile now, not in the first request
+            dec = fast_decode.get_decoder(model)
+            decode = (f'compiled decode step ({secs:.1f} s warm-up)' if dec.failed is None
+                      else f'eager decode (compile failed: {dec.failed[:200]})')
         return (f'{ckpt} ({res}x{res}, {self.core.context_frames} context frames at '
-                f'{1 / self.core.dt_s:g} Hz)')
+                f'{1 / self.core.dt_s:g} Hz, {decode})')
 
     # -- input callbacks (light: decode, synchronize, remember) --------------------------------------------
     def _warn(self, key: str, text: str) -> None:
@@ -315,6 +324,9 @@ class PredictorNode(Node):
         self.pub_rollout.publish(String(data=json.dumps(info)))
         intr = self.intrinsics.get(req.context[-1].src_size)
         small = intr.center_crop_resize(*self.size) if intr is not None else None   # same for every step
+        now = self._now_ns()
+        self.frames_published += pred.rgb.shape[0] * len(pred.stamps)
+        self.frames_ahead += pred.rgb.shape[0] * sum(st > now for st in pred.stamps)
         for s in range(pred.rgb.shape[0]):
             for j, stamp in enumerate(pred.stamps):
                 h = header(stamp)
@@ -336,9 +348,13 @@ class PredictorNode(Node):
             camera_info_topic=self.topics['camera_info'], recent_bad=self.recent_bad.counts(),
             window_s=self.p.health_window_s, failures=self.failures,
             error_after_failures=self.p.error_after_failures))
+        values = dict(health.values)
+        if self.frames_published:   # imagined frames stamped later than the node clock when published
+            values['frames in the future at publish'] = (
+                f'{100.0 * self.frames_ahead / self.frames_published:.1f}% of {self.frames_published}')
         status = DiagnosticStatus(level=bytes([int(health.level)]), name='rodyn_predictor', message=health.message,
                                   hardware_id='rodyn',
-                                  values=[KeyValue(key=k, value=v) for k, v in health.values.items()])
+                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(arr)
