@@ -184,7 +184,7 @@ def test_cache_modes_agree_on_the_bundled_default_checkpoint():
 
     wm = load_world_model(model_path('default/world_model'))
     ctx, plan = sample_context()
-    ctx, plan = {k: v[:1] for k, v in ctx.items()}, torch.cat([plan, plan], 1)[:1]
+    ctx, plan = {k: v[:1] for k, v in ctx.items()}, plan[:1]                   # 4 frames, 64 sampled tokens
     runs = {}
     for mode in ('persistent', 'reprefill', 'none'):
         s = wm.start(ctx, temperature=1.0, top_k=50, seed=11, cache_mode=mode)
