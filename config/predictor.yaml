@@ -32,6 +32,10 @@
     device: cpu                       # cpu | cuda
     torch_threads: 1                  # intra-op threads of the model (0 = torch default); 1 leaves a core to the
                                       # callbacks on small CPUs (measured 2.3x faster in the node on 2 cores)
+    decode_on_demand: false           # keep raw colour / depth Images (header checked on receipt) and decode only
+                                      # the T0 frames a request uses, in the worker, not every frame in the
+                                      # callbacks; range / validity warnings then come only for frames used.
+                                      # CompressedImage inputs are always decoded on receipt
     compiled_decode: false            # torch.compile the one-token decode step at start-up (warm-up 15-45 s on
                                       # the 2-core CPU, needs a C++ compiler; eager fallback, logged, if it fails).
                                       # ~1.3-1.5x faster rollouts; logits differ from eager by float rounding

@@ -35,6 +35,7 @@ from msg_adapters import (
     numpy_to_image,
     stamp_to_ns,
 )
+from msg_adapters.image import COLOR_ENCODINGS, DEPTH_ENCODINGS, check_image
 
 from ..data.decode import decode_color, decode_depth, decode_mask
 from ..model.checkpoint import CheckpointError
@@ -165,10 +166,37 @@ class PredictorNode(Node):
     def _now_ns(self) -> int:
         return self.get_clock().now().nanoseconds
 
+    def _lazy(self, msg, encodings: tuple[str, ...]) -> tuple[int, int] | None:
+        """decode_on_demand: the source size of a raw Image after a header-only check (pixels untouched),
+        or None to decode now (compressed images, or the option off). Raises MessageFormatError."""
+        if not self.p.decode_on_demand or not hasattr(msg, 'encoding'):
+            return None
+        _, height, width, _ = check_image(msg)
+        if str(msg.encoding) not in encodings:
+            raise MessageFormatError('encoding', f'{msg.encoding!r} is not one of {", ".join(encodings)}')
+        return width, height
+
+    def _decode_raw(self, raw) -> tuple[np.ndarray, np.ndarray]:
+        """The colour and depth of an observation kept raw (decode_on_demand), decoded in the worker."""
+        color_msg, depth_msg = raw
+        try:
+            rgb, _ = decode_color(color_msg, self.size) if color_msg is not None else (None, None)
+        except MessageFormatError as exc:
+            self._warn('color: bad message', f'colour frame skipped: {exc}')
+            raise
+        try:
+            depth = self._clean_depth(decode_depth(depth_msg, self.size, self.p.depth_scale_m)[0]) \
+                if depth_msg is not None else None
+        except MessageFormatError as exc:
+            self._warn('depth: bad message', f'depth frame skipped: {exc}')
+            raise
+        return rgb, depth
+
     def on_color(self, msg) -> None:
         self.rates['color'].tick()
         try:
-            rgb, src = decode_color(msg, self.size)
+            src = self._lazy(msg, COLOR_ENCODINGS)
+            rgb, src = (None, src) if src is not None else decode_color(msg, self.size)
         except MessageFormatError as exc:
             return self._warn('color: bad message', f'colour frame skipped: {exc}')
         if self.src_size is not None and src != self.src_size:
@@ -177,14 +205,20 @@ class PredictorNode(Node):
             self.sync.reset()
         self.src_size = src
         stamp = stamp_to_ns(msg.header.stamp)
-        self._add('color', stamp, (rgb, src, msg.header.frame_id))
+        self._add('color', stamp, (rgb, src, msg.header.frame_id, msg if rgb is None else None))
 
     def on_depth(self, msg) -> None:
         self.rates['depth'].tick()
         try:
+            src = self._lazy(msg, DEPTH_ENCODINGS)
+            if src is not None:   # decoded (and checked for range / validity) when a request uses it
+                return self._add('depth', stamp_to_ns(msg.header.stamp), (None, src, msg))
             depth, src = decode_depth(msg, self.size, self.p.depth_scale_m)
         except MessageFormatError as exc:
             return self._warn('depth: bad message', f'depth frame skipped: {exc}')
+        self._add('depth', stamp_to_ns(msg.header.stamp), (self._clean_depth(depth), src, None))
+
+    def _clean_depth(self, depth: np.ndarray) -> np.ndarray:
         depth, n_out = clean_depth(depth, self.limits)
         if n_out:
             self._warn(f'depth: pixels outside [0, {self.limits.max_depth_m:g}] m (made invalid)',
@@ -192,7 +226,7 @@ class PredictorNode(Node):
                        'made invalid')
         if not np.isfinite(depth).any():
             self._warn('depth: all invalid', 'depth frame has no valid pixel (NaN / 0 everywhere)')
-        self._add('depth', stamp_to_ns(msg.header.stamp), (depth, src))
+        return depth
 
     def on_mask(self, msg) -> None:
         self.rates['mask'].tick()
@@ -262,12 +296,13 @@ class PredictorNode(Node):
         if stream != 'gripper' and self._future(stream, stamp):   # the gripper is checked before last_gripper
             return
         for s in self.sync.add(stream, stamp, value):
-            (rgb, src, frame_id), (depth, dsrc) = s.values['color'], s.values['depth']
+            (rgb, src, frame_id, raw_c), (depth, dsrc, raw_d) = s.values['color'], s.values['depth']
             if dsrc != src:
                 self._warn('depth: not aligned', f'depth {dsrc} is not aligned to colour {src}: frame skipped')
                 continue
+            raw = (raw_c, raw_d) if raw_c is not None or raw_d is not None else None
             obs = Observation(s.stamp, rgb, depth, s.values['ee_pose'], float(s.values['gripper']),
-                              s.values.get('mask'), src, frame_id)
+                              s.values.get('mask'), src, frame_id, raw)
             with self.lock:
                 if not self.history.add(obs):
                     self._warn('clock jumped back', 'input stamps jumped back: history reset')
@@ -296,6 +331,12 @@ class PredictorNode(Node):
                 continue
             if not self.gate.still_fresh(req, self._now_ns()):
                 self.dropped[TOO_OLD] += 1
+                continue
+            try:
+                for o in req.context:    # decode_on_demand: only the frames this request uses, once each
+                    o.decode(self._decode_raw)
+            except MessageFormatError:
+                self.dropped['bad context frame'] += 1
                 continue
             try:
                 pred = self.core.predict(req.context, req.plan)

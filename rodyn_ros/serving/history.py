@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -12,17 +14,30 @@ from ..conventions import NS
 @dataclass
 class Observation:
     stamp: int                    # ns
-    rgb: np.ndarray               # (h, w, 3) uint8 at the model resolution
-    depth: np.ndarray             # (h, w) float32 metres, NaN invalid
+    rgb: np.ndarray | None        # (h, w, 3) uint8 at the model resolution (None: not decoded yet, see raw)
+    depth: np.ndarray | None      # (h, w) float32 metres, NaN invalid (None: not decoded yet)
     ee_pose: np.ndarray           # (7,) x y z qx qy qz qw
     gripper: float
     mask: np.ndarray | None = None  # (h, w) uint8 {0, 1}, None when no mask is known
     src_size: tuple[int, int] = (0, 0)
     frame_id: str = ''
+    raw: Any = None               # the undecoded (colour, depth) messages when decoding on demand, else None
+
+    @property
+    def decoded(self) -> bool:
+        return self.raw is None
+
+    def decode(self, fn: Callable[[Any], tuple[np.ndarray, np.ndarray]]) -> None:
+        """Decode on demand, once: fn(raw) -> (rgb, depth); the raw messages are then dropped. An exception
+        from fn propagates and leaves the observation undecoded."""
+        if self.raw is not None:
+            self.rgb, self.depth = fn(self.raw)
+            self.raw = None
 
 
 class ContextHistory:
-    """Keeps `keep_s` seconds of observations; a stamp jumping back by more than `jump_s` clears it."""
+    """Keeps `keep_s` seconds of observations; a stamp jumping back by more than `jump_s` clears it.
+    Observations may hold raw messages (`Observation.raw`) that are decoded only when a request picks them."""
 
     def __init__(self, keep_s: float = 2.0, jump_s: float = 0.5, maxlen: int = 256):
         self.keep_ns, self.jump_ns = int(keep_s * NS), int(jump_s * NS)

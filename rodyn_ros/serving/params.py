@@ -142,6 +142,8 @@ class PredictorParams:
                                     'nearer (something in front of the arm); 0 = off', range=(0.0, 10.0))
     device: str = param('cpu', 'cpu | cuda', choices=('cpu', 'cuda'))
     torch_threads: int = param(1, 'intra-op threads of the model, 0 = torch default', range=(0, 256))
+    decode_on_demand: bool = param(False, 'keep raw colour / depth Images in the history (header checked in the '
+                                   'callback) and decode only the frames a request uses, in the worker')
     compiled_decode: bool = param(False, 'compile the single-token decode step at start (rodyn_ros.model.'
                                   'fast_decode: ~1.3-1.5x faster rollouts, 15-45 s of compile at start, needs a '
                                   'C++ compiler; falls back to eager if compiling fails)')

@@ -1,0 +1,47 @@
+"""The predictor node with the issue-13 speed options on: decode_on_demand (raw Images kept in the history,
+only the frames a request uses decoded, in the worker) and compiled_decode (the compiled decode step, warmed
+up at start). Reuses test_nodes' end-to-end checks with those parameters added. Cost: ~1 min (the compile of
+the tiny model's decode step at node start is most of it)."""
+from __future__ import annotations
+
+import pytest
+import test_nodes as T
+
+
+@pytest.fixture(scope='module')
+def tiny(tmp_path_factory):
+    return T.write_tiny_checkpoints(tmp_path_factory.mktemp('models'))
+
+
+def with_params(monkeypatch, *params: str) -> None:
+    orig = T.predictor_args
+    extra = [x for p in params for x in ('-p', p)]
+    monkeypatch.setattr(T, 'predictor_args', lambda wm, mask, *more: orig(wm, mask, *extra, *more))
+
+
+def test_published_values_equal_an_in_process_prediction_decoding_on_demand(tiny, monkeypatch):
+    """Same values as the decode-every-frame node: the lazily decoded context is the same context."""
+    with_params(monkeypatch, 'decode_on_demand:=true')
+    T.test_published_values_equal_an_in_process_prediction(tiny)
+
+
+def test_bad_inputs_are_reported_decoding_on_demand(tiny, monkeypatch):
+    with_params(monkeypatch, 'decode_on_demand:=true')
+    T.test_bad_inputs_are_reported_and_never_crash(tiny)
+
+
+def test_compiled_decode_warms_up_at_start_and_publishes(tiny):
+    """compiled_decode:=true: the step compiles in start-up (the ready line says so), then rollouts flow."""
+    import time
+
+    domain = T.next_domain()
+    col = T.Collector(domain)
+    pred = T.spawn(T.predictor_args(*tiny, '-p', 'compiled_decode:=true', '-p', 'mask_source:=none'), domain)
+    try:
+        assert col.wait(lambda: bool(col.diagnostics()), 180), T.stop(pred)[1][-3000:]
+    finally:
+        time.sleep(0.5)
+        code, out = T.stop(pred)
+        col.close()
+    assert code == 0 and 'Traceback' not in out, out[-3000:]
+    assert 'compiled decode step' in out, out[-3000:]
