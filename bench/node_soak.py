@@ -8,7 +8,8 @@ end-to-end latency (receipt of a rollout here minus the capture stamp of the new
 inference latency inside the node, rollouts per second, the predictor's resident memory over time
 (growth after a warm-up minute), and the share of imagined frames (/rodyn/.../image) whose stamp is still in
 the future when they arrive here (a prediction, not a replay). --compiled starts the predictor with
-compiled_decode:=true (its warm-up is waited for before the clock starts).
+compiled_decode:=true (its warm-up is waited for before the clock starts), --decode-on-demand with
+decode_on_demand:=true.
 """
 from __future__ import annotations
 
@@ -44,6 +45,7 @@ def main() -> None:
     p.add_argument('--checkpoint', default='')
     p.add_argument('--samples', type=int, default=1)
     p.add_argument('--compiled', action='store_true', help='predictor with compiled_decode:=true')
+    p.add_argument('--decode-on-demand', action='store_true', help='predictor with decode_on_demand:=true')
     p.add_argument('--torch-threads', type=int, default=None, help='predictor torch_threads (default: its own)')
     args = p.parse_args()
 
@@ -68,6 +70,8 @@ def main() -> None:
         cmd += ['-p', f'checkpoint:={args.checkpoint}']
     if args.compiled:
         cmd += ['-p', 'compiled_decode:=true']
+    if args.decode_on_demand:
+        cmd += ['-p', 'decode_on_demand:=true']
     if args.torch_threads is not None:
         cmd += ['-p', f'torch_threads:={args.torch_threads}']
     pred = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

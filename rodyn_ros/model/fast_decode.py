@@ -99,7 +99,8 @@ class FastDecoder:
             try:
                 for j in range(n):
                     pos = torch.tensor(cache.length, dtype=torch.long, device=x.device)
-                    h = self._fn(tr, x[:, j:j + 1].contiguous(), pos, cache.k, cache.v)   # one stride: one graph
+                    xj = x if n == 1 else x[:, j:j + 1].clone(memory_format=torch.contiguous_format)
+                    h = self._fn(tr, xj, pos, cache.k, cache.v)   # (B, 1, C) with one stride: one graph
                     cache.length += 1
                 self.calls += 1
                 return h
@@ -167,7 +168,7 @@ def warm_up(model, samples: int = 1, batch: int = 1) -> float:
            'robot_mask_valid': torch.ones(batch, cfg.context_frames, dtype=torch.bool, device=device),
            'ee_pose': torch.zeros(batch, cfg.context_frames, 7, device=device),
            'gripper': torch.zeros(batch, cfg.context_frames, device=device)}
-    plan = torch.zeros(batch, 1, cfg.action_dim, device=device)
+    plan = torch.zeros(batch, 2, cfg.action_dim, device=device)   # 2 frames: the second opens with a 2-token chunk
     t = time.perf_counter()
     with torch.no_grad():
         wm.start(ctx, n_samples=samples, seed=0).step(plan)
