@@ -66,7 +66,7 @@ def evaluate_rewards(model: WorldModel, data: DataSpec, split: str = 'val', hori
                      temperature: float = 1.0, top_k: int | None = None, seed: int = 0,
                      batch: int = 16) -> dict[str, Any]:
     """Predicted vs real step rewards on the held-out windows (module docstring)."""
-    from ..train.ar import _encode, batch_from  # the same token inputs train-ar computes
+    from ..model.token_windows import batch_from, encode_windows  # the token inputs train-ar computes
 
     reason = not_available(model, data)
     if reason is not None:
@@ -83,7 +83,7 @@ def evaluate_rewards(model: WorldModel, data: DataSpec, split: str = 'val', hori
     windows = _Windows(ds, idx)
     tasks = [str(ds.store.episodes[int(ds.windows[i].episode)].get('task', 'all')) for i in idx]
     device = next(model.parameters()).device
-    arrays = _encode(model.tokenizer, windows, tr.cfg.mask_size, batch, device, False, 'rewards')
+    arrays = encode_windows(model.tokenizer, windows, tr.cfg.mask_size, batch, device, False, 'rewards')
     real = arrays['rewards'][:, t0 - 1:]                                   # (W, K): transitions T0-1 .. T0+K-2
     forced = []
     for start in range(0, len(idx), batch):

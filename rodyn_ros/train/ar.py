@@ -18,17 +18,16 @@ from typing import Any
 import numpy as np
 import torch
 from torch.nn.parallel import DistributedDataParallel as DDP
-from tqdm import tqdm
 
 from ..config import ConfigError, from_dict, to_dict
 from ..data.clip_dataset import ClipDataset
 from ..model import checkpoint as ckpt
 from ..model.checkpoint_kinds import WORLD_MODEL as KIND
 from ..model.checkpoint_kinds import load_tokenizer, save_world_model, state_tensors, world_model_config
+from ..model.token_windows import WINDOW_KEYS, batch_from, encode_windows
 from ..model.tokenizer import Tokenizer, count_parameters
 from ..model.transformer import TransformerConfig, WorldTransformer
-from ..model.world_model import pooled_mask
-from ..runtime import autocast, collate, setup_distributed, to_device
+from ..runtime import autocast, setup_distributed
 from . import engine
 
 CACHE_VERSION = 1
@@ -63,7 +62,6 @@ class ARRunConfig:
 
 
 # -- token cache -------------------------------------------------------------------------------------------
-CACHE_KEYS = ['rgb', 'depth', 'robot_mask', 'robot_mask_valid', 'ee_pose', 'gripper', 'action']
 
 
 def token_cache(tok: Tokenizer, tok_sha: str, data: str | Path, split: str, tc: ARTrainConfig, mask_size: int,
@@ -77,57 +75,16 @@ def token_cache(tok: Tokenizer, tok_sha: str, data: str | Path, split: str, tc: 
         with np.load(path, allow_pickle=False) as z:
             if str(z['key']) == repr(key):
                 return {k: z[k] for k in z.files if k != 'key'}
-    ds = ClipDataset(data, tc.context_frames, tc.future_frames, split, tc.val_fraction, tc.seed, keys=CACHE_KEYS)
+    ds = ClipDataset(data, tc.context_frames, tc.future_frames, split, tc.val_fraction, tc.seed, keys=WINDOW_KEYS)
     if 'reward' in ds.store.keys:
         ds = ClipDataset(data, tc.context_frames, tc.future_frames, split, tc.val_fraction, tc.seed,
-                         keys=[*CACHE_KEYS, 'reward'])
-    arrays = _encode(tok, ds, mask_size, tc.encode_batch, device, progress and main, f'tokens ({split})')
+                         keys=[*WINDOW_KEYS, 'reward'])
+    arrays = encode_windows(tok, ds, mask_size, tc.encode_batch, device, progress and main, f'tokens ({split})')
     if main:
         tmp = path.with_name(path.stem + '.tmp.npz')
         np.savez(tmp, key=np.array(repr(key)), **arrays)
         tmp.replace(path)
     return arrays
-
-
-@torch.no_grad()
-def _encode(tok: Tokenizer, ds: ClipDataset, mask_size: int, batch: int, device, progress: bool, desc: str
-            ) -> dict[str, np.ndarray]:
-    t0 = ds.context_frames
-    has_reward = 'reward' in ds.keys
-    out: dict[str, list[np.ndarray]] = {k: [] for k in ('ctx', 'dyn', 'actions', 'masks', 'rewards')}
-    bar = tqdm(total=len(ds), desc=desc, unit='win', disable=not progress)
-    for start in range(0, len(ds), batch):
-        items = [ds[i] for i in range(start, min(start + batch, len(ds)))]
-        b = to_device(collate(items), device)
-        inputs = tok.prepare(b)
-        enc, memory = tok.encode_context({m: v[:, :t0] for m, v in inputs.items()})
-        dyn = tok.encode_dynamics({m: v[:, t0:] for m, v in inputs.items()}, memory)
-        rec = tok.to_physical(tok.decode_dynamics(dyn.z_q, memory))
-        ctx_masks = pooled_mask(b['robot_mask'][:, :t0], b['robot_mask_valid'][:, :t0], mask_size)
-        fut_masks = (pooled_mask(rec['mask'], None, mask_size) if 'mask' in rec else
-                     pooled_mask(b['robot_mask'][:, t0:], b['robot_mask_valid'][:, t0:], mask_size))
-        masks = torch.cat([ctx_masks, fut_masks], 1)[:, :-1]           # m_t of frames 0..T-2
-        out['ctx'].append(enc.ids.cpu().numpy().astype(np.int16))
-        out['dyn'].append(dyn.ids.cpu().numpy().astype(np.int16))
-        out['actions'].append(b['action'][:, :-1].cpu().numpy().astype(np.float32))   # a_t, t = 0..T-2
-        out['masks'].append((masks.cpu().numpy() * 255).round().astype(np.uint8))
-        if has_reward:
-            out['rewards'].append(b['reward'][:, :-1].cpu().numpy().astype(np.float32))
-        bar.update(len(items))
-    bar.close()
-    if not out['ctx']:
-        raise ValueError(f'no windows of {ds.window} frames in the {desc} split')
-    return {k: np.concatenate(v) for k, v in out.items() if v}
-
-
-def batch_from(arrays: dict[str, np.ndarray], idx: np.ndarray, device) -> dict[str, torch.Tensor]:
-    b = {'ctx_ids': torch.from_numpy(arrays['ctx'][idx].astype(np.int64)),
-         'dyn_ids': torch.from_numpy(arrays['dyn'][idx].astype(np.int64)),
-         'actions': torch.from_numpy(arrays['actions'][idx]),
-         'masks': torch.from_numpy(arrays['masks'][idx].astype(np.float32) / 255.0)}
-    if 'rewards' in arrays:
-        b['rewards'] = torch.from_numpy(arrays['rewards'][idx])
-    return to_device(b, device)
 
 
 # -- training ----------------------------------------------------------------------------------------------
