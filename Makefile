@@ -15,13 +15,12 @@ APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
 
 setup: system-deps $(STAMP)
 
-# Outside CI a failed install only warns (the rendering tests then skip); with CI=true it is an error, and
-# pytest, which sees CI=true too, fails the rendering tests instead of skipping them.
+# A failed install only warns: the rendering tests then skip outside CI, and under CI=true (which pytest
+# sees too) they fail instead, so a machine that cannot render still turns CI red -- but one that renders
+# with what it has (e.g. EGL present, only OSMesa missing) does not fail on an apt-get it did not need.
 system-deps:
 	@missing=$$(for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
-	case "$${CI:-}" in true|TRUE|True|1|yes) ci=1;; *) ci=0;; esac; \
-	fail() { if [ $$ci = 1 ]; then echo "error (CI=true): $$1" >&2; exit 1; fi; \
-	  echo "warning: $$1: simulator rendering tests will skip"; }; \
+	fail() { echo "warning: $$1: simulator rendering tests will skip (and fail under CI=true)"; }; \
 	if [ -n "$$missing" ]; then \
 	  if [ "$$(id -u)" = 0 ]; then SUDO=; elif command -v sudo >/dev/null; then SUDO=sudo; else SUDO=none; fi; \
 	  if [ "$$SUDO" = none ]; then \
