@@ -19,16 +19,25 @@ def setup(device: str, threads: int) -> torch.device:
     return dev
 
 
+def interleaved(fns: dict[str, Callable[[int], object]], device: torch.device, repeats: int
+                ) -> dict[str, list[float]]:
+    """Seconds per call of each fn(i), the variants alternating call by call after one warm-up each (so all
+    see the same machine load); CUDA work is waited for."""
+    for fn in fns.values():
+        fn(-1)
+    out: dict[str, list[float]] = {k: [] for k in fns}
+    for i in range(repeats):
+        for k, fn in fns.items():
+            if device.type == 'cuda':
+                torch.cuda.synchronize()
+            t = time.perf_counter()
+            fn(i)
+            if device.type == 'cuda':
+                torch.cuda.synchronize()
+            out[k].append(time.perf_counter() - t)
+    return out
+
+
 def timings(fn: Callable[[int], object], device: torch.device, repeats: int) -> list[float]:
     """Seconds per call of fn(i) over `repeats` calls after one warm-up (CUDA work is waited for)."""
-    fn(-1)
-    out = []
-    for i in range(repeats):
-        if device.type == 'cuda':
-            torch.cuda.synchronize()
-        t = time.perf_counter()
-        fn(i)
-        if device.type == 'cuda':
-            torch.cuda.synchronize()
-        out.append(time.perf_counter() - t)
-    return out
+    return interleaved({'fn': fn}, device, repeats)['fn']

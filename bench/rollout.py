@@ -29,7 +29,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import setup, timings  # noqa: E402
+from common import interleaved, setup, timings  # noqa: E402
 
 from rodyn_ros.config import load_config  # noqa: E402
 from rodyn_ros.model import fast_decode  # noqa: E402
@@ -69,23 +69,6 @@ def time_rollout(wm: WorldModel, mode: str, repeats: int, samples: int = 1, hori
     ctx, plan = inputs(wm.tokenizer.cfg.resolution, horizon, device)
     return timings(lambda r: wm.rollout(ctx, plan, n_samples=samples, top_k=100, seed=max(r, 0),
                                          cache_mode=mode), device, repeats)
-
-
-def interleaved(fns: dict[str, object], device, repeats: int) -> dict[str, list[float]]:
-    """Seconds per call of each fn(i), the variants alternating call by call after one warm-up each."""
-    for fn in fns.values():
-        fn(-1)
-    out: dict[str, list[float]] = {k: [] for k in fns}
-    for i in range(repeats):
-        for k, fn in fns.items():
-            if device.type == 'cuda':
-                torch.cuda.synchronize()
-            t = time.perf_counter()
-            fn(i)
-            if device.type == 'cuda':
-                torch.cuda.synchronize()
-            out[k].append(time.perf_counter() - t)
-    return out
 
 
 def compare_compiled(wm: WorldModel, which: str, repeats: int, horizon: int = 8) -> None:

@@ -17,7 +17,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .clip_store import ClipStore, ClipStoreError, aggregate_stats
+from .clip_store import ClipStore, ClipStoreError, EpisodeRows, aggregate_stats
 
 Split = Literal['train', 'val', 'all']
 DataSpec = str | Path | Sequence[str | Path]
@@ -87,7 +87,7 @@ class _ConcatArray:
         return self.arrays[i][index - int(self.offsets[i])]
 
 
-class MultiClipStore:
+class MultiClipStore(EpisodeRows):
     """Several clip stores read as one: episodes and committed rows concatenated in the order given.
 
     Offers the read side of ClipStore (`episodes`, `episode_slice`, `episode`, `data[key][rows]`, `keys`,
@@ -135,15 +135,6 @@ class MultiClipStore:
     def resolution(self) -> tuple[int, int]:
         return self.stores[0].resolution
 
-    def episode_slice(self, i: int) -> slice:
-        if not 0 <= i < self.n_episodes:
-            raise IndexError(f'episode {i} out of range [0, {self.n_episodes})')
-        start = int(self.episode_ends[i - 1]) if i > 0 else 0
-        return slice(start, int(self.episode_ends[i]))
-
-    def episode(self, i: int, keys: list[str] | None = None) -> dict[str, np.ndarray]:
-        sl = self.episode_slice(i)
-        return {k: self.data[k][sl] for k in (keys or self.keys)}
 
 
 def open_stores(data: DataSpec) -> ClipStore | MultiClipStore:

@@ -148,7 +148,22 @@ def _is_image_key(shape: tuple) -> bool:
     return len(shape) >= 2
 
 
-class ClipStore:
+class EpisodeRows:
+    """Episode access shared by one store and several read as one: needs `n_episodes`, `episode_ends`
+    (cumulative row ends), `data` (key -> row-indexable array) and `keys`."""
+
+    def episode_slice(self, i: int) -> slice:
+        if not 0 <= i < self.n_episodes:
+            raise IndexError(f'episode {i} out of range [0, {self.n_episodes})')
+        start = int(self.episode_ends[i - 1]) if i > 0 else 0
+        return slice(start, int(self.episode_ends[i]))
+
+    def episode(self, i: int, keys: list[str] | None = None) -> dict[str, np.ndarray]:
+        sl = self.episode_slice(i)
+        return {k: self.data[k][sl] for k in (keys or self.keys)}
+
+
+class ClipStore(EpisodeRows):
     """Read or append to a clip store. `mode='r'` never modifies the files."""
 
     def __init__(self, path: str | Path, mode: str = 'r', lock_timeout_s: float = DEFAULT_LOCK_TIMEOUT_S):
@@ -281,15 +296,6 @@ class ClipStore:
         w, h = self.attrs['resolution']
         return int(w), int(h)
 
-    def episode_slice(self, i: int) -> slice:
-        if not 0 <= i < self.n_episodes:
-            raise IndexError(f'episode {i} out of range [0, {self.n_episodes})')
-        start = int(self.episode_ends[i - 1]) if i > 0 else 0
-        return slice(start, int(self.episode_ends[i]))
-
-    def episode(self, i: int, keys: list[str] | None = None) -> dict[str, np.ndarray]:
-        sl = self.episode_slice(i)
-        return {k: self.data[k][sl] for k in (keys or self.keys)}
 
     # -- writing -----------------------------------------------------------------------------------------
     def _require_writable(self) -> None:
