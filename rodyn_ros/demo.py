@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     print('[3/3] imagined vs real future frames')
     scores = defaultdict(list)
     rows = []
-    from .viz import frame_tile, grid, save_png
+    from .viz import crop_upscaled, frame_tile, grid, save_png, work_area_box
 
     gif = []
     for info in col.infos:
@@ -182,9 +182,13 @@ def main(argv: list[str] | None = None) -> int:
         if len(rows) < 8:
             vals = real_depth[np.isfinite(real_depth)]
             rng = (float(vals.min()), float(vals.max())) if vals.size else (0.0, 1.0)
-            rows.append(np.concatenate([frame_tile(real_rgb[j], real_depth[j], None, rng) for j in (0, 3, 7)], 1))
-            rows.append(np.concatenate([frame_tile(fake_rgb[j], fake_depth[j], fake_mask[j], rng)
-                                        for j in (0, 3, 7)], 1))
+            # the same work-area box (around the imagined tool) for both rows, 2x: the objects are a few pixels
+            box = work_area_box(fake_mask, real_rgb.shape[1] // 2)
+            zoom = real_rgb.shape[1]
+            rows.append(np.concatenate([frame_tile(real_rgb[j], real_depth[j], None, rng) for j in (0, 3, 7)]
+                                       + [crop_upscaled(real_rgb[j], box, zoom) for j in (0, 3, 7)], 1))
+            rows.append(np.concatenate([frame_tile(fake_rgb[j], fake_depth[j], fake_mask[j], rng) for j in (0, 3, 7)]
+                                       + [crop_upscaled(fake_rgb[j], box, zoom) for j in (0, 3, 7)], 1))
             gif.append([np.concatenate([real_rgb[j], fake_rgb[j]], 0) for j in range(len(stamps))])
     lat = np.array([i['latency_s'] for i in col.infos])
     print(f'      {len(col.infos)} rollouts published; {len(scores["psnr"])} fully matched to real future frames')
@@ -201,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
                                                                                      Image.NEAREST)
                   for t in range(len(gif[0]))]
         frames[0].save(out / 'rollout.gif', save_all=True, append_images=frames[1:], duration=250, loop=0)
-        print(f'      {png} (pairs of rows: real future | imagined; frames +1, +4, +8) and {out / "rollout.gif"}')
+        print(f'      {png} (pairs of rows: real future | imagined; frames +1, +4, +8, then the work area '
+              f'around the tool at 2x; the bag has no real mask) and {out / "rollout.gif"}')
     (out / 'demo.json').write_text(json.dumps({k: float(np.nanmean(v)) for k, v in scores.items()}, indent=2))
     return 0
 

@@ -20,13 +20,52 @@ def depth_to_color(depth: np.ndarray, d_min: float | None = None, d_max: float |
     return rgb
 
 
+def no_mask_tile(h: int, w: int) -> np.ndarray:
+    """A grey tile reading "no mask": a frame without a real mask must not look like an empty (black) mask."""
+    tile = np.full((h, w, 3), 96, np.uint8)
+    scale = w / 130.0
+    (_, th), _ = cv2.getTextSize('mask', cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    for word, y in (('no', h // 2 - th // 3), ('mask', h // 2 + th + th // 3)):
+        (tw, _), _ = cv2.getTextSize(word, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        cv2.putText(tile, word, ((w - tw) // 2, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (235, 235, 235), 1, cv2.LINE_AA)
+    return tile
+
+
 def frame_tile(rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray | None,
                depth_range: tuple[float, float] | None = None) -> np.ndarray:
-    """One frame as [RGB | depth | mask] side by side."""
+    """One frame as [RGB | depth | mask] side by side (mask None: a "no mask" tile)."""
     h, w = rgb.shape[:2]
     d = depth_to_color(depth, *(depth_range or (None, None)))
-    m = np.zeros((h, w, 3), np.uint8) if mask is None else np.repeat((mask > 0).astype(np.uint8)[..., None] * 255, 3, 2)
+    m = no_mask_tile(h, w) if mask is None else np.repeat((mask > 0).astype(np.uint8)[..., None] * 255, 3, 2)
     return np.concatenate([rgb, d, m], axis=1)
+
+
+def work_area_box(masks: np.ndarray, size: int) -> tuple[int, int, int, int]:
+    """A size x size box (y0, x0, y1, x1) around the robot's tool: the robot-mask pixel farthest from where the
+    mask meets the image border (the arm's base enters from there), over a stack of (N, H, W) masks.
+
+    This is where the manipulated objects are, so a crop of it shows them at a readable size; with no robot
+    pixels it is the image centre."""
+    m = np.asarray(masks) > 0.5
+    h, w = m.shape[-2:]
+    size = min(size, h, w)
+    ys, xs = np.nonzero(m.reshape(-1, h, w).any(0))
+    if ys.size == 0:
+        cy, cx = h // 2, w // 2
+    else:
+        border = (ys == 0) | (xs == 0) | (ys == h - 1) | (xs == w - 1)
+        ey, ex = (ys[border].mean(), xs[border].mean()) if border.any() else (0.0, 0.0)
+        far = int(np.argmax((ys - ey) ** 2 + (xs - ex) ** 2))
+        cy, cx = int(ys[far]), int(xs[far])
+    y0 = int(np.clip(cy - size // 2, 0, h - size))
+    x0 = int(np.clip(cx - size // 2, 0, w - size))
+    return y0, x0, y0 + size, x0 + size
+
+
+def crop_upscaled(rgb: np.ndarray, box: tuple[int, int, int, int], out: int) -> np.ndarray:
+    """The box of an (H, W, 3) image, resized to out x out (nearest: no invented detail)."""
+    y0, x0, y1, x1 = box
+    return cv2.resize(np.ascontiguousarray(rgb[y0:y1, x0:x1]), (out, out), interpolation=cv2.INTER_NEAREST)
 
 
 def grid(rows: list[np.ndarray], pad: int = 2) -> np.ndarray:
