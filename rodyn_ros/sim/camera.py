@@ -14,6 +14,9 @@ import numpy as np
 
 from msg_adapters import Intrinsics
 
+# Moved to the point-cloud module (the DP3 export and the policy use them too); imported here for old callers.
+from ..data.point_cloud import backproject, quat_xyzw_to_rotation  # noqa: F401
+
 
 @dataclass
 class CameraConfig:
@@ -58,22 +61,3 @@ def rotation_to_quat_xyzw(rot: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     q /= np.linalg.norm(q)
     return -q if q[3] < 0 else q
-
-
-def quat_xyzw_to_rotation(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def backproject(depth: np.ndarray, intr: Intrinsics, cam_pos: np.ndarray, cam_rot: np.ndarray) -> np.ndarray:
-    """(H, W) z-depth in metres -> (H, W, 3) world points (NaN where depth is NaN)."""
-    h, w = depth.shape
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    x = (u - intr.cx) / intr.fx * depth
-    y = (v - intr.cy) / intr.fy * depth
-    pts = np.stack([x, y, depth.astype(np.float64)], axis=-1)
-    return pts @ cam_rot.T + cam_pos
