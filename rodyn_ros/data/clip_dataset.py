@@ -20,6 +20,8 @@ import numpy as np
 from .clip_store import ClipStore, ClipStoreError, EpisodeRows, aggregate_stats
 
 Split = Literal['train', 'val', 'all']
+Origin = Literal['real', 'imagined', 'all']
+ORIGINS = ('real', 'imagined', 'all')
 DataSpec = str | Path | Sequence[str | Path]
 
 
@@ -143,6 +145,18 @@ def open_stores(data: DataSpec) -> ClipStore | MultiClipStore:
     return ClipStore(paths[0], mode='r') if len(paths) == 1 else MultiClipStore(paths)
 
 
+def episode_origin(info: dict[str, Any]) -> str:
+    """'imagined' for episodes `rodyn synthesize` wrote (info `imagined: true`), else 'real'."""
+    return 'imagined' if info.get('imagined') else 'real'
+
+
+def origin_episodes(store: ClipStore | MultiClipStore, origin: Origin = 'all') -> list[int]:
+    """Indices of the episodes of one origin: real, imagined or all."""
+    if origin not in ORIGINS:
+        raise ValueError(f'origin must be one of {ORIGINS}, got {origin!r}')
+    return [i for i, info in enumerate(store.episodes) if origin == 'all' or episode_origin(info) == origin]
+
+
 def split_score(uid: str, seed: int) -> float:
     """A stable pseudo-random number in [0, 1) per episode: the split never changes when episodes are added."""
     digest = hashlib.sha1(f'{seed}:{uid}'.encode()).digest()
@@ -163,7 +177,8 @@ def episode_splits(store: ClipStore | MultiClipStore, val_fraction: float, seed:
         elif explicit == 'train':
             train.append(i)
         else:
-            free.append((split_score(str(info.get('uid', i)), seed), i))
+            # `split_key` (imagined episodes: their source's uid) keeps derived episodes in their source's split
+            free.append((split_score(str(info.get('split_key', info.get('uid', i))), seed), i))
     for score, i in free:
         (val if score < val_fraction else train).append(i)
     if not val and val_fraction > 0 and len(free) >= 2:
@@ -185,11 +200,13 @@ class ClipDataset:
     Items are dicts of numpy arrays with a leading time axis of length T = T0 + K, plus `episode` and
     `start` (the frame index inside the episode). `path` is one store, or several read as one dataset
     (a list, 'a.zarr,b.zarr' or a glob; see `resolve_stores`): then `episode` counts over all of them in
-    the order given and `store` is a MultiClipStore.
+    the order given and `store` is a MultiClipStore. `origin` keeps the real episodes, the imagined ones
+    (written by `rodyn synthesize`), or all; the split is decided before it, so it does not move episodes.
     """
 
     def __init__(self, path: DataSpec, context_frames: int = 2, future_frames: int = 8, split: Split = 'train',
-                 val_fraction: float = 0.1, seed: int = 0, stride: int = 1, keys: list[str] | None = None):
+                 val_fraction: float = 0.1, seed: int = 0, stride: int = 1, keys: list[str] | None = None,
+                 origin: Origin = 'all'):
         if context_frames < 1 or future_frames < 0 or stride < 1:
             raise ValueError(f'need context_frames >= 1, future_frames >= 0, stride >= 1; got {context_frames}, '
                              f'{future_frames}, {stride}')
@@ -201,7 +218,8 @@ class ClipDataset:
         unknown = sorted(set(self.keys) - set(self.store.keys))
         if unknown:
             raise KeyError(f'unknown key(s) {unknown}; the store has {self.store.keys}')
-        self.episodes = episode_splits(self.store, val_fraction, seed)[split]
+        keep = set(origin_episodes(self.store, origin))
+        self.episodes = [i for i in episode_splits(self.store, val_fraction, seed)[split] if i in keep]
         self.windows: list[Window] = []
         for ep in self.episodes:
             sl = self.store.episode_slice(ep)

@@ -1,0 +1,184 @@
+"""rodyn synthesize: imagined episodes as long as their sources, provenance, the real / imagined filter,
+resume after Ctrl-C, and the same frames from the same seed whatever the batch size.
+
+A tiny world model (test/tiny_models.py: real modules, untrained weights) keeps most tests fast; one test
+runs the bundled default checkpoint on one sample episode."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sample_paths import REPO, SAMPLE_DATASET
+from tiny_models import write_tiny_checkpoints
+
+from rodyn_ros.data.clip_dataset import ClipDataset, episode_splits
+from rodyn_ros.data.clip_store import ClipStore
+from rodyn_ros.model.checkpoint import read_meta
+from rodyn_ros.synth.synthesize import SynthConfig, build_parser, parse_episodes, run, synthesize
+
+T0 = 2   # the tiny and the default model's context frames
+
+
+@pytest.fixture(scope='module')
+def tiny(tmp_path_factory):
+    wm, _ = write_tiny_checkpoints(tmp_path_factory.mktemp('tiny'))
+    return wm
+
+
+@pytest.fixture(scope='module')
+def imagined(tiny, tmp_path_factory):
+    """Source episodes 0 and 1 (27 and 28 frames), 2 samples each, 3 rows per batch (mixed lengths)."""
+    out = tmp_path_factory.mktemp('synth') / 'imagined.zarr'
+    summary = synthesize(SAMPLE_DATASET, tiny, out, SynthConfig(samples=2, batch=3, episodes=[0, 1]), progress=False)
+    return out, summary
+
+
+def _equal(a: dict, b: dict, keys=None) -> bool:
+    keys = keys or [k for k in a if k != 'reward']
+    return all(np.array_equal(a[k], b[k], equal_nan=True) for k in keys)
+
+
+def test_imagined_episodes_mirror_their_sources(tiny, imagined):
+    out, summary = imagined
+    src, im = ClipStore(SAMPLE_DATASET), ClipStore(out)
+    assert im.n_episodes == 4 and summary['new_episodes'] == 4
+    sha = read_meta(tiny, 'world_model')['sha256']
+    seen = set()
+    for i, info in enumerate(im.episodes):
+        prov = info['provenance']
+        s = prov['source_episode']
+        seen.add((s, prov['sample_index']))
+        assert info['imagined'] is True and info['source_kind'] == 'imagined'
+        assert prov['checkpoint_sha256'] == sha and prov['seed'] == 0 and prov['real_context_frames'] == T0
+        assert prov['source_uid'] == src.episodes[s]['uid']
+        assert info['split'] == src.episodes[s]['split'] and info['task'] == src.episodes[s]['task']
+        ep, real = im.episode(i), src.episode(s)
+        assert len(ep['rgb']) == len(real['rgb'])                              # same length as the source
+        for key in ('action', 'ee_pose', 'gripper', 'timestamp', 'intrinsics', 'camera_pose', 'mw_action'):
+            np.testing.assert_array_equal(ep[key], real[key])
+        np.testing.assert_array_equal(ep['source_reward'], real['reward'])
+        np.testing.assert_array_equal(ep['rgb'][:T0], real['rgb'][:T0])      # the real context frames
+        assert not np.array_equal(ep['rgb'][T0:], real['rgb'][T0:])
+        np.testing.assert_array_equal(ep['imagined'], np.arange(len(ep['rgb'])) >= T0)
+        assert ep['robot_mask_valid'].all() and not ep['object_mask_valid'][T0:].any()
+        assert np.isfinite(ep['reward'][T0 - 1:]).all() and ep['reward'][-1] == 0   # the tiny model's reward head
+    assert seen == {(0, 0), (0, 1), (1, 0), (1, 1)}
+    a, b = im.episode(0), im.episode(1)                                        # two samples of one source
+    assert not np.array_equal(a['rgb'][T0:], b['rgb'][T0:])
+
+
+def test_real_imagined_filter_and_splits(imagined):
+    out, _ = imagined
+    both = [SAMPLE_DATASET, out]
+    n = {o: len(ClipDataset(both, T0, 8, 'all', origin=o).episodes) for o in ('real', 'imagined', 'all')}
+    assert n == {'real': 12, 'imagined': 4, 'all': 16}
+    ds = ClipDataset(both, T0, 8, 'train', origin='imagined')
+    assert all(ds.store.episodes[i]['imagined'] for i in ds.episodes)
+    # an imagined episode without an explicit split follows its source's (split_key = the source uid)
+    store = ds.store
+    for i in range(12, 16):
+        del store.episodes[i]['split']
+    for s in range(12):
+        del store.episodes[s]['split']
+    splits = episode_splits(store, 0.3)
+    side = {i: ('val' if i in splits['val'] else 'train') for i in range(16)}
+    for i in range(12, 16):
+        assert side[i] == side[store.episodes[i]['provenance']['source_episode']]
+    with pytest.raises(ValueError, match='origin'):
+        ClipDataset(both, T0, 8, 'all', origin='dreamed')
+
+
+def test_same_seed_same_frames_whatever_the_batch(tiny, imagined, tmp_path):
+    out, _ = imagined
+    ref = ClipStore(out)
+    alone = tmp_path / 'alone.zarr'
+    synthesize(SAMPLE_DATASET, tiny, alone, SynthConfig(samples=2, batch=1, episodes=[1]), progress=False)
+    one = ClipStore(alone)
+    by_key = {e['uid']: i for i, e in enumerate(ref.episodes)}
+    for i, info in enumerate(one.episodes):
+        a, b = one.episode(i), ref.episode(by_key[info['uid']])
+        assert _equal(a, b)                                      # frames bit-identical, batch 1 vs batch 3
+        np.testing.assert_allclose(a['reward'], b['reward'], atol=1e-5)
+    other = tmp_path / 'seed1.zarr'
+    synthesize(SAMPLE_DATASET, tiny, other, SynthConfig(samples=1, batch=1, episodes=[1], seed=1), progress=False)
+    s1 = ClipStore(other)
+    assert s1.episodes[0]['provenance']['seed'] == 1
+    assert not np.array_equal(s1.episode(0)['rgb'][T0:], one.episode(0)['rgb'][T0:])
+
+
+def test_resume_after_ctrl_c_skips_finished_episodes(tiny, imagined, tmp_path):
+    out = tmp_path / 'resumed.zarr'
+    argv = ['--data', str(SAMPLE_DATASET), '--checkpoint', str(tiny), '--out', str(out), '--episodes', '0-3',
+            '--batch', '1', '--no-progress', '--threads', '1']
+    env = {**os.environ, 'OMP_NUM_THREADS': '1', 'PYTHONPATH': str(REPO)}
+    code = 'import sys; from rodyn_ros.synth.synthesize import build_parser, run; ' \
+           'sys.exit(run(build_parser().parse_args(sys.argv[1:])))'
+    proc = subprocess.Popen([sys.executable, '-c', code, *argv], env=env, cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:   # Ctrl-C once one episode is committed
+            if (out / '.zgroup').is_file() and ClipStore(out).n_episodes >= 1:
+                proc.send_signal(signal.SIGINT)
+                break
+            time.sleep(0.05)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert 'run the same command again' in err
+    done = ClipStore(out).n_episodes
+    assert 1 <= done < 4
+    first = [e['uid'] for e in ClipStore(out).episodes]
+    assert run(build_parser().parse_args(argv)) == 0
+    store = ClipStore(out)
+    uids = [e['uid'] for e in store.episodes]
+    assert len(uids) == 4 and len(set(uids)) == 4 and uids[:done] == first
+    assert sorted(e['provenance']['source_episode'] for e in store.episodes) == [0, 1, 2, 3]
+    ref = ClipStore(imagined[0])                       # resumed rows equal the uninterrupted batched run's
+    by_key = {e['uid']: i for i, e in enumerate(ref.episodes)}
+    shared = [i for i, u in enumerate(uids) if u in by_key]
+    assert len(shared) == 2
+    for i in shared:
+        assert _equal(store.episode(i), ref.episode(by_key[uids[i]]))
+    again = synthesize(SAMPLE_DATASET, tiny, out, SynthConfig(episodes=[0, 1, 2, 3]), progress=False)
+    assert again['new_episodes'] == 0 and again['skipped_rows'] == 4
+
+
+def test_default_checkpoint_on_a_sample_episode(tmp_path):
+    out = tmp_path / 'default.zarr'
+    summary = synthesize(SAMPLE_DATASET, None, out, SynthConfig(samples=1, episodes=[4]), progress=False)
+    assert summary['checkpoint_sha256'] == read_meta(REPO / 'models/default/world_model')['sha256']
+    src, im = ClipStore(SAMPLE_DATASET), ClipStore(out)
+    ep, real = im.episode(0), src.episode(4)
+    assert len(ep['rgb']) == len(real['rgb']) and im.episodes[0]['task'] == 'hammer'
+    assert 'models/default/world_model' in im.episodes[0]['provenance']['checkpoint']
+    # the imagined frames are a scene, not noise: depth mostly valid and near the real one, mask arm-sized
+    d, dr = ep['depth'][T0:], real['depth'][T0:]
+    both = np.isfinite(d) & np.isfinite(dr)
+    assert both.mean() > 0.8 and np.median(np.abs(d[both] - dr[both])) < 0.05
+    assert 0.02 < ep['robot_mask'][T0:].mean() < 0.4
+    assert np.isfinite(ep['reward'][T0 - 1:]).all()
+
+
+def test_bad_requests_say_what_is_wrong(tiny, tmp_path):
+    from rodyn_ros.config import ConfigError
+    from rodyn_ros.data.clip_store import ClipStoreError
+
+    assert parse_episodes('0,3,5-7') == [0, 3, 5, 6, 7]
+    with pytest.raises(ConfigError, match='--episodes'):
+        parse_episodes('a-b')
+    with pytest.raises(ClipStoreError, match='out of range'):
+        synthesize(SAMPLE_DATASET, tiny, tmp_path / 'x.zarr', SynthConfig(episodes=[99]), progress=False)
+    with pytest.raises(ClipStoreError, match='source store'):
+        synthesize(SAMPLE_DATASET, tiny, SAMPLE_DATASET, SynthConfig(episodes=[0]), progress=False)
+    with pytest.raises(ConfigError, match='samples'):
+        SynthConfig(samples=0)
+    assert not Path(tmp_path / 'x.zarr').exists() or ClipStore(tmp_path / 'x.zarr').n_episodes == 0
