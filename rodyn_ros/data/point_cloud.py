@@ -103,7 +103,7 @@ class Workspace:
 
     @classmethod
     def parse(cls, text: str | Sequence[float]) -> Workspace:
-        """'x0,y0,z0,x1,y1,z1' (or six numbers) -> Workspace."""
+        """'x0,y0,z0,x1,y1,z1' (or a sequence of six numbers) -> Workspace."""
         vals = [float(v) for v in text.replace(',', ' ').split()] if isinstance(text, str) else [float(v) for v in text]
         if len(vals) != 6:
             raise ValueError(f'a workspace is 6 numbers x_min,y_min,z_min,x_max,y_max,z_max; got {text!r}')
