@@ -112,7 +112,7 @@ def export_dp3(data: str | Path, out: str | Path, n_points: int = 512, workspace
             log.warning('--camera-pose given: it replaces the store\'s per-frame camera_pose')
     elif 'camera_pose' not in keys:
         raise ClipStoreError(f'{data} has no camera_pose (bag2dataset stores have none): pass --camera-pose '
-                             'x,y,z,qx,qy,qz,qw, the camera-to-base transform of the colour optical frame '
+                             'X Y Z QX QY QZ QW, the camera-to-base transform of the colour optical frame '
                              '(your hand-eye calibration)')
     chosen = [i for i in episode_splits(store, val_fraction)[split]
               if origin == 'all' or episode_origin(store.episodes[i]) == origin]
