@@ -20,6 +20,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .eval import rollouts as eval_world_model
     from .model.checkpoint import CheckpointError
     from .sim import cli as sim_cli
+    from .synth import dp3_export, synthesize
     from .train import ar as train_ar
     from .train import reconstruction as train_tokenizer
     from .train import segmentation as train_mask
@@ -44,6 +45,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         'eval-rewards': (eval_rewards.build_parser, eval_rewards.run,
                          'the reward head: predicted vs real step reward on held-out windows'),
         'export': (export.build_parser, export.run, 'copy a checkpoint for shipping (optionally float16)'),
+        'synthesize': (synthesize.build_parser, synthesize.run,
+                       'imagine demos forward from their recorded actions into a clip store (imagined episodes)'),
+        'export-dp3': (dp3_export.build_parser, dp3_export.run,
+                       "a clip store (real / imagined) into 3D Diffusion Policy's zarr layout with point clouds"),
     }
     for name, (build, _, help_text) in commands.items():
         build(sub.add_parser(name, help=help_text, description=help_text))
