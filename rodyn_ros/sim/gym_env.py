@@ -6,6 +6,7 @@ recipe. Needs the `[sim]` and `[gym]` extras.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -161,3 +162,19 @@ class MetaWorldPixelEnv(gym.Env):
                 'state': np.asarray(self._mw_obs, np.float64).copy(), 'object_mask': frame.object_mask,
                 'step': self._t}
 
+
+
+def context_from_observations(observations: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """T0 consecutive observations of one episode -> the world model's context arrays (T0, ...), as the clip
+    store holds them (`rodyn_ros.model.rollout.CONTEXT_KEYS`): depth 0.0 -> NaN, the exact robot mask as
+    uint8 {0, 1} marked valid, ee_state split into ee_pose (7) and gripper."""
+    if not observations:
+        raise ValueError('need at least one observation for a context')
+    state = np.stack([np.asarray(o['ee_state'], np.float32) for o in observations])
+    depth = np.stack([np.asarray(o['depth'], np.float32) for o in observations]).copy()
+    depth[depth <= DEPTH_INVALID] = np.nan
+    return {'rgb': np.stack([np.asarray(o['rgb'], np.uint8) for o in observations]),
+            'depth': depth,
+            'robot_mask': (np.stack([np.asarray(o['robot_mask']) for o in observations]) >= 0.5).astype(np.uint8),
+            'robot_mask_valid': np.ones(len(observations), bool),
+            'ee_pose': state[:, :7].copy(), 'gripper': state[:, 7].copy()}
