@@ -304,3 +304,21 @@ def test_closed_loop_eval_writes_results(sim, tmp_path):
         assert (xyz >= np.array(ws['box_min']) - 1e-6).all() and (xyz <= np.array(ws['box_max']) + 1e-6).all()
     finally:
         env.close()
+
+
+def test_derived_stores_for_the_one_sample_and_null_variants(tmp_path):
+    from rodyn_ros.policy.experiment import derive_dp3, first_samples
+
+    uids = [f'imagined:metaworld:push:{s}:seed0:sample{j}:abc' for s in (200000, 200002) for j in (0, 1)]
+    src = write_dp3(tmp_path / 's.zarr', [3, 4, 5, 6], attrs={'episodes': [{'uid': u} for u in uids]})
+    assert first_samples(src) == [0, 2]
+    sub = read_store(derive_dp3(src, tmp_path / 'one.zarr', [0, 2]))
+    full = read_store(src)
+    assert sub.episode_ends.tolist() == [3, 8]
+    np.testing.assert_array_equal(sub.point_cloud, np.concatenate([full.point_cloud[0:3], full.point_cloud[7:12]]))
+    assert [e['uid'] for e in zarr.open_group(str(tmp_path / 'one.zarr'), mode='r').attrs['episodes']] == \
+        [uids[0], uids[2]]
+    null = read_store(derive_dp3(src, tmp_path / 'null.zarr', [0, 1, 2, 3], first_frame_only=True))
+    np.testing.assert_array_equal(null.point_cloud[3:7], np.repeat(full.point_cloud[3:4], 4, axis=0))
+    np.testing.assert_array_equal(null.state, full.state)           # the actions and states stay the demo's
+    np.testing.assert_array_equal(null.action, full.action)
