@@ -318,7 +318,15 @@ def train_agent(cfg: MBRLConfig, run: str, model=None, progress: bool = True, on
             'seconds': {k: round(v, 1) for k, v in timing.items()} | {
                 'total': round(time.perf_counter() - t_start, 1)},
             'last_update': last_update, 'last_finetune_loss': tuner.last_loss if tuner else None,
-            'reward_available': imag.reward_available if imag else None, 'resolution': res}
+            'reward_available': imag.reward_available if imag else None, 'resolution': res,
+            'reward_mean': {'real': replay_reward_mean(real),
+                            'imagined': replay_reward_mean(imagined) if imagined is not None else None}}
+
+
+def replay_reward_mean(replay: EpisodeReplay) -> float | None:
+    """Mean per-frame reward over the sampleable transitions of a replay (None when empty)."""
+    r = [x for ep in replay.episodes for x in ep.reward[ep.first_sample:]]
+    return round(float(np.mean(r)), 3) if r else None
 
 
 # -- learning curve -----------------------------------------------------------------------------------------------
