@@ -15,10 +15,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .data import bag2dataset
     from .data.bag_source import BagError
     from .data.clip_store import ClipStoreError
+    from .eval import ranking as eval_ranking
     from .eval import reconstruction as eval_tokenizer
     from .eval import rewards as eval_rewards
     from .eval import rollouts as eval_world_model
     from .model.checkpoint import CheckpointError
+    from .rl import mbrl
     from .sim import cli as sim_cli
     from .synth import dp3_export, synthesize
     from .train import ar as train_ar
@@ -44,6 +46,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                      'imagined vs real futures on held-out windows, with baselines and ablations'),
         'eval-rewards': (eval_rewards.build_parser, eval_rewards.run,
                          'the reward head: predicted vs real step reward on held-out windows'),
+        'eval-ranking': (eval_ranking.build_parser, eval_ranking.run,
+                         'imagined vs real returns of noisy scripted episodes on held-out layouts (Spearman per task)'),
+        'mbrl': (mbrl.build_parser, mbrl.run,
+                 'MBPO-style DrQ-v2 with the world model as a learned simulator, and a real-only baseline'),
         'export': (export.build_parser, export.run, 'copy a checkpoint for shipping (optionally float16)'),
         'synthesize': (synthesize.build_parser, synthesize.run,
                        'imagine demos forward from their recorded actions into a clip store (imagined episodes)'),
