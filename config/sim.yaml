@@ -1,5 +1,16 @@
 # rodyn sim: scripted Meta-World demonstrations. Every key is optional; these are the defaults.
-tasks: [push, pick-place, hammer, drawer-open]   # tasks with a scripted policy in metaworld.policies
+tasks: [push, pick-place, hammer, drawer-open]   # task selectors: names (rodyn sim --list-tasks: every Meta-World
+                      #   task with a scripted policy in metaworld.policies), `all`, `family:NAME`, `-SELECTOR`
+                      #   removes what it selects from the tasks before it (e.g. [all, -family:heldout])
+families:             # named task selections for --tasks family:NAME (each a list of selectors as above)
+  default: [push, pick-place, hammer, drawer-open]             # what rodyn sim records by default
+  heldout: [push-wall, push-back, pick-place-wall, coffee-push]   # held-out evaluation family: new variants
+                                                               #   of trained skills/objects (wall, push away, mug)
+  train: [all, -family:heldout]                                # the 46 tasks to train on when holding out heldout
+  ml45-test: [bin-picking, box-close, hand-insert, door-lock, door-unlock]   # Meta-World's ML45 test tasks:
+                                                               #   objects no ML45 training task has (harder)
+keep_unsolved: true   # keep episodes the scripted policy does not solve (false / --drop-unsolved: leave them out,
+                      #   listed in <store>/sim_unsolved.json); the run summary reports them either way
 episodes: 10          # training episodes per task (even seeds)
 val_episodes: 2       # validation episodes per task (odd seeds: never the same layout as a training episode)
 seed: 0               # base seed; the same seed gives bit-identical episodes
@@ -13,6 +24,9 @@ camera:               # fixed third-person MuJoCo free camera
   azimuth: 145.0             # degrees
   elevation: -35.0           # degrees (negative: looking down)
   fovy: 45.0                 # vertical field of view (degrees)
+sync_reset_kinematics: false   # true: recompute body poses after reset, so frame 0 shows the drawer, window,
+                      #   lever, faucet, coffee machine (10 tasks) where reset put them, not ~0.1 m off; the
+                      #   episode is otherwise bit-identical. false keeps the data the shipped checkpoint used.
 max_depth_m: 10.0     # depth beyond this (background) is invalid (NaN), as on a D435i
 bag:                  # --bag: one rosbag2 (mcap) per episode with the real robot's topics
   width: 320                 # colour / aligned depth size (a D435i 4:3 mode)

@@ -171,3 +171,171 @@ def test_shipped_sample_dataset_is_well_formed():
     splits = episode_splits(store, 0.1)
     assert splits['val'] and splits['train']
     assert all(e['split'] == 'val' for i, e in enumerate(store.episodes) if i in splits['val'])
+
+
+# -- every Meta-World task -------------------------------------------------------------------------------------
+
+# The nine tasks of the hand-written table this list replaced, with the policy classes it named.
+OLD_TABLE = {'push': 'SawyerPushV3Policy', 'pick-place': 'SawyerPickPlaceV3Policy', 'hammer': 'SawyerHammerV3Policy',
+             'drawer-open': 'SawyerDrawerOpenV3Policy', 'push-wall': 'SawyerPushWallV3Policy',
+             'push-back': 'SawyerPushBackV3Policy', 'pick-place-wall': 'SawyerPickPlaceWallV3Policy',
+             'coffee-push': 'SawyerCoffeePushV3Policy', 'stick-push': 'SawyerStickPushV3Policy'}
+
+
+def test_task_list_comes_from_metaworld(sim):
+    import metaworld
+    import metaworld.policies
+
+    tasks = sim.scripted_tasks()
+    envs = {n.removesuffix('-v3-goal-observable') for n in metaworld.ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE}
+    assert set(tasks) == envs and len(tasks) == 50          # all of MT50 has a scripted policy
+    assert {t: tasks[t] for t in OLD_TABLE} == OLD_TABLE
+    assert tasks['peg-insert-side'] == 'SawyerPegInsertionSideV3Policy'   # not the naming convention
+    assert all(isinstance(getattr(metaworld.policies, cls), type) for cls in tasks.values())
+    assert sim.canonical_task('push-v3') == 'push' and sim.POLICIES == tasks
+
+
+def test_every_task_constructs_and_its_policy_runs(sim):
+    """All 50 tasks: env, reset, three scripted steps (no rendering); every object position the task reports
+    (`_get_pos_objects`) lies on a body of the movable-object mask, and the robot is not part of it."""
+    for task in sim.scripted_tasks():
+        env = sim.make_env(task, 0)
+        obs, _ = env.reset()
+        policy = sim.make_policy(task)
+        for _ in range(3):
+            obs, reward, *_ = env.step(np.clip(policy.get_action(obs), -1, 1).astype(np.float32))
+            assert np.all(np.isfinite(obs)) and np.isfinite(reward), task
+        is_robot, is_object = sim._body_sets(env.model)
+        assert is_robot.any() and is_object.any() and not (is_robot & is_object).any(), task
+        assert np.all(sim.object_point_gaps(env) == 0.0), (task, sim.object_point_gaps(env))
+        assert 'tablelink' not in sim.object_bodies(env.model), task
+        env.close()
+
+
+MASK_SAMPLE = ('door-open', 'drawer-close', 'peg-insert-side', 'soccer', 'stick-push', 'door-lock')
+
+
+def test_object_mask_covers_the_objects_on_the_first_frame(sim):
+    """A sample of object kinds (door, drawer, peg, ball, thermos+stick, the 5-pixel door lock): the first 64x64
+    frame's object mask is non-empty, apart from the robot's, and inside the depth-valid region. (All 50 were
+    checked by eye on a contact sheet, docs/sim_tasks.md; a render costs ~1 s here, so a sample.)"""
+    for task in MASK_SAMPLE:
+        env = sim.make_env(task, 0)
+        env.reset()
+        r = sim.SceneRenderer(env, 64, 64, SimConfig().camera)
+        f = r.render()
+        r.close()
+        env.close()
+        obj = f.object_mask > 0
+        assert obj.sum() >= 4, (task, int(obj.sum()))
+        assert not (obj & (f.robot_mask > 0)).any() and np.isfinite(f.depth[obj]).all(), task
+
+
+def test_task_selectors_and_families(sim):
+    available = list(sim.scripted_tasks())
+    fams = SimConfig().families
+    assert fams == load_config(SimConfig, config_path('sim.yaml')).families == sim.TASK_FAMILIES
+    resolve = sim.resolve_tasks
+    assert resolve(['push-v3', 'hammer', 'push'], available, fams) == ['push', 'hammer']
+    train, held = resolve(['family:train'], available, fams), resolve(['family:heldout'], available, fams)
+    assert len(train) == 46 and len(held) == 4 and not set(train) & set(held)
+    assert set(resolve(['family:default'], available, fams)) <= set(train)
+    assert resolve(['all'], available, fams) == sorted(available)
+    assert resolve(['family:heldout', '-push-back'], available, fams) == ['push-wall', 'pick-place-wall', 'coffee-push']
+    assert len(resolve(['family:ml45-test'], available, fams)) == 5
+    for bad, msg in ((['juggle'], 'unknown task'), (['family:nope'], 'unknown task family'),
+                     (['push', '-push'], 'selects no task')):
+        with pytest.raises(ValueError, match=msg):
+            resolve(bad, available, fams)
+    with pytest.raises(ValueError, match='includes itself'):
+        resolve(['family:a'], available, {'a': ['push', 'family:b'], 'b': ['family:a']})
+
+
+# Frame 0 of push / drawer-open, train episode 0, base seed 0, as the code before the 50-task change recorded it
+# (then every array of those episodes, full length, was checked bit-identical): masks' pixel counts, RGB mean,
+# EE pose and an 8x8 grid of grey-level block means.
+FIRST_FRAME = {   # task: (object px, robot px, RGB mean, EE pose, grey 8x8)
+    'push': (10, 439, 105.70467122395833,
+        [0.004584200214594603, 0.6013880968093872, 0.195143461227417, -0.019472435116767883,
+         0.7090218663215637, 0.020123841241002083, 0.7046303153038025],
+        [[114.9, 78.5, 88.9, 89.7, 127.8, 142.7, 126.0, 125.0],
+         [168.0, 158.8, 89.9, 58.6, 134.6, 191.5, 185.2, 162.6],
+         [94.5, 96.5, 95.8, 62.9, 80.9, 135.7, 179.9, 191.1],
+         [94.2, 93.9, 90.4, 113.5, 99.9, 90.4, 106.4, 149.3],
+         [90.8, 95.8, 95.0, 91.2, 81.3, 90.7, 91.5, 99.6],
+         [102.1, 89.1, 96.7, 96.1, 91.5, 89.8, 89.4, 90.8],
+         [90.4, 95.7, 92.2, 95.2, 97.5, 91.8, 90.9, 87.3],
+         [58.2, 109.7, 87.8, 96.0, 94.1, 96.7, 90.4, 92.2]]),
+    'drawer-open': (76, 438, 107.187255859375,
+        [0.004562983755022287, 0.6014653444290161, 0.19518841803073883, -0.021475307643413544,
+         0.7089412212371826, 0.02197752706706524, 0.7045978903770447],
+        [[114.9, 78.4, 89.2, 89.8, 127.8, 142.7, 126.0, 125.0],
+         [168.0, 158.8, 89.3, 59.2, 134.6, 191.5, 185.2, 162.6],
+         [94.5, 96.5, 95.8, 62.9, 83.4, 152.4, 169.9, 188.2],
+         [94.2, 93.9, 90.4, 114.0, 112.7, 133.2, 122.8, 137.7],
+         [90.8, 95.8, 95.0, 89.2, 89.9, 103.4, 99.3, 99.8],
+         [102.1, 89.1, 96.7, 96.1, 91.5, 89.8, 89.4, 90.8],
+         [90.4, 95.7, 92.2, 95.2, 97.5, 91.8, 90.9, 87.3],
+         [58.2, 109.7, 87.8, 96.0, 94.1, 96.7, 90.4, 92.2]]),
+}
+
+
+def test_default_tasks_first_frame_is_unchanged(sim):
+    """The default recipe's data must not move: same (task, seed) -> the same first frame as before; and
+    sync_reset_kinematics (off by default) changes frame 0 of drawer-open only, not the episode after it."""
+    from rodyn_ros.sim.record import record_episode
+
+    cfg = small_cfg(max_steps=8, tail_steps=0)
+    assert cfg.tasks == ['push', 'pick-place', 'hammer', 'drawer-open'] and not cfg.sync_reset_kinematics
+    for task, (obj_px, robot_px, rgb_mean, ee, grid) in FIRST_FRAME.items():
+        a = record_episode(EpisodeSpec(task, 0, 'train'), cfg).episode.arrays
+        assert abs(int(a['object_mask'][0].sum()) - obj_px) <= 1 and abs(int(a['robot_mask'][0].sum()) - robot_px) <= 2
+        assert abs(float(a['rgb'][0].mean()) - rgb_mean) < 0.5, task
+        np.testing.assert_allclose(a['ee_pose'][0], ee, atol=1e-6, err_msg=task)
+        grey = a['rgb'][0].astype(np.float64).mean(-1).reshape(8, 8, 8, 8).mean((1, 3))
+        np.testing.assert_allclose(grey, grid, atol=2.0, err_msg=task)
+    b = record_episode(EpisodeSpec('drawer-open', 0, 'train'), small_cfg(max_steps=8, tail_steps=0,
+                                                                           sync_reset_kinematics=True)).episode.arrays
+    for k in ('rgb', 'depth', 'object_mask', 'ee_pose', 'mw_action'):
+        np.testing.assert_array_equal(a[k][1:], b[k][1:], err_msg=k)
+
+    def iou01(x):   # object-mask IoU of frames 0 and 1 (the drawer barely moves in between)
+        m0, m1 = x['object_mask'][0] > 0, x['object_mask'][1] > 0
+        return (m0 & m1).sum() / (m0 | m1).sum()
+
+    assert iou01(a) < 0.5 < 0.9 < iou01(b)    # default: the drawer jumps after frame 0 (0.23 vs 0.96 measured)
+
+
+def test_summary_reports_unsolved_episodes_kept_or_dropped(sim, tmp_path, capsys):
+    """16 control steps never solve push: the summary names the episode; --drop-unsolved leaves it out (and a
+    rerun does not record it again); --keep-unsolved later records it."""
+    from rodyn_ros.sim.cli import build_parser, read_dropped, run
+
+    (tmp_path / 'sim.yaml').write_text('max_steps: 16\ntail_steps: 0\n')
+    base = ['--tasks', 'push', '--episodes', '1', '--val-episodes', '0', '--workers', '1', '--no-progress',
+            '--config', str(tmp_path / 'sim.yaml')]
+    kept, dropped = tmp_path / 'kept.zarr', tmp_path / 'dropped.zarr'
+    assert run(build_parser().parse_args([*base, '--out', str(kept)])) == 0
+    out = capsys.readouterr().out
+    assert 'solved    0 (  0%)' in out and 'metaworld:push:0' in out
+    assert 'not solved by the scripted policy, kept' in out
+    assert ClipStore(kept).n_episodes == 1
+
+    assert run(build_parser().parse_args([*base, '--out', str(dropped), '--drop-unsolved'])) == 0
+    assert '1 dropped' in capsys.readouterr().out
+    assert ClipStore(dropped).n_episodes == 0 and [d['uid'] for d in read_dropped(dropped)] == ['metaworld:push:0']
+    assert run(build_parser().parse_args([*base, '--out', str(dropped), '--drop-unsolved'])) == 0
+    assert '(0 new' in capsys.readouterr().out                  # not recorded again
+    assert run(build_parser().parse_args([*base, '--out', str(dropped), '--keep-unsolved'])) == 0
+    assert ClipStore(dropped).n_episodes == 1 and read_dropped(dropped) == []
+
+
+def test_list_tasks(sim, capsys):
+    from rodyn_ros.sim.cli import build_parser, run
+
+    assert run(build_parser().parse_args(['--list-tasks'])) == 0
+    out = capsys.readouterr().out
+    assert out.startswith('50 Meta-World tasks') and 'SawyerPegInsertionSideV3Policy' in out
+    assert all(f'  {t} ' in out for t in ('push', 'door-lock', 'stick-pull'))
+    assert 'heldout' in out and 'train' in out
+    assert run(build_parser().parse_args(['--tasks', 'push'])) == 2    # --out is needed to record

@@ -16,7 +16,7 @@ import numpy as np
 from ..data.actions import continuous_quaternions, make_actions
 from ..data.clip_store import EpisodeData
 from .camera import CameraConfig, rotation_to_quat_xyzw
-from .scene import SIM_DT_S, SceneRenderer, make_env, make_policy
+from .scene import SIM_DT_S, TASK_FAMILIES, SceneRenderer, make_env, make_policy, sync_kinematics
 
 START_NS = 1_700_000_000 * 1_000_000_000
 
@@ -34,6 +34,9 @@ class BagConfig:
 @dataclass
 class SimConfig:
     tasks: list[str] = field(default_factory=lambda: ['push', 'pick-place', 'hammer', 'drawer-open'])
+    families: dict[str, list[str]] = field(default_factory=lambda: {k: list(v) for k, v in TASK_FAMILIES.items()})
+    keep_unsolved: bool = True     # False: episodes the scripted policy does not solve are left out of the store
+    sync_reset_kinematics: bool = False   # True: frame 0 shows the bodies where reset put them (scene.sync_kinematics)
     episodes: int = 10
     val_episodes: int = 2
     seed: int = 0
@@ -58,6 +61,9 @@ class SimConfig:
             raise ValueError('need at least one episode')
         if self.episodes >= 100_000 or self.val_episodes >= 100_000:
             raise ValueError('at most 99999 episodes per task and split')
+        for name, sels in self.families.items():
+            if not isinstance(sels, list) or not all(isinstance(x, str) for x in sels):
+                raise ValueError(f'families.{name} must be a list of task selectors, got {sels!r}')
         if self.resolution < 8:
             raise ValueError(f'resolution must be >= 8, got {self.resolution}')
 
@@ -88,6 +94,8 @@ def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False) ->
     env = make_env(spec.task, seed)
     policy = make_policy(spec.task)
     obs, _ = env.reset()
+    if cfg.sync_reset_kinematics:
+        sync_kinematics(env)
     res = cfg.resolution
     renderer = SceneRenderer(env, res, res, cfg.camera, cfg.max_depth_m)
     bag_renderer = (SceneRenderer(env, cfg.bag.width, cfg.bag.height, cfg.camera, cfg.max_depth_m)
