@@ -169,27 +169,6 @@ def test_store_without_camera_pose_needs_one(tmp_path):
         assert np.median(nearest) < 0.01, (t, np.median(nearest))   # resize tolerance of the 320x240 bag
 
 
-def in_ci() -> bool:
-    return os.environ.get('CI', '').strip().lower() in ('true', '1', 'yes')
-
-
-@pytest.fixture(scope='module')
-def sim():
-    """The simulator, or a skip with the reason when it cannot start here (fail under CI=true)."""
-    from rodyn_ros.sim import scene
-    from rodyn_ros.sim.record import SimConfig
-    try:
-        env = scene.make_env('push', 0)
-        r = scene.SceneRenderer(env, 16, 16, SimConfig().camera)
-    except scene.SimUnavailable as exc:
-        if in_ci():
-            pytest.fail(f'CI=true but the simulator cannot start: {exc}')
-        pytest.skip(f'simulator cannot start here: {exc}')
-    r.render()
-    r.close()
-    env.close()
-    return scene
-
 
 @pytest.mark.parametrize('task', ['push', 'drawer-open'])
 def test_exported_points_lie_on_mujoco_surfaces(sim, task, tmp_path):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 
 import numpy as np
 import pytest
@@ -15,24 +14,6 @@ from rodyn_ros.config import load_config
 from rodyn_ros.paths import config_path
 from rodyn_ros.rl.drqv2 import DrQConfig, DrQV2Agent, RandomShiftsAug
 from rodyn_ros.rl.replay import EpisodeReplay, mixed_batch, pixel_channels
-from rodyn_ros.sim.camera import CameraConfig
-
-
-@pytest.fixture(scope='module')
-def sim():
-    """Skip only when the simulator cannot start here (scene.SimUnavailable), as test_sim.py's fixture."""
-    from rodyn_ros.sim import scene
-    try:
-        env = scene.make_env('push', 0)
-        r = scene.SceneRenderer(env, 16, 16, CameraConfig())
-    except scene.SimUnavailable as exc:
-        if os.environ.get('CI', '').strip().lower() in ('true', '1', 'yes'):
-            pytest.fail(f'CI=true but the simulator cannot start: {exc}')
-        pytest.skip(f'simulator cannot start here: {exc}')
-    r.render()
-    r.close()
-    env.close()
-    return scene
 
 
 def fake_obs(value: float, res: int = 8) -> dict[str, np.ndarray]:

@@ -3,7 +3,6 @@ noisy scripted episodes, their actions replayed through a tiny real world model)
 from __future__ import annotations
 
 import json
-import os
 
 import numpy as np
 import pytest
@@ -12,24 +11,6 @@ from tiny_models import write_tiny_checkpoints
 
 from rodyn_ros.config import ConfigError
 from rodyn_ros.eval.ranking import RankingConfig, average_ranks, held_out_seeds, spearman, training_layout_seeds
-from rodyn_ros.sim.camera import CameraConfig
-
-
-@pytest.fixture(scope='module')
-def sim():
-    """Skip only when the simulator cannot start here (scene.SimUnavailable), as test_sim.py's fixture."""
-    from rodyn_ros.sim import scene
-    try:
-        env = scene.make_env('push', 0)
-        r = scene.SceneRenderer(env, 16, 16, CameraConfig())
-    except scene.SimUnavailable as exc:
-        if os.environ.get('CI', '').strip().lower() in ('true', '1', 'yes'):
-            pytest.fail(f'CI=true but the simulator cannot start: {exc}')
-        pytest.skip(f'simulator cannot start here: {exc}')
-    r.render()
-    r.close()
-    env.close()
-    return scene
 
 
 def test_spearman_matches_scipy_with_and_without_ties():

@@ -5,8 +5,6 @@ reason where those are missing (and fail instead under CI=true). The shipped-sam
 """
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 from sample_paths import SAMPLE_BAG, SAMPLE_DATASET
@@ -19,29 +17,6 @@ from rodyn_ros.data.clip_store import ClipStore
 from rodyn_ros.paths import config_path
 from rodyn_ros.sim.camera import backproject, quat_xyzw_to_rotation
 from rodyn_ros.sim.record import EpisodeSpec, SimConfig
-
-
-def in_ci() -> bool:
-    return os.environ.get('CI', '').strip().lower() in ('true', '1', 'yes')
-
-
-@pytest.fixture(scope='module')
-def sim():
-    """Skip (with the reason) only when the simulator cannot start here: metaworld/mujoco missing or no
-    offscreen GL context (scene.SimUnavailable). Any other exception is a bug and fails the tests; under
-    CI=true a simulator that cannot start fails them too."""
-    from rodyn_ros.sim import scene
-    try:
-        env = scene.make_env('push', 0)
-        r = scene.SceneRenderer(env, 16, 16, SimConfig().camera)
-    except scene.SimUnavailable as exc:
-        if in_ci():
-            pytest.fail(f'CI=true but the simulator cannot start: {exc}')
-        pytest.skip(f'simulator cannot start here: {exc}')
-    r.render()
-    r.close()
-    env.close()
-    return scene
 
 
 def small_cfg(**kw) -> SimConfig:

@@ -2,30 +2,8 @@
 different layouts across seeds, the step conventions, and a scripted policy solving drawer-open."""
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
-
-from rodyn_ros.sim.camera import CameraConfig
-
-
-@pytest.fixture(scope='module')
-def sim():
-    """Skip only when the simulator cannot start here (scene.SimUnavailable), as test_sim.py's fixture;
-    under CI=true that fails instead."""
-    from rodyn_ros.sim import scene
-    try:
-        env = scene.make_env('push', 0)
-        r = scene.SceneRenderer(env, 16, 16, CameraConfig())
-    except scene.SimUnavailable as exc:
-        if os.environ.get('CI', '').strip().lower() in ('true', '1', 'yes'):
-            pytest.fail(f'CI=true but the simulator cannot start: {exc}')
-        pytest.skip(f'simulator cannot start here: {exc}')
-    r.render()
-    r.close()
-    env.close()
-    return scene
 
 
 def make(task='push', **kw):
