@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat setup.py | sha1sum | cut -c1-12)
 DEMO_OUT ?= out/demo
 
-.PHONY: setup system-deps demo test lint bench samples default-checkpoint clean
+.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation clean
 
 # Offscreen OpenGL for MuJoCo (rodyn sim): EGL on Mesa, OSMesa as the alternative backend.
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
@@ -63,13 +63,38 @@ R := $(VENV)/bin/rodyn
 DATA := out/data/sim.zarr
 default-checkpoint: setup
 	$(R) sim --episodes 50 --val-episodes 5 --seed 1 --out $(DATA)
-	$(R) train-tokenizer --data $(DATA) --out out/runs/tok_rd
+	# two phases (resumed in the same run folder): 1100 steps on 4-frame windows, then to 2000 on 8-frame
+	# windows (the evaluation horizon), batch 8 to keep the step cost; see docs/model.md "Scene fidelity"
+	$(R) train-tokenizer --data $(DATA) --out out/runs/tok_rd --steps 1100
+	$(R) train-tokenizer --data $(DATA) --out out/runs/tok_rd --steps 2000 --batch-size 8 --set train.future_frames=8
 	$(R) train-mask --data $(DATA) --out out/runs/mask/mask_net --steps 1000
 	$(R) train-ar --data $(DATA) --tokenizer out/runs/tok_rd/tokenizer --out out/runs/ar_full --steps 1200
 	$(R) export out/runs/ar_full/world_model models/default/world_model --half
 	$(R) export out/runs/mask/mask_net models/default/mask_net
 	$(R) evaluate --checkpoint models/default/world_model --data $(DATA) --split val --samples 4 \
 	  --max-windows 40 --out out/eval_default
+
+# The paper's ablation rows on the default data at one reduced, identical budget per row (ABL_TOK_STEPS tokenizer
+# steps, ABL_AR_STEPS world-model steps; "+ mask-guided AR" is the full recipe here: the perceptual loss that
+# separates "full" needs VGG weights this machine cannot download). Every step resumes; docs/model.md "Ablations".
+ABL := out/ablation
+ABL_TOK_STEPS ?= 400
+ABL_AR_STEPS ?= 400
+ablation: setup
+	$(R) sim --episodes 50 --val-episodes 5 --seed 1 --out $(DATA)
+	$(R) train-tokenizer --data $(DATA) --out $(ABL)/tok_2d --steps $(ABL_TOK_STEPS) --set 'model.modalities=[rgb]'
+	$(R) train-tokenizer --data $(DATA) --out $(ABL)/tok_naive --steps $(ABL_TOK_STEPS) --set model.fusion=naive_concat
+	$(R) train-tokenizer --data $(DATA) --out $(ABL)/tok_rd --steps $(ABL_TOK_STEPS)
+	$(R) train-ar --data $(DATA) --tokenizer $(ABL)/tok_2d/tokenizer --out $(ABL)/ar_2d --steps $(ABL_AR_STEPS) \
+	  --set model.mask_guidance=false
+	$(R) train-ar --data $(DATA) --tokenizer $(ABL)/tok_naive/tokenizer --out $(ABL)/ar_naive --steps $(ABL_AR_STEPS) \
+	  --set model.mask_guidance=false
+	$(R) train-ar --data $(DATA) --tokenizer $(ABL)/tok_rd/tokenizer --out $(ABL)/ar_rd --steps $(ABL_AR_STEPS) \
+	  --set model.mask_guidance=false
+	$(R) train-ar --data $(DATA) --tokenizer $(ABL)/tok_rd/tokenizer --out $(ABL)/ar_full --steps $(ABL_AR_STEPS)
+	$(R) evaluate --checkpoint $(ABL)/ar_full/world_model --ablation "2D baseline=$(ABL)/ar_2d/world_model" \
+	  --ablation "naive concat=$(ABL)/ar_naive/world_model" --ablation "+ RD tokenizer=$(ABL)/ar_rd/world_model" \
+	  --data $(DATA) --split val --samples 4 --max-windows 40 --no-rewards --out $(ABL)/eval
 
 # Regenerates the small sample data shipped in samples/ (see samples/README.md).
 samples: setup

@@ -33,7 +33,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     commands = {
         'bag2dataset': (bag2dataset.build_parser, bag2dataset.run,
                         'convert rosbag2 / mcap demos into a clip store'),
-        'sim': (sim_cli.build_parser, sim_cli.run, 'scripted Meta-World demonstrations into a clip store'),
+        'sim': (sim_cli.build_parser, sim_cli.run,
+                'scripted Meta-World demonstrations (any of the 50 scripted tasks; --list-tasks) into a clip store'),
         'train-tokenizer': (train_tokenizer.build_parser, train_tokenizer.run,
                             'train the Robot-Dynamic tokenizer (DDP under torchrun)'),
         'eval-tokenizer': (eval_tokenizer.build_parser, eval_tokenizer.run,
