@@ -57,6 +57,15 @@ def pooled_mask(mask: torch.Tensor, valid: torch.Tensor | None, size: int) -> to
 CONTEXT_KEYS = ('rgb', 'depth', 'robot_mask', 'robot_mask_valid', 'ee_pose', 'gripper')
 
 
+def sampling_probs(logits: torch.Tensor, temperature: float, top_k: int | None) -> torch.Tensor:
+    """The distribution a session samples a token from: softmax(logits / temperature) over the top_k."""
+    logits = logits.float() / temperature
+    if top_k:
+        kth = torch.topk(logits, min(top_k, logits.shape[-1]), dim=-1).values[..., -1:]
+        logits = logits.masked_fill(logits < kth, float('-inf'))
+    return torch.softmax(logits, dim=-1)
+
+
 class RolloutSession:
     """One stepwise rollout of B contexts x N samples (see the module docstring). `model` is the
     `WorldModel` (not imported here: world_model.py imports this module)."""
@@ -221,13 +230,10 @@ class RolloutSession:
         return self.model.transformer.step(x, self.cache)
 
     def _sample(self, logits: torch.Tensor) -> torch.Tensor:
+        """Token ids (B,) from logits (B, V): argmax at temperature 0, else a draw from sampling_probs."""
         if self.temperature <= 0:
             return logits.argmax(-1)
-        logits = logits.float() / self.temperature
-        if self.top_k:
-            kth = torch.topk(logits, min(self.top_k, logits.shape[-1]), dim=-1).values[..., -1:]
-            logits = logits.masked_fill(logits < kth, float('-inf'))
-        probs = torch.softmax(logits, dim=-1)
+        probs = sampling_probs(logits, self.temperature, self.top_k)
         gen = self.generator
         return torch.multinomial(probs.cpu() if gen is not None and gen.device.type == 'cpu' else probs, 1,
                                  generator=gen).squeeze(-1).to(logits.device)

@@ -35,7 +35,7 @@ from ..config import ConfigError, load_config, to_dict
 from ..data.clip_dataset import episode_origin, open_stores
 from ..data.clip_store import REQUIRED_KEYS, ClipStore, ClipStoreError
 from ..model.checkpoint import CheckpointError, read_meta
-from ..model.rollout import CONTEXT_KEYS, RolloutSession
+from ..model.rollout import CONTEXT_KEYS, RolloutSession, sampling_probs
 
 log = logging.getLogger(__name__)
 
@@ -111,11 +111,7 @@ class RowSeededSession(RolloutSession):
     def _sample(self, logits: torch.Tensor) -> torch.Tensor:
         if self.temperature <= 0:
             return logits.argmax(-1)
-        logits = logits.float() / self.temperature
-        if self.top_k:
-            kth = torch.topk(logits, min(self.top_k, logits.shape[-1]), dim=-1).values[..., -1:]
-            logits = logits.masked_fill(logits < kth, float('-inf'))
-        cdf = torch.softmax(logits, dim=-1).double().cpu().cumsum(-1)
+        cdf = sampling_probs(logits, self.temperature, self.top_k).double().cpu().cumsum(-1)
         u = torch.from_numpy(np.array([g.random() for g in self.row_rngs]))[:, None] * cdf[:, -1:]
         ids = torch.searchsorted(cdf, u).squeeze(-1).clamp_(max=logits.shape[-1] - 1)
         return ids.to(logits.device)
