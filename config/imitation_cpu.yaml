@@ -1,8 +1,9 @@
 # The imitation experiment (issue 14): python -m rodyn_ros.policy.experiment --out runs/imitation
 # One policy per (variant, task), trained on the same demo action sequences, evaluated closed loop in
 # Meta-World. See docs/imitation_experiment.md for the variants, the seeds and the expected run time.
-tasks: [push, drawer-open]   # Meta-World tasks (of the world model's training tasks: push, pick-place, hammer,
-                             #   drawer-open); one policy per task and variant
+tasks: [push, hammer]        # Meta-World tasks (of the world model's training tasks: push, pick-place, hammer,
+                             #   drawer-open); one policy per task and variant. Both need the cloud (state-only
+                             #   policies fail them); drawer-open is solved from the EE state alone
 demos: 15                    # scripted demos per task (rodyn sim training episodes, layout seeds 2 (demo_seed x 100000 + i))
 demo_seed: 1                 # rodyn sim --seed of the demos
 world_model: null            # world-model checkpoint prefix for rodyn synthesize (null: models/default/world_model)

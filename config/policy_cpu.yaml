@@ -1,5 +1,5 @@
-# The point-cloud policy (rodyn train-policy), sized for the 2-core CPU: one task's 10-20 demos train in
-# ~5-10 min on the idle machine. `rodyn train-policy --data demos_dp3.zarr --out runs/policy/push`;
+# The point-cloud policy (rodyn train-policy), sized for the 2-core CPU: 1500 steps on one task's 10-20 demos
+# with 512-point clouds take ~15 min at 1 thread on the loaded machine (0.59 s/step), less when idle. `rodyn train-policy --data demos_dp3.zarr --out runs/policy/push`;
 # `--set model.head=diffusion`, `--state-only` etc. See docs/imitation_experiment.md.
 model:
   use_point_cloud: true            # false = state only (the experiment's variant e)
@@ -17,7 +17,7 @@ model:
   diffusion_inference_steps: 8     # diffusion head only: DDIM steps per prediction
   # n_points, point_channels, state_dim and action_dim are taken from the data when training starts
 train:
-  steps: 3000                      # optimizer steps
+  steps: 1500                      # optimizer steps (push: 800 and 2000 gave the same closed-loop success)
   batch_size: 64                   # windows per step
   lr: 1.0e-3                       # peak learning rate (linear warm-up, cosine decay to 10%)
   weight_decay: 1.0e-6             # AdamW

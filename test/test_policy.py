@@ -322,3 +322,16 @@ def test_derived_stores_for_the_one_sample_and_null_variants(tmp_path):
     np.testing.assert_array_equal(null.point_cloud[3:7], np.repeat(full.point_cloud[3:4], 4, axis=0))
     np.testing.assert_array_equal(null.state, full.state)           # the actions and states stay the demo's
     np.testing.assert_array_equal(null.action, full.action)
+
+
+def test_an_experiment_folder_resumes_only_the_same_experiment(tmp_path):
+    from rodyn_ros.config import ConfigError, to_dict
+    from rodyn_ros.policy.experiment import EvalSettings, ImitationConfig, check_same_experiment
+
+    path = tmp_path / 'config.json'
+    path.write_text(json.dumps(to_dict(ImitationConfig(demos=2))))
+    check_same_experiment(path, ImitationConfig(demos=2, variants=['real']))    # other variants: fine
+    with pytest.raises(ConfigError, match='demos'):
+        check_same_experiment(path, ImitationConfig(demos=15))
+    with pytest.raises(ConfigError, match='seed_base'):
+        ImitationConfig(demo_seed=3, eval=EvalSettings(seed_base=3))

@@ -45,7 +45,7 @@ class EvalSettings:
 
 @dataclass
 class ImitationConfig:
-    tasks: list[str] = field(default_factory=lambda: ['push', 'drawer-open'])
+    tasks: list[str] = field(default_factory=lambda: ['push', 'hammer'])
     demos: int = 15
     demo_seed: int = 1
     world_model: str | None = None
@@ -253,6 +253,7 @@ def run_experiment(cfg: ImitationConfig, out: str | Path, progress: bool = True)
 
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
+    check_same_experiment(root / 'config.json', cfg)
     (root / 'config.json').write_text(json.dumps(to_dict(cfg), indent=2))
     t_start = time.perf_counter()
     data, rows, timing = {}, [], {}
@@ -292,6 +293,21 @@ def run_experiment(cfg: ImitationConfig, out: str | Path, progress: bool = True)
     (root / 'results.json').write_text(json.dumps(summary, indent=2, default=str))
     (root / 'table.md').write_text(table + '\n\n' + pooled_table(summary['pooled']) + '\n')
     return summary
+
+
+FREE_KEYS = ('variants', 'fidelity_frames')   # may change between runs in one folder; everything else may not
+
+
+def check_same_experiment(path: Path, cfg: ImitationConfig) -> None:
+    """A rerun resumes only the same experiment: stages skip outputs that exist, so a folder made with other
+    demos, models, exports, policy or evaluation settings would mix stale results into the table."""
+    if not path.is_file():
+        return
+    old, new = json.loads(path.read_text()), json.loads(json.dumps(to_dict(cfg)))
+    diff = sorted(k for k in set(old) | set(new) if k not in FREE_KEYS and old.get(k) != new.get(k))
+    if diff:
+        raise ConfigError(f'{path.parent} holds an experiment with other settings ({", ".join(diff)}: '
+                          f'{[old.get(k) for k in diff]} there, {[new.get(k) for k in diff]} now); use a new --out')
 
 
 def ckpt_done(prefix: Path, cfg: ImitationConfig, overrides: dict[str, Any]) -> bool:

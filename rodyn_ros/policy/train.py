@@ -27,7 +27,7 @@ from .model import PointCloudPolicy, PolicyConfig
 
 @dataclass
 class PolicyTrainConfig:
-    steps: int = 3000
+    steps: int = 1500
     batch_size: int = 64
     lr: float = 1e-3
     weight_decay: float = 1e-6
