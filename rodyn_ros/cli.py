@@ -20,6 +20,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .eval import rewards as eval_rewards
     from .eval import rollouts as eval_world_model
     from .model.checkpoint import CheckpointError
+    from .policy import evaluate as eval_policy
+    from .policy import experiment as imitation
+    from .policy import train as train_policy
     from .rl import mbrl
     from .sim import cli as sim_cli
     from .synth import dp3_export, synthesize
@@ -51,6 +54,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                          'imagined vs real returns of noisy scripted episodes on held-out layouts (Spearman per task)'),
         'mbrl': (mbrl.build_parser, mbrl.run,
                  'MBPO-style DrQ-v2 with the world model as a learned simulator, and a real-only baseline'),
+        'train-policy': (train_policy.build_parser, train_policy.run,
+                         'train the point-cloud policy (DP3-style) on DP3-layout demos, real and/or imagined'),
+        'eval-policy': (eval_policy.build_parser, eval_policy.run,
+                        'a policy closed loop in Meta-World on held-out layouts: success rate, Wilson 95% interval'),
+        'imitation': (imitation.build_parser, imitation.run,
+                      'the imitation experiment: real / imagined / null / real+imagined / state-only policies'),
         'export': (export.build_parser, export.run, 'copy a checkpoint for shipping (optionally float16)'),
         'synthesize': (synthesize.build_parser, synthesize.run,
                        'imagine demos forward from their recorded actions into a clip store (imagined episodes)'),

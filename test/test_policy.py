@@ -4,7 +4,6 @@ in Meta-World (the sim fixture skips where the simulator cannot start; under CI=
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -213,23 +212,6 @@ def test_eval_layouts_are_disjoint_from_the_demos():
                                        {'uid': 'imagined:metaworld:push:200002:seed0:sample1:abcd'}]}}
     assert demo_layout_seeds(obs) == {200000, 200002}
 
-
-@pytest.fixture(scope='module')
-def sim():
-    """Skip (with the reason) only when the simulator cannot start here; under CI=true fail instead."""
-    from rodyn_ros.sim import scene
-    from rodyn_ros.sim.record import SimConfig
-    try:
-        env = scene.make_env('push', 0)
-        r = scene.SceneRenderer(env, 16, 16, SimConfig().camera)
-    except scene.SimUnavailable as exc:
-        if os.environ.get('CI', '').strip().lower() in ('true', '1', 'yes'):
-            pytest.fail(f'CI=true but the simulator cannot start: {exc}')
-        pytest.skip(f'simulator cannot start here: {exc}')
-    r.render()
-    r.close()
-    env.close()
-    return scene
 
 
 def test_executor_replays_recorded_demos_to_success(sim):
