@@ -1,5 +1,5 @@
 # rodyn mbrl on this 2-core CPU: a SMOKE RUN of the whole MBPO loop, far too short to learn a Meta-World task
-# (both runs about 11 minutes, estimated from component timings on the loaded machine: docs/mbrl.md). Every key
+# (both runs: 4.6 minutes measured on this CPU, docs/mbrl.md). Every key
 # is optional; omitted keys take MBRLConfig's defaults (rodyn_ros/rl/mbrl.py, close to config/mbrl_gpu.yaml).
 task: drawer-open              # Meta-World task (one the world model was trained on)
 checkpoint: models/default/world_model   # world-model checkpoint prefix (with a reward head)
