@@ -287,7 +287,7 @@ def test_evaluate_reports_models_and_baselines(trained, tmp_path):
     from rodyn_ros.data.clip_dataset import ClipDataset
 
     ds = ClipDataset(SAMPLE_DATASET, 2, 4, split='val', stride=6)
-    psnr, psnr_obj = [], []
+    psnr, psnr_obj, moved_obj = [], [], []
     for i in (0, len(ds) - 1):
         w = ds[i]
         real, last = w['rgb'][2:].astype(np.float64) / 255, w['rgb'][1].astype(np.float64) / 255
@@ -296,7 +296,14 @@ def test_evaluate_reports_models_and_baselines(trained, tmp_path):
         obj = w['object_mask'][2:] > 0
         psnr_obj.append(np.nanmean([min(100.0, 10 * np.log10(1 / max(e[o].mean(), 1e-10))) if o.any() else np.nan
                                     for e, o in zip(err, obj)]))
+        moved = [o.any() and (np.abs(r - last).max(-1)[o] > 0.5 / 255).any() for r, o in zip(real, obj)]
+        vals = [min(100.0, 10 * np.log10(1 / max(e[o].mean(), 1e-10))) for e, o, m in zip(err, obj, moved) if m]
+        if vals:
+            moved_obj.append(np.mean(vals))
     base = res['results']['copy-last-frame']['mean']
+    assert moved_obj    # the sample's two windows: one with the object still, one with it moving
+    assert abs(base['psnr_object_moved'] - np.mean(moved_obj)) < 1e-3 and base['psnr_object_moved'] < 100
+    assert base['psnr_object_still'] == 100.0          # still objects: copy-last-frame is exact (capped)
     assert abs(base['psnr'] - np.mean(psnr)) < 1e-3 and abs(base['psnr_object'] - np.mean(psnr_obj)) < 1e-3
     f = res['action_following']['RoDyn']
     assert set(f) >= {'recorded', 'hold', 'mirrored', 'recorded_minus_hold'} and f['windows'] == 2

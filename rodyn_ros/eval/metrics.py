@@ -33,6 +33,15 @@ def masked_psnr(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) ->
     return torch.where(n > 0, out, torch.full_like(out, float('nan')))
 
 
+def object_moved(real: torch.Tensor, last: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(N,) bool: the frame's pixels inside `mask` (N, H, W) differ from the newest context frame's `last`
+    (N, H, W, 3): the object moved, or the arm passed over it. On the other frames copy-last-frame is exact
+    (100 dB), so a mean of per-frame object PSNR mixes saturated static frames with the ones that matter;
+    reporting the two groups apart keeps the figure readable."""
+    diff = (_to_float01(real) - _to_float01(last)).abs().amax(1) > 0.5 / 255     # (N, H, W)
+    return (diff & mask.bool()).flatten(1).any(1)
+
+
 def _gaussian(size: int = 11, sigma: float = 1.5) -> torch.Tensor:
     x = torch.arange(size, dtype=torch.float64) - (size - 1) / 2
     g = torch.exp(-x ** 2 / (2 * sigma ** 2))

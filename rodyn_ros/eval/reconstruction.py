@@ -64,8 +64,14 @@ def frame_metrics(phys: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
     if 'object_mask' in batch:   # PSNR inside the movable objects: what a scene-erasing model loses
         has = batch['object_mask_valid'][:, sl].flatten(0, 1)
         obj = batch['object_mask'][:, sl].flatten(0, 1) > 0
-        vals['psnr_object'] = [v for v in metrics.masked_psnr(fake_rgb, real_rgb, obj)[has].tolist()
-                               if np.isfinite(v)]
+        per = metrics.masked_psnr(fake_rgb, real_rgb, obj)
+        vals['psnr_object'] = [v for v in per[has].tolist() if np.isfinite(v)]
+        if sl.start:   # future frames: split into object moved / still against the newest context frame
+            k = real_rgb.shape[0] // batch['rgb'].shape[0]
+            last = batch['rgb'][:, sl.start - 1, None].expand(-1, k, *batch['rgb'].shape[2:]).flatten(0, 1)
+            moved = metrics.object_moved(real_rgb, last, obj)
+            for key, sel in (('psnr_object_moved', moved), ('psnr_object_still', ~moved)):
+                vals[key] = [v for v in per[has & sel].tolist() if np.isfinite(v)]
     if lpips_fn is not None:
         vals['lpips'] = lpips_fn(fake_rgb, real_rgb).tolist()
     return vals

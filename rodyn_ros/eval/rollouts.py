@@ -34,7 +34,7 @@ from .reconstruction import keys_for
 
 KEYS = ['rgb', 'depth', 'robot_mask', 'robot_mask_valid', 'ee_pose', 'gripper', 'action']
 HIGHER_IS_BETTER = {'psnr': True, 'ssim': True, 'psnr_robot': True, 'psnr_object': True, 'mask_iou': True,
-                    'depth_absrel': False, 'lpips': False}
+                    'psnr_object_moved': True, 'psnr_object_still': True, 'depth_absrel': False, 'lpips': False}
 PLANS = ('recorded', 'hold', 'mirrored')   # the action-following check (module docstring)
 
 
@@ -49,8 +49,11 @@ def counterfactual_plans(plan: torch.Tensor, state: torch.Tensor) -> dict[str, t
     return {'recorded': plan, 'hold': hold, 'mirrored': mirrored}
 
 
-def frame_scores(pred: dict[str, torch.Tensor], real: dict[str, torch.Tensor], lpips_fn=None) -> dict[str, float]:
-    """Mean over the K frames of one predicted clip; tensors (K, ...) on the CPU."""
+def frame_scores(pred: dict[str, torch.Tensor], real: dict[str, torch.Tensor], lpips_fn=None,
+                 last_rgb: torch.Tensor | None = None) -> dict[str, float]:
+    """Mean over the K frames of one predicted clip; tensors (K, ...) on the CPU. With `last_rgb` (K, H, W, 3),
+    the newest context frame repeated, object PSNR is also split into frames where the object moved (or was
+    passed over) and frames where it stood still (metrics.object_moved)."""
     out = {'psnr': float(metrics.psnr(pred['rgb'], real['rgb']).mean()),
            'ssim': float(metrics.ssim(pred['rgb'], real['rgb']).mean())}
     robot = real['robot_mask'] > 0
@@ -59,7 +62,14 @@ def frame_scores(pred: dict[str, torch.Tensor], real: dict[str, torch.Tensor], l
     if 'object_mask' in real:
         obj = (real['object_mask'] > 0) & real['object_mask_valid'][:, None, None]
         if obj.any():
-            out['psnr_object'] = float(np.nanmean(metrics.masked_psnr(pred['rgb'], real['rgb'], obj).numpy()))
+            per = metrics.masked_psnr(pred['rgb'], real['rgb'], obj)
+            out['psnr_object'] = float(np.nanmean(per.numpy()))
+            if last_rgb is not None:
+                moved = metrics.object_moved(real['rgb'], last_rgb, obj) & obj.flatten(1).any(1)
+                still = ~moved & obj.flatten(1).any(1)
+                for key, sel in (('psnr_object_moved', moved), ('psnr_object_still', still)):
+                    if sel.any():
+                        out[key] = float(np.nanmean(per[sel].numpy()))
     if pred.get('depth') is not None:
         out['depth_absrel'] = float(np.nanmean(metrics.depth_errors(pred['depth'], real['depth'])['absrel'].numpy()))
     if pred.get('mask') is not None and bool(real['robot_mask_valid'].all()):
@@ -119,7 +129,7 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
         last = {'rgb': batch['rgb'][0, t0 - 1].expand_as(real['rgb']),
                 'depth': batch['depth'][0, t0 - 1].expand_as(real['depth']),
                 'mask': batch['robot_mask'][0, t0 - 1].float().expand_as(real['depth'])}
-        window_scores = {'copy-last-frame': [frame_scores(last, real, lpips_fn)]}
+        window_scores = {'copy-last-frame': [frame_scores(last, real, lpips_fn, last['rgb'])]}
         shown = {'real': real}
         state = torch.cat([batch['ee_pose'][:, t0 - 1].float(), batch['gripper'][:, t0 - 1, None].float()], -1)
         plans = counterfactual_plans(plan.float(), state)
@@ -131,7 +141,7 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
             for s in range(samples):
                 pred = {'rgb': r.rgb[0, s].cpu(), 'depth': None if r.depth is None else r.depth[0, s].cpu(),
                         'mask': None if r.mask is None else r.mask[0, s].cpu()}
-                per.append(frame_scores(pred, real, lpips_fn))
+                per.append(frame_scores(pred, real, lpips_fn, last['rgb']))
                 if s == 0:
                     shown[name] = pred
             window_scores[name] = per
@@ -143,7 +153,7 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
                                            real['robot_mask'].repeat(samples, 1, 1)).mean()
                     follow[name][kind].append(float(iou))
         rec = reconstruct_future(first, batch, t0)
-        window_scores['tokenizer reconstruction'] = [frame_scores(rec, real, lpips_fn)]
+        window_scores['tokenizer reconstruction'] = [frame_scores(rec, real, lpips_fn, last['rgb'])]
         if i3d is not None:
             for name, clip in (('real', real['rgb']), ('copy-last-frame', last['rgb']),
                                ('tokenizer reconstruction', rec['rgb']), *((k, shown[k]['rgb']) for k in models)):
@@ -195,7 +205,8 @@ def reconstruct_future(model, batch: dict[str, torch.Tensor], t0: int) -> dict[s
 
 
 HEAD = {'psnr': 'PSNR ↑', 'ssim': 'SSIM ↑', 'depth_absrel': 'depth AbsRel ↓', 'mask_iou': 'mask IoU ↑',
-        'psnr_robot': 'PSNR in robot mask ↑', 'psnr_object': 'PSNR in object mask ↑', 'lpips': 'LPIPS ↓'}
+        'psnr_robot': 'PSNR in robot mask ↑', 'psnr_object': 'PSNR in object mask ↑',
+        'psnr_object_moved': 'object PSNR, moved ↑', 'psnr_object_still': 'object PSNR, still ↑', 'lpips': 'LPIPS ↓'}
 
 
 def _rows(results: dict[str, Any], samples: int, cols: list[str], prefix: str = '', best: bool = True
