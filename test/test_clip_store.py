@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
+from child_process import restore_sigint
 
 from rodyn_ros.data.actions import ACTION_DEFINITION, ACTION_NAMES
 from rodyn_ros.data.clip_dataset import ClipDataset, episode_splits
@@ -142,7 +143,8 @@ def test_ctrl_c_during_conversion_then_rerun_completes(bag_factory, tmp_path):
     cmd = [sys.executable, '-m', 'rodyn_ros.data.bag2dataset', *bags, '-o', str(out), '--workers', '1',
            '--no-progress']
     env = {**os.environ, 'PYTHONPATH': str(REPO)}
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=restore_sigint)
     meta = out / 'meta' / '.zattrs'
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:

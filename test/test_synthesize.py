@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from child_process import restore_sigint
 from sample_paths import REPO, SAMPLE_DATASET
 from tiny_models import write_tiny_checkpoints
 
@@ -120,7 +121,7 @@ def test_resume_after_ctrl_c_skips_finished_episodes(tiny, imagined, tmp_path):
     code = 'import sys; from rodyn_ros.synth.synthesize import build_parser, run; ' \
            'sys.exit(run(build_parser().parse_args(sys.argv[1:])))'
     proc = subprocess.Popen([sys.executable, '-c', code, *argv], env=env, cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=restore_sigint)
     deadline = time.monotonic() + 60
     try:
         while time.monotonic() < deadline and proc.poll() is None:   # Ctrl-C once one episode is committed
