@@ -46,6 +46,7 @@ def main() -> None:
     p.add_argument('--samples', type=int, default=1)
     p.add_argument('--compiled', action='store_true', help='predictor with compiled_decode:=true')
     p.add_argument('--decode-on-demand', action='store_true', help='predictor with decode_on_demand:=true')
+    p.add_argument('--decode-passes', type=int, default=0, help='predictor decode_passes (parallel decoding)')
     p.add_argument('--torch-threads', type=int, default=None, help='predictor torch_threads (default: its own)')
     args = p.parse_args()
 
@@ -72,6 +73,8 @@ def main() -> None:
         cmd += ['-p', 'compiled_decode:=true']
     if args.decode_on_demand:
         cmd += ['-p', 'decode_on_demand:=true']
+    if args.decode_passes:
+        cmd += ['-p', f'decode_passes:={args.decode_passes}']
     if args.torch_threads is not None:
         cmd += ['-p', f'torch_threads:={args.torch_threads}']
     pred = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

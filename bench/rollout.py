@@ -6,7 +6,10 @@
 --compiled both: eager vs the compiled fixed-shape decode step (rodyn_ros.model.fast_decode), batch 1 and 4
 samples, interleaved repeat by repeat in this one process (ratios are what to compare on a loaded machine);
 the compile (warm-up) time is printed. --compiled on / off: only that step. --skip-variants: no cache /
-fusion variant rows (the quick latency run).
+fusion variant rows (the quick latency run). --passes 2,4: token-by-token decoding vs P parallel passes per
+frame (a checkpoint trained with parallel_decoding), batch 1 and 4 samples, interleaved.
+
+    .venv/bin/python bench/rollout.py --checkpoint models/default/world_model --passes 2,4 --threads 2 --skip-variants
 
 1. persistent KV cache vs re-prefilling the whole prefix for every new frame (iVideoGPT) vs no cache at all;
 2. RD tokens (one fused grid per frame) vs naive concat (a grid per modality: 3x the tokens);
@@ -97,6 +100,25 @@ def compare_compiled(wm: WorldModel, which: str, repeats: int, horizon: int = 8)
             print(f'  {samples} sample(s): compiled speed-up {e / c:.2f}x (p50), tokens identical (seed 0): {same}')
 
 
+def compare_passes(wm: WorldModel, passes: list[int], repeats: int, horizon: int = 8) -> None:
+    """Token-by-token (eager) vs P-pass parallel decoding, interleaved, and how many sequential transformer
+    calls each makes per rollout."""
+    device = next(wm.parameters()).device
+    ctx, plan = inputs(wm.tokenizer.cfg.resolution, horizon, device)
+    nd = wm.transformer.cfg.dynamics_tokens
+    for samples in (1, 4):
+        fns = {'token by token': lambda r, s=samples: wm.rollout(ctx, plan, n_samples=s, top_k=100, seed=max(r, 0))}
+        for p in passes:
+            fns[f'{p} passes'] = (lambda r, s=samples, p=p: wm.rollout(ctx, plan, n_samples=s, top_k=100,
+                                                                       seed=max(r, 0), passes=p))
+        res = interleaved(fns, device, repeats)
+        base = statistics.median(res['token by token'])
+        for k, ts in res.items():
+            calls = horizon * (nd + 1) if k == 'token by token' else horizon * int(k.split()[0])
+            print(f'  {horizon}-frame rollout, {samples} sample(s), {k:14s}: {fmt(ts)}  '
+                  f'({calls} sequential transformer calls, {base / statistics.median(ts):.2f}x)')
+
+
 def fmt(ts: list[float]) -> str:
     return f'p50 {statistics.median(ts) * 1e3:7.1f} ms  p95 {np.percentile(ts, 95) * 1e3:7.1f} ms'
 
@@ -110,6 +132,8 @@ def main() -> None:
     p.add_argument('--compiled', choices=('off', 'on', 'both'), default=None,
                    help='eager vs compiled decode step at batch 1 and 4 samples (interleaved)')
     p.add_argument('--skip-variants', action='store_true', help='skip the cache-mode and fusion rows')
+    p.add_argument('--passes', help='comma-separated parallel decoding passes to compare with token-by-token '
+                                    '(a checkpoint trained with parallel_decoding)')
     args = p.parse_args()
     device = setup(args.device, args.threads)
     default = load_world_model(args.checkpoint, device) if args.checkpoint else build('rd', device=device)
@@ -120,6 +144,10 @@ def main() -> None:
     if args.compiled:
         with torch.inference_mode():
             compare_compiled(default, args.compiled, args.repeats)
+        print(f'load after: {os.getloadavg()[0]:.2f}')
+    if args.passes:
+        with torch.inference_mode():
+            compare_passes(default, [int(v) for v in args.passes.split(',')], args.repeats)
         print(f'load after: {os.getloadavg()[0]:.2f}')
     if args.skip_variants:
         return

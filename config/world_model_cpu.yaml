@@ -11,8 +11,13 @@ model:
   reward_head: true            # predict the reward of each transition (used when the store has rewards)
   rope_base: 10000.0
   max_future_frames: 8         # longest rollout the model serves (sets the KV-cache size)
+  parallel_decoding: false    # also train the masked query stream: frames then decode in a few passes
+                               #   (RolloutSession passes=P, predictor decode_passes) as well as token by token
+  parallel_weight: 1.0        # weight of the query stream's cross-entropy in the loss
 train:
   tokenizer: ''                # tokenizer checkpoint prefix (or --tokenizer)
+  init: ''                     # world-model checkpoint prefix a new run starts from (or --init): its
+                               #   architecture and weights; a fine-tune may add parallel_decoding
   context_frames: 2            # T0: must be what the tokenizer was trained with
   future_frames: 8             # K frames per training window
   batch_size: 16

@@ -10,8 +10,13 @@ model:
   reward_head: true
   rope_base: 10000.0
   max_future_frames: 16
+  parallel_decoding: false    # also train the masked query stream: frames then decode in a few passes
+                               #   (RolloutSession passes=P, predictor decode_passes) as well as token by token
+  parallel_weight: 1.0        # weight of the query stream's cross-entropy in the loss
 train:
   tokenizer: ''
+  init: ''                     # world-model checkpoint prefix a new run starts from (or --init): its
+                               #   architecture and weights; a fine-tune may add parallel_decoding
   context_frames: 2
   future_frames: 8
   batch_size: 64

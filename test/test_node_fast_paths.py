@@ -1,7 +1,7 @@
-"""The predictor node with the issue-13 speed options on: decode_on_demand (raw Images kept in the history,
-only the frames a request uses decoded, in the worker) and compiled_decode (the compiled decode step, warmed
-up at start). Reuses test_nodes' end-to-end checks with those parameters added. Cost: ~1 min (the compile of
-the tiny model's decode step at node start is most of it)."""
+"""The predictor node with the issue-13 speed options on: decode_on_demand (raw Images kept in the history, only the
+frames a request uses decoded, in the worker) and compiled_decode (the compiled decode step, warmed up at start),
+and decode_passes (parallel decoding of a frame's tokens). Reuses test_nodes' end-to-end checks with those
+parameters added. Cost: ~1 min (the compile of the tiny model's decode step at node start is most of it)."""
 from __future__ import annotations
 
 import pytest
@@ -45,3 +45,28 @@ def test_compiled_decode_warms_up_at_start_and_publishes(tiny):
         col.close()
     assert code == 0 and 'Traceback' not in out, out[-3000:]
     assert 'compiled decode step' in out, out[-3000:]
+
+
+def test_decode_passes_publishes_what_a_parallel_core_predicts(tmp_path_factory, monkeypatch):
+    """decode_passes:=2 on a checkpoint trained with parallel_decoding: the node's frames equal PredictorCore's
+    with passes=2 on the same inputs (the parameter reaches the rollout)."""
+    from rodyn_ros.serving import predictor_core
+
+    par = T.write_tiny_checkpoints(tmp_path_factory.mktemp('parallel'), parallel_decoding=True)
+    with_params(monkeypatch, 'decode_passes:=2')
+    monkeypatch.setattr(predictor_core, 'PredictorCore', _with_passes(predictor_core.PredictorCore, 2))
+    T.test_published_values_equal_an_in_process_prediction(par)
+
+
+def _with_passes(cls, passes):
+    class WithPasses(cls):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **{**kwargs, 'passes': passes})
+    return WithPasses
+
+
+def test_decode_passes_needs_a_parallel_checkpoint(tiny):
+    domain = T.next_domain()
+    code, out = T.stop_after(T.spawn(T.predictor_args(*tiny, '-p', 'decode_passes:=4'), domain))
+    assert code == 2 and 'Traceback' not in out, out[-3000:]
+    assert 'decode_passes=4 needs a checkpoint trained with parallel_decoding' in out, out[-3000:]

@@ -19,13 +19,13 @@ TINY_TOK = dict(width=32, heads=2, stem_depth=1, encoder_depth=1, decoder_depth=
                 context_codebook=32, dynamics_codebook=32, refine_channels=0, restart_every=0)
 
 
-def write_tiny_checkpoints(root: Path, rate_hz: float = 20.0, resolution: int = 64, max_future: int = 8
-                           ) -> tuple[Path, Path]:
+def write_tiny_checkpoints(root: Path, rate_hz: float = 20.0, resolution: int = 64, max_future: int = 8,
+                           parallel_decoding: bool = False) -> tuple[Path, Path]:
     torch.manual_seed(0)
     tc = TokenizerConfig(**{**TINY_TOK, 'resolution': resolution}, depth_mean=1.2, depth_std=0.3)
     wc = TransformerConfig(width=32, depth=2, heads=2, context_frames=2, context_tokens=tc.context_tokens,
                            dynamics_tokens=tc.dynamics_tokens, context_vocab=32, dynamics_vocab=32,
-                           max_future_frames=max_future)
+                           max_future_frames=max_future, parallel_decoding=parallel_decoding)
     tok, tr = Tokenizer(tc), WorldTransformer(wc)
     run = ARRunConfig(model=wc)
     config = {'run': to_dict(run), 'model': to_dict(wc), 'tokenizer': to_dict(tc), 'tokenizer_sha256': 'tiny',

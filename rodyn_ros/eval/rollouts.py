@@ -11,6 +11,8 @@ Action following: each window is also rolled out with the current pose held and 
 mirrored about it; the predicted robot mask is scored against the real future mask for all three plans.
 LPIPS and FVD only with weight files given by path (`--lpips-*`, `--i3d-weights`); otherwise reported as not
 computed, never estimated.
+Decoding rows: `--passes P` (repeatable) adds a row of the same checkpoint decoded in P parallel passes per frame
+(a model trained with parallel_decoding, issue 13), to compare with its token-by-token row in one table.
 Writes results.json, table.md, grid.png and rollout.gif into --out.
 """
 from __future__ import annotations
@@ -91,6 +93,23 @@ def aggregate(per_window: list[list[dict[str, float]]]) -> dict[str, dict[str, f
             best[key].append(max(vals) if HIGHER_IS_BETTER[key] else min(vals))
     return {'mean': {k: float(np.mean(v)) for k, v in mean.items()},
             'best': {k: float(np.mean(v)) for k, v in best.items()}}
+
+
+class PassesDecoding:
+    """A world model whose rollouts decode each frame in `passes` parallel passes (an evaluate row)."""
+
+    def __init__(self, model, passes: int):
+        if not model.transformer.cfg.parallel_decoding:
+            raise ValueError(f'--passes {passes}: the checkpoint was not trained with parallel_decoding')
+        if not 1 <= passes <= model.transformer.cfg.dynamics_tokens:
+            raise ValueError(f'--passes must be in 1..{model.transformer.cfg.dynamics_tokens}, got {passes}')
+        self.model, self.passes = model, passes
+
+    def rollout(self, *args, **kwargs):
+        return self.model.rollout(*args, passes=self.passes, **kwargs)
+
+    def __getattr__(self, name: str):
+        return getattr(self.model, name)
 
 
 @torch.no_grad()
@@ -289,6 +308,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--checkpoint', required=True, help='world-model checkpoint prefix (runs/ar/world_model)')
     p.add_argument('--ablation', action='append', default=[], metavar='NAME=CHECKPOINT',
                    help='another world-model checkpoint to evaluate in the same run (repeatable)')
+    p.add_argument('--passes', action='append', type=int, default=[], metavar='P',
+                   help='also a row of --checkpoint decoded in P parallel passes per frame (repeatable; models '
+                        'trained with model.parallel_decoding)')
     p.add_argument('--data', required=True)
     p.add_argument('--split', default='val', choices=['train', 'val', 'all'])
     p.add_argument('--horizon', type=int, default=8)
@@ -323,7 +345,9 @@ def run(args: argparse.Namespace) -> int:
                 return 2
             name, path = spec.split('=', 1)
             models[name] = load_world_model(path, d.device)
-    except CheckpointError as exc:
+        for passes in args.passes:
+            models[f'RoDyn, {passes} passes'] = PassesDecoding(models['RoDyn'], passes)
+    except (CheckpointError, ValueError) as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2
     i3d = None

@@ -7,6 +7,12 @@ of the newest context frame for the first step, the model's own predicted mask o
 frame after that), reads the reward head at [S_t], samples the frame's dynamic tokens one at a time, and
 decodes the frame with the dynamics decoder. `WorldModel.rollout` is one `step` with the whole plan.
 
+Parallel decoding (`passes=P`, a model trained with `parallel_decoding`): instead of Nd single-token steps a
+frame's tokens are filled in P passes over a query block (MaskGIT): every pass samples all [M] slots at once,
+keeps the most confident, re-masks the rest, so the fraction still masked after pass p is cos(pi/2 * p / P).
+Pass 1 also commits the previous frame's tokens and [S_t] to the cache, so a frame costs P sequential
+transformer calls instead of Nd + 1. passes=None is the paper's token-by-token decoding.
+
 Batching: B contexts x N samples are one flat batch of B*N sequences, sample n of context b at row b*N + n;
 actions may be given per context (B, ...) or per sample (B, N, ...). One seeded torch.Generator draws every
 sample in a fixed order, so a seed gives the same tokens whether the actions come one at a time or at once.
@@ -20,6 +26,7 @@ dynamics decoder blends with), the KV cache. Forgotten: everything older than th
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -72,8 +79,17 @@ class RolloutSession:
 
     def __init__(self, model: torch.nn.Module, context: dict[str, torch.Tensor], n_samples: int = 1,
                  temperature: float = 1.0, top_k: int | None = None, seed: int | None = 0,
-                 cache_mode: CacheMode = 'persistent', compiled: bool | None = None):
+                 cache_mode: CacheMode = 'persistent', compiled: bool | None = None, passes: int | None = None):
         cfg = model.transformer.cfg
+        if passes is not None:
+            if not cfg.parallel_decoding:
+                raise ValueError('passes needs a model trained with parallel_decoding (this one decodes token by '
+                                 'token: passes=None)')
+            if not 1 <= passes <= cfg.dynamics_tokens:
+                raise ValueError(f'passes must be in 1..{cfg.dynamics_tokens} (dynamic tokens per frame), '
+                                 f'got {passes}')
+            if cache_mode != 'persistent':
+                raise ValueError("parallel decoding (passes) runs with cache_mode 'persistent' only")
         if cache_mode not in CACHE_MODES:
             raise ValueError(f'cache_mode {cache_mode!r} is not one of {CACHE_MODES}')
         missing = [k for k in CONTEXT_KEYS if k not in context]
@@ -87,6 +103,7 @@ class RolloutSession:
         self.model, self.cfg = model, cfg
         self.batch, self.samples = context['rgb'].shape[0], n_samples
         self.temperature, self.top_k, self.cache_mode = temperature, top_k, cache_mode
+        self.passes = passes
         # The single-token steps: eager `WorldTransformer.step`, or the compiled fixed-shape step
         # (`fast_decode`): compiled=None follows `fast_decode.enable(model)`, True / False force it.
         from . import fast_decode
@@ -123,7 +140,8 @@ class RolloutSession:
         for k in range(k_total):
             if self.window_frames >= self.cfg.max_future_frames:
                 self._slide()
-            ids, reward = self._imagine_tokens(acts[:, k])
+            ids, reward = (self._imagine_tokens(acts[:, k]) if self.passes is None else
+                           self._imagine_tokens_parallel(acts[:, k]))
             tokens.append(ids)
             rewards.append(reward)
             if self.cfg.mask_guidance:   # the next transition needs this frame's predicted mask
@@ -218,6 +236,49 @@ class RolloutSession:
                 h = self._feed(tr.embed_dynamics(ids[:, None], j), incremental=True)
         self.pending = tr.embed_dynamics(ids_all[:, -1:], cfg.dynamics_tokens - 1)
         return ids_all, reward
+
+    def _imagine_tokens_parallel(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """A frame's tokens in `passes` query passes (module docstring); pass 1 commits the previous frame's
+        tokens and [S_t]."""
+        tr, cfg = self.model.transformer, self.cfg
+        nd, b = cfg.dynamics_tokens, self.flat_batch
+        s = tr.transition(action, self.next_mask if cfg.mask_guidance else None)
+        commit = s if self.pending is None else torch.cat([self.pending, s], dim=1)
+        ids = torch.zeros(b, nd, dtype=torch.long, device=self.device)
+        known = torch.zeros(b, nd, dtype=torch.bool, device=self.device)
+        reward = None
+        for p in range(self.passes):
+            query = tr.embed_query(ids, ~known)
+            if p == 0:
+                h = tr.hidden(torch.cat([commit, query], 1), self.cache, commit=commit.shape[1])
+                self.seq.append(commit)
+                reward = tr.predict_reward(h[:, commit.shape[1] - 1])
+                h = h[:, commit.shape[1]:]
+            else:
+                h = tr.hidden(query, self.cache, commit=0)
+            logits = tr.logits(h)                                            # (B, Nd, V)
+            sampled, conf = self._sample_with_confidence(logits.flatten(0, 1))
+            sampled, conf = sampled.view(b, nd), conf.view(b, nd).masked_fill(known, float('inf'))
+            still_masked = int(nd * math.cos(math.pi / 2 * (p + 1) / self.passes))   # 0 after the last pass
+            reveal = nd - still_masked                                       # slots known after this pass
+            order = conf.argsort(dim=-1, descending=True, stable=True)
+            newly = torch.zeros_like(known).scatter_(1, order[:, :reveal], True) & ~known
+            ids = torch.where(newly, sampled, ids)
+            known |= newly
+        self.pending = tr.embed_dynamics(ids, 0)
+        return ids, reward
+
+    def _sample_with_confidence(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Token ids (M,) from logits (M, V) as `_sample` draws them, and each one's sampling probability."""
+        if self.temperature <= 0:
+            probs = torch.softmax(logits.float(), dim=-1)
+            ids = probs.argmax(-1)
+        else:
+            probs = sampling_probs(logits, self.temperature, self.top_k)
+            gen = self.generator
+            ids = torch.multinomial(probs.cpu() if gen is not None and gen.device.type == 'cpu' else probs, 1,
+                                    generator=gen).squeeze(-1).to(logits.device)
+        return ids, probs.gather(1, ids[:, None]).squeeze(1)
 
     def _feed(self, x: torch.Tensor, incremental: bool = False) -> torch.Tensor:
         """Feed embedded tokens; returns the hidden state of the last one. `incremental`: one or two tokens

@@ -8,6 +8,14 @@ Sequence for T0 context and K future frames (T = T0 + K):
 (normalized with the dataset statistics) and the robot mask of frame t. Cross-entropy is applied to the
 dynamic tokens only; context tokens are a read-only prompt. `[E]` pads sequences with fewer future frames.
 An optional reward head reads the hidden state at each [S_t] (reward of the transition t -> t+1).
+
+Parallel decoding (`parallel_decoding: true`, issue 13): besides the next-token stream above, training adds a
+masked "query" copy of every future frame after the sequence: the frame's Nd slots at the same RoPE positions as
+its tokens, some holding their token and the rest a learned [M] embedding (MaskGIT's cosine schedule of masked
+fractions). A query block sees the clean sequence up to and including the [S_t] before its frame, and itself
+bidirectionally, never other query blocks; the clean stream never sees a query block, so its next-token loss is
+the plain model's. Loss: cross-entropy at the [M] slots. A rollout can then fill a frame's Nd tokens in a few
+passes (`RolloutSession(passes=P)`) instead of Nd sequential single-token steps.
 Read top to bottom: config, RoPE, attention with cache, block, mask encoder, model (forward, then the
 incremental `step` the rollout uses).
 """
@@ -36,6 +44,8 @@ class TransformerConfig:
     reward_scale: float = 1.0    # rewards are regressed in units of this (set to their std when training starts)
     rope_base: float = 10000.0
     max_future_frames: int = 8
+    parallel_decoding: bool = False  # also train the masked query stream (module docstring): P-pass decoding
+    parallel_weight: float = 1.0     # weight of the query stream's cross-entropy in the loss
     # Set from the tokenizer and the dataset when training starts:
     context_frames: int = 2
     context_tokens: int = 64
@@ -59,6 +69,7 @@ class TransformerConfig:
         L.check_float('reward_scale', self.reward_scale, 0.0, L.MAX_ABS_VALUE, lo_open=True)
         L.check_float('rope_base', self.rope_base, 1.0, 1e12, lo_open=True)
         L.check_int('max_future_frames', self.max_future_frames, 1, L.MAX_FRAMES)
+        L.check_float('parallel_weight', self.parallel_weight, 0.0, L.MAX_ABS_VALUE)
         L.check_int('context_frames', self.context_frames, 1, L.MAX_FRAMES)
         L.check_int('context_tokens', self.context_tokens, 1, L.MAX_TOKENS)
         L.check_int('dynamics_tokens', self.dynamics_tokens, 1, L.MAX_TOKENS)
@@ -126,23 +137,35 @@ class CausalAttention(nn.Module):
         self.dropout = cfg.dropout
 
     def forward(self, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, cache: KVCache | None = None,
-                layer: int = 0) -> torch.Tensor:
+                layer: int = 0, attn_mask: torch.Tensor | None = None, commit: int | None = None) -> torch.Tensor:
+        """Without a cache: causal attention over x, or `attn_mask` (bool (n, n), True = attend) when given.
+        With a cache: the first `commit` tokens of x (all when None) are written after the cached prefix and
+        attend causally; the rest are a query block, not written, that sees the whole prefix, the committed
+        tokens and itself (parallel decoding)."""
         b, n, c = x.shape
         q, k, v = self.qkv(x).view(b, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
         q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
         if cache is None:
-            y = F.scaled_dot_product_attention(q, k, v, is_causal=True,
-                                               dropout_p=self.dropout if self.training else 0.0)
+            drop = self.dropout if self.training else 0.0
+            if attn_mask is None:
+                y = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=drop)
+            else:
+                y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=drop)
         else:
             start = cache.length
+            c_n = n if commit is None else commit
             ck, cv = cache.k[layer], cache.v[layer]
-            ck[:, :, start:start + n] = k
-            cv[:, :, start:start + n] = v
-            keys, values = ck[:, :, :start + n], cv[:, :, :start + n]
+            ck[:, :, start:start + c_n] = k[:, :, :c_n]
+            cv[:, :, start:start + c_n] = v[:, :, :c_n]
+            keys, values = ck[:, :, :start + c_n], cv[:, :, :start + c_n]
+            if c_n < n:
+                keys = torch.cat([keys, k[:, :, c_n:]], dim=2)
+                values = torch.cat([values, v[:, :, c_n:]], dim=2)
             if n == 1:
                 y = F.scaled_dot_product_attention(q, keys, values)
-            else:   # a chunk after a cached prefix: causal within the chunk, full view of the prefix
+            else:   # committed rows: causal within the chunk, full view of the prefix; query rows see all
                 mask = torch.ones(n, start + n, dtype=torch.bool, device=x.device).tril(diagonal=start)
+                mask[c_n:] = True
                 y = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)
         return self.out(y.transpose(1, 2).reshape(b, n, c))
 
@@ -155,8 +178,8 @@ class Block(nn.Module):
         self.norm2 = RMSNorm(cfg.width)
         self.mlp = SwiGLU(cfg.width, int(cfg.width * cfg.mlp_ratio))
 
-    def forward(self, x, cos, sin, cache=None, layer=0):
-        x = x + self.attn(self.norm1(x), cos, sin, cache, layer)
+    def forward(self, x, cos, sin, cache=None, layer=0, attn_mask=None, commit=None):
+        x = x + self.attn(self.norm1(x), cos, sin, cache, layer, attn_mask, commit)
         return x + self.mlp(self.norm2(x))
 
 
@@ -190,6 +213,8 @@ class WorldTransformer(nn.Module):
         self.context_slot = nn.Parameter(torch.zeros(cfg.context_tokens, c))   # position inside a frame
         self.dynamics_slot = nn.Parameter(torch.zeros(cfg.dynamics_tokens, c))
         self.s_base = nn.Parameter(torch.zeros(c))
+        # [M]: a masked slot of a query block (parallel decoding only; absent otherwise, so older checkpoints load)
+        self.mask_embed = nn.Parameter(torch.zeros(c)) if cfg.parallel_decoding else None
         self.p_act = nn.Sequential(nn.Linear(cfg.action_dim, c), nn.SiLU(), nn.Linear(c, c))
         self.p_mask = MaskEncoder(cfg) if cfg.mask_guidance else None
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.depth))
@@ -207,6 +232,8 @@ class WorldTransformer(nn.Module):
                 nn.init.normal_(p, std=0.02 / math.sqrt(2 * cfg.depth))
         nn.init.normal_(self.context_slot, std=0.02)
         nn.init.normal_(self.dynamics_slot, std=0.02)
+        if self.mask_embed is not None:
+            nn.init.normal_(self.mask_embed, std=0.02)
 
     @staticmethod
     def _init(m: nn.Module) -> None:
@@ -262,38 +289,79 @@ class WorldTransformer(nn.Module):
                                          'transitions': torch.tensor(transitions, device=dev)}
 
     # -- full forward (training) -------------------------------------------------------------------------
-    def hidden(self, x: torch.Tensor, cache: KVCache | None = None) -> torch.Tensor:
+    def hidden(self, x: torch.Tensor, cache: KVCache | None = None, positions: torch.Tensor | None = None,
+               attn_mask: torch.Tensor | None = None, commit: int | None = None) -> torch.Tensor:
+        """Final-norm hidden states of x (B, n, C). Without a cache: positions 0..n-1 (or `positions`, (n,)),
+        causal (or `attn_mask`). With one: after the cached prefix, committing the first `commit` tokens
+        (all when None; the rest are a query block, see CausalAttention)."""
         start = cache.length if cache is not None else 0
-        n = x.shape[1]
+        n = x.shape[1] if positions is None else int(positions.max()) + 1 - start
         if start + n > self.rope_cos.shape[0]:
             raise ValueError(f'sequence of {start + n} tokens exceeds max_len {self.rope_cos.shape[0]} '
                              f'(max_future_frames={self.cfg.max_future_frames})')
-        cos, sin = self.rope_cos[start:start + n], self.rope_sin[start:start + n]
+        if positions is None:
+            cos, sin = self.rope_cos[start:start + n], self.rope_sin[start:start + n]
+        else:
+            cos, sin = self.rope_cos[positions], self.rope_sin[positions]
         for i, blk in enumerate(self.blocks):
-            x = blk(x, cos, sin, cache, i)
+            x = blk(x, cos, sin, cache, i, attn_mask, commit)
         if cache is not None:
-            cache.length += n
+            cache.length += n if commit is None else commit
         return self.norm(x)
 
-    def forward(self, ctx_ids, dyn_ids, actions, masks=None, rewards=None, frame_valid=None
-                ) -> dict[str, torch.Tensor]:
+    def forward(self, ctx_ids, dyn_ids, actions, masks=None, rewards=None, frame_valid=None,
+                generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """Losses: `ce` over dynamic tokens of valid future frames (frame_valid (B, K); padded frames carry
-        pad_id and are ignored) and `reward` (MSE at [S_t]) when a reward head and rewards are given."""
-        x, where = self.sequence(ctx_ids, dyn_ids, actions, masks if self.cfg.mask_guidance else None)
-        h = self.hidden(x)
-        logits = self.head(h[:, where['predict']])                        # (B, K*Nd, V_d)
-        target = dyn_ids.flatten(1).clone()
-        ignore = target == self.cfg.pad_id
+        pad_id and are ignored), `reward` (MSE at [S_t]) when a reward head and rewards are given, and with
+        parallel decoding `ce_parallel` at the masked query slots (masks drawn with `generator`)."""
+        cfg = self.cfg
+        x, where = self.sequence(ctx_ids, dyn_ids, actions, masks if cfg.mask_guidance else None)
+        ignore = dyn_ids == cfg.pad_id
         if frame_valid is not None:
-            ignore |= ~frame_valid.repeat_interleave(self.cfg.dynamics_tokens, dim=1)
-        target[ignore] = -100
+            ignore |= ~frame_valid[:, :, None].expand_as(ignore)
+        n_clean = x.shape[1]
+        if cfg.parallel_decoding:
+            q, masked = self.query_stream(dyn_ids, generator)
+            starts = where['predict'][::cfg.dynamics_tokens] + 1               # first slot of each future frame
+            positions, attn_mask = query_layout(n_clean, starts, cfg.dynamics_tokens, x.device)
+            h = self.hidden(torch.cat([x, q], 1), positions=positions, attn_mask=attn_mask)
+        else:
+            h = self.hidden(x)
+        logits = self.head(h[:, where['predict']])                        # (B, K*Nd, V_d)
+        target = dyn_ids.flatten(1).masked_fill(ignore.flatten(1), -100)
         out = {'ce': F.cross_entropy(logits.flatten(0, 1).float(), target.flatten(), ignore_index=-100),
                'logits': logits}
+        if cfg.parallel_decoding:
+            q_logits = self.head(h[:, n_clean:])                            # (B, K*Nd, V_d)
+            q_target = target.masked_fill(~masked.flatten(1), -100)
+            out['ce_parallel'] = F.cross_entropy(q_logits.flatten(0, 1).float(), q_target.flatten(),
+                                                 ignore_index=-100)
+            out['logits_parallel'], out['masked'] = q_logits, masked
         if self.reward is not None and rewards is not None:
             r = self.reward(h[:, where['transitions']]).squeeze(-1)        # (B, T-1), in reward_scale units
-            out['reward'] = F.mse_loss(r.float(), rewards.float() / self.cfg.reward_scale)
-            out['reward_pred'] = r * self.cfg.reward_scale
+            out['reward'] = F.mse_loss(r.float(), rewards.float() / cfg.reward_scale)
+            out['reward_pred'] = r * cfg.reward_scale
         return out
+
+    def query_stream(self, dyn_ids: torch.Tensor, generator: torch.Generator | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The masked query copy of every future frame: (B, K*Nd, C) embeddings and the (B, K, Nd) [M] slots.
+        Per frame a masked fraction cos(u pi / 2), u ~ U(0, 1) (MaskGIT), at least one slot."""
+        b, k, nd = dyn_ids.shape
+        dev = dyn_ids.device
+        u = torch.rand(b, k, generator=generator, device='cpu' if generator is not None else dev).to(dev)
+        n_mask = (torch.cos(u * math.pi / 2) * nd).ceil().clamp(1, nd)
+        scores = torch.rand(b, k, nd, generator=generator, device='cpu' if generator is not None else dev).to(dev)
+        masked = scores.argsort(-1).argsort(-1) < n_mask[..., None]
+        return self.embed_query(dyn_ids.flatten(1), masked.flatten(1)), masked
+
+    def embed_query(self, ids: torch.Tensor, masked: torch.Tensor) -> torch.Tensor:
+        """(B, m*Nd) ids and [M] flags of whole frames -> query embeddings (B, m*Nd, C)."""
+        nd = self.cfg.dynamics_tokens
+        tok = torch.where(ids == self.cfg.pad_id, ids, ids + self.cfg.context_vocab)
+        emb = torch.where(masked[..., None], self.mask_embed.to(self.token_embed.weight.dtype),
+                          self.token_embed(tok))
+        return emb + self.dynamics_slot.repeat(ids.shape[1] // nd, 1)
 
     # -- incremental (serving) ---------------------------------------------------------------------------
     def new_cache(self, batch: int, device=None, dtype=None) -> KVCache:
@@ -310,3 +378,19 @@ class WorldTransformer(nn.Module):
 
     def predict_reward(self, h: torch.Tensor) -> torch.Tensor | None:
         return None if self.reward is None else self.reward(h).squeeze(-1) * self.cfg.reward_scale
+
+
+def query_layout(n_clean: int, starts: torch.Tensor, nd: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """RoPE positions and the attention mask (True = attend) of a clean sequence of n_clean tokens followed by
+    one query block of nd slots per future frame (frame f's tokens start at starts[f] in the clean sequence):
+    clean tokens attend causally among themselves; query block f sees clean positions < starts[f] and itself."""
+    k = starts.shape[0]
+    n = n_clean + k * nd
+    slot = torch.arange(nd, device=device)
+    positions = torch.cat([torch.arange(n_clean, device=device), (starts[:, None] + slot).flatten()])
+    mask = torch.zeros(n, n, dtype=torch.bool, device=device)
+    mask[:n_clean, :n_clean] = torch.ones(n_clean, n_clean, dtype=torch.bool, device=device).tril()
+    frame = torch.arange(k, device=device).repeat_interleave(nd)
+    mask[n_clean:, :n_clean] = torch.arange(n_clean, device=device)[None] < starts[frame][:, None]
+    mask[n_clean:, n_clean:] = frame[:, None] == frame[None]
+    return positions, mask

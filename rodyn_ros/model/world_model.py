@@ -29,27 +29,29 @@ class WorldModel(nn.Module):
         return self.transformer.cfg.context_frames
 
     def start(self, context: dict[str, torch.Tensor], n_samples: int = 1, temperature: float = 1.0,
-              top_k: int | None = None, seed: int | None = 0, cache_mode: CacheMode = 'persistent'
-              ) -> RolloutSession:
+              top_k: int | None = None, seed: int | None = 0, cache_mode: CacheMode = 'persistent',
+              passes: int | None = None) -> RolloutSession:
         """Begin a stepwise rollout from T0 observed frames (B contexts x n_samples imagined futures each);
-        `RolloutSession.step` then imagines one frame per action. See `rodyn_ros.model.rollout`."""
-        return RolloutSession(self, context, n_samples, temperature, top_k, seed, cache_mode)
+        `RolloutSession.step` then imagines one frame per action. passes=P decodes each frame in P parallel
+        passes (models trained with parallel_decoding); None token by token. See `rodyn_ros.model.rollout`."""
+        return RolloutSession(self, context, n_samples, temperature, top_k, seed, cache_mode, passes=passes)
 
     @torch.no_grad()
     def rollout(self, context: dict[str, torch.Tensor], plan: torch.Tensor, n_samples: int = 1,
                 temperature: float = 1.0, top_k: int | None = None, seed: int | None = 0,
-                cache_mode: CacheMode = 'persistent') -> RolloutResult:
+                cache_mode: CacheMode = 'persistent', passes: int | None = None) -> RolloutResult:
         """Imagine len(plan) future frames after the T0 context frames, n_samples times, in one call.
 
         context: rgb (B, T0, h, w, 3) uint8, depth (B, T0, h, w) metres (NaN invalid), robot_mask (B, T0, h, w),
         robot_mask_valid (B, T0), ee_pose (B, T0, 7), gripper (B, T0).
         plan: (B, H, 8) actions for frames T0-1 .. T0+H-2, i.e. the EE pose + gripper of each future frame;
         1 <= H <= max_future_frames (a `start` session slides past that).
-        Deterministic for a given seed (and device). `cache_mode` exists to measure and test the cache.
+        Deterministic for a given seed (and device). `cache_mode` exists to measure and test the cache;
+        `passes` as in `start`.
         """
         horizon = plan.shape[1]
         if not 1 <= horizon <= self.transformer.cfg.max_future_frames:
             raise ValueError(f'horizon {horizon} outside 1..{self.transformer.cfg.max_future_frames} '
                              '(max_future_frames)')
-        session = self.start(context, n_samples, temperature, top_k, seed, cache_mode)
+        session = self.start(context, n_samples, temperature, top_k, seed, cache_mode, passes)
         return session.step(plan)

@@ -142,9 +142,9 @@ class PredictorNode(Node):
                                           else None)
         masks = make_mask_source(p.mask_source, mask_ckpt, p.device, params=p)
         self.core = PredictorCore(model, masks, p.horizon, p.samples, p.temperature, p.top_k or None, p.seed,
-                                  frame_dt_s=compat.frame_dt_s(facts))
+                                  frame_dt_s=compat.frame_dt_s(facts), passes=p.decode_passes or None)
         res = facts.resolution
-        decode = 'eager decode'
+        decode = 'eager decode' if not p.decode_passes else f'{p.decode_passes}-pass parallel decode'
         if p.compiled_decode:
             from ..model import fast_decode
             secs = fast_decode.warm_up(model, p.samples)   # compile now, not in the first request

@@ -21,11 +21,15 @@ class ModelFacts:
     max_future_frames: int
     context_frames: int
     data_info: dict[str, Any] = field(default_factory=dict)   # rate_hz, resolution, action_names of the data
+    parallel_decoding: bool = False         # trained with the query stream: decode_passes > 0 allowed
+    dynamics_tokens: int = 16               # tokens per imagined frame (the most decode_passes can be)
 
     @classmethod
     def of(cls, model: Any, name: str) -> ModelFacts:
-        return cls(name, int(model.tokenizer.cfg.resolution), int(model.transformer.cfg.max_future_frames),
-                   int(model.context_frames), dict(getattr(model, 'data_info', {}) or {}))
+        tc = model.transformer.cfg
+        return cls(name, int(model.tokenizer.cfg.resolution), int(tc.max_future_frames),
+                   int(model.context_frames), dict(getattr(model, 'data_info', {}) or {}),
+                   bool(tc.parallel_decoding), int(tc.dynamics_tokens))
 
 
 def frame_dt_s(facts: ModelFacts) -> float:
@@ -58,3 +62,10 @@ def check(params: PredictorParams, facts: ModelFacts) -> None:
         raise IncompatibleCheckpoint(
             f'horizon={params.horizon} is outside 1..{facts.max_future_frames}, the checkpoint max_future_frames '
             f'(what {facts.name} was trained to imagine); set -p horizon:=<1..{facts.max_future_frames}>')
+    if params.decode_passes and not facts.parallel_decoding:
+        raise IncompatibleCheckpoint(
+            f'decode_passes={params.decode_passes} needs a checkpoint trained with parallel_decoding; {facts.name} '
+            'decodes token by token: set -p decode_passes:=0')
+    if params.decode_passes > facts.dynamics_tokens:
+        raise IncompatibleCheckpoint(f'decode_passes={params.decode_passes} exceeds the {facts.dynamics_tokens} '
+                                     f'tokens per frame of {facts.name}')

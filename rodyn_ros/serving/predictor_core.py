@@ -27,10 +27,12 @@ class Prediction:
 
 class PredictorCore:
     def __init__(self, model: WorldModel, masks: MaskSource, horizon: int, samples: int = 1,
-                 temperature: float = 1.0, top_k: int | None = 100, seed: int = 0, frame_dt_s: float | None = None):
+                 temperature: float = 1.0, top_k: int | None = 100, seed: int = 0, frame_dt_s: float | None = None,
+                 passes: int | None = None):
         self.model, self.masks = model, masks
         self.horizon, self.samples, self.temperature, self.top_k = horizon, samples, temperature, top_k
         self.seed = seed
+        self.passes = passes or None     # parallel decoding passes per frame; None = token by token
         if frame_dt_s is None:
             rate = getattr(model, 'data_info', {}).get('rate_hz')
             if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0:
@@ -55,7 +57,7 @@ class PredictorCore:
         batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in ctx.items()}
         seed = self.seed + self.calls
         r = self.model.rollout(batch, torch.from_numpy(plan[None].astype(np.float32)), n_samples=self.samples,
-                               temperature=self.temperature, top_k=self.top_k, seed=seed)
+                               temperature=self.temperature, top_k=self.top_k, seed=seed, passes=self.passes)
         self.calls += 1
         base = context[-1].stamp
         stamps = [base + int(round((j + 1) * self.dt_s * NS)) for j in range(self.horizon)]

@@ -36,6 +36,7 @@ CACHE_VERSION = 1
 @dataclass
 class ARTrainConfig:
     tokenizer: str = ''              # tokenizer checkpoint prefix (required; --tokenizer)
+    init: str = ''                   # world-model checkpoint prefix to start from (a new run only; --init)
     context_frames: int = 2
     future_frames: int = 8
     batch_size: int = 16
@@ -116,7 +117,10 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
                               progress, d.main)
     except ValueError:
         pass
-    if not resume:
+    init_tensors = None
+    if tc.init and not resume:
+        cfg, init_tensors = init_from(cfg, tc.init, tok_meta['sha256'])
+    elif not resume:
         stats = ClipDataset(data, tc.context_frames, tc.future_frames, 'train', tc.val_fraction, tc.seed).stats
         a = stats.get('action', {})
         tcfg = tok.cfg
@@ -141,6 +145,8 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
         ckpt.load_into(model, tensors, 'transformer.')
         ckpt.load_optimizer(opt, tensors, meta['extra']['optim'], 'optim.')
         step = int(meta['extra']['step'])
+    elif init_tensors is not None:
+        load_init(model, init_tensors)
     ddp = DDP(model) if d.enabled else model
     log = engine.JsonlLog(out / 'log.jsonl', d.main)
     n_train = train_tok['ctx'].shape[0]
@@ -160,6 +166,8 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
         with autocast(d.device):
             res = ddp(b['ctx_ids'], b['dyn_ids'], b['actions'], b['masks'], b.get('rewards'))
             loss = res['ce'] + (tc.reward_weight * res['reward'] if 'reward' in res else 0.0)
+            if 'ce_parallel' in res:
+                loss = loss + cfg.model.parallel_weight * res['ce_parallel']
         opt.zero_grad(set_to_none=True)
         loss.backward()
         logs = {'ce': float(res['ce'].detach()),
@@ -167,6 +175,8 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
         opt.step()
         if 'reward' in res:
             logs['reward'] = float(res['reward'].detach())
+        if 'ce_parallel' in res:
+            logs['ce_parallel'] = float(res['ce_parallel'].detach())
         return logs, tokens_per_step
 
     def save(step: int, results: dict[str, Any]) -> None:
@@ -187,18 +197,47 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
     return {'step': step, 'results': results, 'checkpoint': str(out / 'world_model')}
 
 
+def init_from(cfg: ARRunConfig, init: str, tok_sha: str) -> tuple[ARRunConfig, dict[str, torch.Tensor]]:
+    """The run config of a run that starts from the world-model checkpoint `init`: its transformer's
+    architecture and data statistics (they must fit its weights), with the parallel-decoding keys of this
+    config (what a fine-tune from it may add). The checkpoint must be of the same tokenizer."""
+    meta, tensors = ckpt.load(init, KIND)
+    if meta['config'].get('tokenizer_sha256') != tok_sha:
+        raise ConfigError(f'--init {init} was trained on another tokenizer than train.tokenizer')
+    saved = from_dict(TransformerConfig, meta['config']['model'], where=f'{init} model config')
+    model = dataclasses.replace(saved, parallel_decoding=saved.parallel_decoding or cfg.model.parallel_decoding,
+                                parallel_weight=cfg.model.parallel_weight)
+    return dataclasses.replace(cfg, model=model), {k[len('transformer.'):]: v.float() for k, v in tensors.items()
+                                                   if k.startswith('transformer.')}
+
+
+def load_init(model: WorldTransformer, tensors: dict[str, torch.Tensor]) -> None:
+    """Load `init_from`'s weights; only the parameters a fine-tune adds (mask_embed) may be missing."""
+    own = model.state_dict()
+    missing = sorted(set(own) - set(tensors))
+    if set(missing) - {'mask_embed'}:
+        raise ckpt.CheckpointError(f'--init checkpoint lacks {missing[:5]}')
+    ckpt.load_into(model, {**tensors, **{k: own[k] for k in missing}})
+
+
 @torch.no_grad()
 def validate(model: WorldTransformer, arrays: dict[str, np.ndarray], tc: ARTrainConfig, device) -> dict[str, float]:
     """Teacher-forced cross-entropy and next-token accuracy on held-out windows."""
     model.eval()
     n = arrays['ctx'].shape[0]
     idx_all = np.arange(n)[:: max(1, n // (tc.val_batches * tc.batch_size))][: tc.val_batches * tc.batch_size]
-    ce, acc, count, reward = 0.0, 0.0, 0, 0.0
+    ce, acc, count, reward, par_ce, par_acc = 0.0, 0.0, 0, 0.0, 0.0, 0.0
+    gen = torch.Generator().manual_seed(0)    # the same [M] slots at every validation
     for start in range(0, len(idx_all), tc.batch_size):
         idx = idx_all[start:start + tc.batch_size]
         b = batch_from(arrays, idx, device)
-        res = model(b['ctx_ids'], b['dyn_ids'], b['actions'], b['masks'], b.get('rewards'))
+        res = model(b['ctx_ids'], b['dyn_ids'], b['actions'], b['masks'], b.get('rewards'), generator=gen)
         pred = res['logits'].argmax(-1)
+        if 'ce_parallel' in res:
+            m = res['masked'].flatten(1)
+            hit = (res['logits_parallel'].argmax(-1) == b['dyn_ids'].flatten(1)) & m
+            par_ce += float(res['ce_parallel']) * len(idx)
+            par_acc += float(hit.sum() / m.sum().clamp(min=1)) * len(idx)
         acc += float((pred == b['dyn_ids'].flatten(1)).float().mean()) * len(idx)
         ce += float(res['ce']) * len(idx)
         reward += float(res.get('reward', torch.tensor(0.0))) * len(idx)
@@ -206,6 +245,8 @@ def validate(model: WorldTransformer, arrays: dict[str, np.ndarray], tc: ARTrain
     out = {'val_ce': ce / count, 'val_token_acc': acc / count}
     if model.reward is not None and 'rewards' in arrays:
         out['val_reward_mse'] = reward / count
+    if model.cfg.parallel_decoding:   # cross-entropy / accuracy at the masked query slots
+        out['val_ce_parallel'], out['val_token_acc_parallel'] = par_ce / count, par_acc / count
     return out
 
 
@@ -215,6 +256,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--data', required=True, help='clip store (.zarr)')
     p.add_argument('--tokenizer', help='tokenizer checkpoint prefix (overrides train.tokenizer)')
     p.add_argument('--out', required=True, help='run folder; an existing run there is resumed')
+    p.add_argument('--init', help='world-model checkpoint prefix to start a new run from (fine-tuning, e.g. '
+                                  'with --set model.parallel_decoding=true); overrides train.init')
     p.add_argument('--steps', type=int)
     p.add_argument('--batch-size', type=int)
     p.add_argument('--device')
@@ -226,7 +269,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
 def run(args: argparse.Namespace) -> int:
     code, summary = engine.run_command(args, ARRunConfig, 'world_model_cpu.yaml', train, {
         'train.steps': args.steps, 'train.batch_size': args.batch_size, 'train.device': args.device,
-        'train.tokenizer': args.tokenizer})
+        'train.tokenizer': args.tokenizer, 'train.init': args.init})
     if summary:
         print('  ' + ', '.join(f'{k}={v:.4f}' for k, v in sorted(summary['results'].items())))
     return code
