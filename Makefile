@@ -69,10 +69,13 @@ default-checkpoint: setup
 	$(R) train-tokenizer --data $(DATA) --out out/runs/tok_rd --steps 2000 --batch-size 8 --set train.future_frames=8
 	$(R) train-mask --data $(DATA) --out out/runs/mask/mask_net --steps 1000
 	$(R) train-ar --data $(DATA) --tokenizer out/runs/tok_rd/tokenizer --out out/runs/ar_full --steps 1200
-	$(R) export out/runs/ar_full/world_model models/default/world_model --half
+	# then 400 fine-tuning steps that add the parallel-decoding query stream (docs/model.md "Parallel decoding")
+	$(R) train-ar --data $(DATA) --tokenizer out/runs/tok_rd/tokenizer --init out/runs/ar_full/world_model \
+	  --out out/runs/ar_par --steps 400 --set model.parallel_decoding=true --set train.lr=4.0e-4
+	$(R) export out/runs/ar_par/world_model models/default/world_model --half
 	$(R) export out/runs/mask/mask_net models/default/mask_net
 	$(R) evaluate --checkpoint models/default/world_model --data $(DATA) --split val --samples 4 \
-	  --max-windows 40 --out out/eval_default
+	  --max-windows 40 --passes 2 --passes 4 --out out/eval_default
 
 # The paper's ablation rows on the default data at one reduced, identical budget per row (ABL_TOK_STEPS tokenizer
 # steps, ABL_AR_STEPS world-model steps; "+ mask-guided AR" is the full recipe here: the perceptual loss that

@@ -46,7 +46,8 @@ def main() -> None:
     p.add_argument('--samples', type=int, default=1)
     p.add_argument('--compiled', action='store_true', help='predictor with compiled_decode:=true')
     p.add_argument('--decode-on-demand', action='store_true', help='predictor with decode_on_demand:=true')
-    p.add_argument('--decode-passes', type=int, default=0, help='predictor decode_passes (parallel decoding)')
+    p.add_argument('--decode-passes', type=int, default=None,
+                   help='predictor decode_passes (default: its own, -1 = auto; 0 = token by token)')
     p.add_argument('--torch-threads', type=int, default=None, help='predictor torch_threads (default: its own)')
     args = p.parse_args()
 
@@ -73,7 +74,7 @@ def main() -> None:
         cmd += ['-p', 'compiled_decode:=true']
     if args.decode_on_demand:
         cmd += ['-p', 'decode_on_demand:=true']
-    if args.decode_passes:
+    if args.decode_passes is not None:
         cmd += ['-p', f'decode_passes:={args.decode_passes}']
     if args.torch_threads is not None:
         cmd += ['-p', f'torch_threads:={args.torch_threads}']

@@ -74,14 +74,14 @@ def time_rollout(wm: WorldModel, mode: str, repeats: int, samples: int = 1, hori
                                          cache_mode=mode), device, repeats)
 
 
-def compare_compiled(wm: WorldModel, which: str, repeats: int, horizon: int = 8) -> None:
+def compare_compiled(wm: WorldModel, which: str, repeats: int, horizon: int = 8, mode: str | None = None) -> None:
     device = next(wm.parameters()).device
     ctx, plan = inputs(wm.tokenizer.cfg.resolution, horizon, device)
     modes = {'off': [False], 'on': [True], 'both': [False, True]}[which]
     for samples in (1, 4):
         if True in modes:
             t = time.perf_counter()
-            fast_decode.warm_up(wm, samples)
+            fast_decode.warm_up(wm, samples, compile_options={'mode': mode} if mode else None)
             dec = fast_decode.get_decoder(wm)
             print(f'  compile / warm-up for {samples} sample(s): {time.perf_counter() - t:.1f} s'
                   + (f' -- FAILED, eager fallback: {dec.failed}' if dec.failed else ''))
@@ -131,6 +131,8 @@ def main() -> None:
     p.add_argument('--threads', type=int, default=0)
     p.add_argument('--compiled', choices=('off', 'on', 'both'), default=None,
                    help='eager vs compiled decode step at batch 1 and 4 samples (interleaved)')
+    p.add_argument('--compile-mode', choices=('default', 'reduce-overhead', 'max-autotune-no-cudagraphs'),
+                   help="torch.compile mode of the decode step (GPU: reduce-overhead = CUDA graphs)")
     p.add_argument('--skip-variants', action='store_true', help='skip the cache-mode and fusion rows')
     p.add_argument('--passes', help='comma-separated parallel decoding passes to compare with token-by-token '
                                     '(a checkpoint trained with parallel_decoding)')
@@ -143,7 +145,7 @@ def main() -> None:
     print(f'load: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} {os.getloadavg()[2]:.2f} (1/5/15 min)')
     if args.compiled:
         with torch.inference_mode():
-            compare_compiled(default, args.compiled, args.repeats)
+            compare_compiled(default, args.compiled, args.repeats, mode=args.compile_mode)
         print(f'load after: {os.getloadavg()[0]:.2f}')
     if args.passes:
         with torch.inference_mode():

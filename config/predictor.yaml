@@ -40,9 +40,11 @@
                                       # the 2-core CPU, needs a C++ compiler; eager fallback, logged, if it fails).
                                       # ~1.3-1.5x faster rollouts; logits differ from eager by float rounding
                                       # (~1e-6), so a sampled token may rarely differ (docs/node.md, speed)
-    decode_passes: 0                  # 0: token by token (the paper). P > 0: each frame's tokens in P parallel
-                                      # passes (MaskGIT-style), for checkpoints trained with parallel_decoding;
-                                      # fewer sequential steps, quality in docs/model.md (checked at start-up)
+    decode_passes: -1                 # -1 (auto): 2 parallel passes per frame where the checkpoint was trained
+                                      # with parallel_decoding (the default one is), else token by token.
+                                      # 0: token by token (the paper). P > 0: each frame's tokens in P passes
+                                      # (MaskGIT-style; refused at start-up for a checkpoint without it).
+                                      # Speed and quality per P: bench/RESULTS.md, docs/model.md
     resolution: 64                    # must equal the checkpoint's; checked at start-up (8 .. 1024)
     action_space: ee_pose_gripper     # x y z qx qy qz qw gripper; checked against the checkpoint
     horizon: 8                        # imagined future frames per rollout: 1 .. the checkpoint's max_future_frames

@@ -70,3 +70,18 @@ def test_decode_passes_needs_a_parallel_checkpoint(tiny):
     code, out = T.stop_after(T.spawn(T.predictor_args(*tiny, '-p', 'decode_passes:=4'), domain))
     assert code == 2 and 'Traceback' not in out, out[-3000:]
     assert 'decode_passes=4 needs a checkpoint trained with parallel_decoding' in out, out[-3000:]
+
+
+def test_auto_decode_passes_follows_the_checkpoint():
+    """decode_passes -1 (the default): 2 passes on a parallel-decoding checkpoint, token by token otherwise;
+    0 forces token by token."""
+    from rodyn_ros.serving import compat
+    from rodyn_ros.serving.params import PredictorParams
+
+    facts = lambda par: compat.ModelFacts('m', 64, 8, 2, {'rate_hz': 20.0}, par, 16)  # noqa: E731
+    auto, off, four = (PredictorParams(decode_passes=v) for v in (-1, 0, 4))
+    assert PredictorParams().decode_passes == -1
+    assert compat.decode_passes(auto, facts(True)) == compat.AUTO_PASSES
+    assert compat.decode_passes(auto, facts(False)) is None
+    assert compat.decode_passes(off, facts(True)) is None
+    assert compat.decode_passes(four, facts(True)) == 4

@@ -153,11 +153,13 @@ def decoder_of(model) -> FastDecoder | None:
     return tr.__dict__.get('_fast_decoder') if tr.__dict__.get('_fast_decode_on') else None
 
 
-def warm_up(model, samples: int = 1, batch: int = 1) -> float:
+def warm_up(model, samples: int = 1, batch: int = 1, compile_options: dict | None = None) -> float:
     """Compile the step for `batch` contexts x `samples` now: one short rollout from a blank context (the
     compile takes seconds; without this it lands in the first request). Returns the seconds it took; enables
-    the compiled step first if it is not. A failed compile leaves the model on the eager step (logged)."""
-    dec = enable(model)
+    the compiled step first if it is not (with `compile_options` for torch.compile, e.g. {'mode':
+    'reduce-overhead'} for CUDA graphs on a GPU, when this makes the decoder). A failed compile leaves the
+    model on the eager step (logged)."""
+    dec = enable(model, compile_options)
     wm = model
     cfg = wm.transformer.cfg
     res = wm.tokenizer.cfg.resolution

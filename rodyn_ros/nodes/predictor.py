@@ -142,15 +142,16 @@ class PredictorNode(Node):
                                           else None)
         masks = make_mask_source(p.mask_source, mask_ckpt, p.device, params=p)
         self.core = PredictorCore(model, masks, p.horizon, p.samples, p.temperature, p.top_k or None, p.seed,
-                                  frame_dt_s=compat.frame_dt_s(facts), passes=p.decode_passes or None)
+                                  frame_dt_s=compat.frame_dt_s(facts), passes=compat.decode_passes(p, facts))
         res = facts.resolution
-        decode = 'eager decode' if not p.decode_passes else f'{p.decode_passes}-pass parallel decode'
+        passes = self.core.passes
+        decode = 'token-by-token decode' if passes is None else f'{passes}-pass parallel decode'
         if p.compiled_decode:
             from ..model import fast_decode
             secs = fast_decode.warm_up(model, p.samples)   # compile now, not in the first request
             dec = fast_decode.get_decoder(model)
-            decode = (f'compiled decode step ({secs:.1f} s warm-up)' if dec.failed is None
-                      else f'eager decode (compile failed: {dec.failed[:200]})')
+            decode += (f', compiled decode step ({secs:.1f} s warm-up)' if dec.failed is None
+                       else f', eager (compile failed: {dec.failed[:200]})')
         return (f'{ckpt} ({res}x{res}, {self.core.context_frames} context frames at '
                 f'{1 / self.core.dt_s:g} Hz, {decode})')
 

@@ -41,6 +41,16 @@ def frame_dt_s(facts: ModelFacts) -> float:
     return 1.0 / float(rate)
 
 
+AUTO_PASSES = 2   # decode_passes -1 on a parallel-decoding checkpoint (bench/RESULTS.md, issue 13: quality and speed)
+
+
+def decode_passes(params: PredictorParams, facts: ModelFacts) -> int | None:
+    """The passes per frame the node decodes with (None: token by token); `check` has validated the value."""
+    if params.decode_passes < 0:
+        return AUTO_PASSES if facts.parallel_decoding and facts.dynamics_tokens >= AUTO_PASSES else None
+    return params.decode_passes or None
+
+
 def check(params: PredictorParams, facts: ModelFacts) -> None:
     """Raise IncompatibleCheckpoint on the first mismatch between the checkpoint and the parameters."""
     res = facts.resolution
@@ -62,7 +72,7 @@ def check(params: PredictorParams, facts: ModelFacts) -> None:
         raise IncompatibleCheckpoint(
             f'horizon={params.horizon} is outside 1..{facts.max_future_frames}, the checkpoint max_future_frames '
             f'(what {facts.name} was trained to imagine); set -p horizon:=<1..{facts.max_future_frames}>')
-    if params.decode_passes and not facts.parallel_decoding:
+    if params.decode_passes > 0 and not facts.parallel_decoding:
         raise IncompatibleCheckpoint(
             f'decode_passes={params.decode_passes} needs a checkpoint trained with parallel_decoding; {facts.name} '
             'decodes token by token: set -p decode_passes:=0')
