@@ -7,7 +7,8 @@
 samples, interleaved repeat by repeat in this one process (ratios are what to compare on a loaded machine);
 the compile (warm-up) time is printed. --compiled on / off: only that step. --skip-variants: no cache /
 fusion variant rows (the quick latency run). --passes 2,4: token-by-token decoding vs P parallel passes per
-frame (a checkpoint trained with parallel_decoding), batch 1 and 4 samples, interleaved.
+frame (a checkpoint trained with parallel_decoding), batch 1 and 4 samples, interleaved; with --compiled on /
+both also the compiled fixed-shape passes.
 
     .venv/bin/python bench/rollout.py --checkpoint models/default/world_model --passes 2,4 --threads 2 --skip-variants
 
@@ -100,22 +101,30 @@ def compare_compiled(wm: WorldModel, which: str, repeats: int, horizon: int = 8,
             print(f'  {samples} sample(s): compiled speed-up {e / c:.2f}x (p50), tokens identical (seed 0): {same}')
 
 
-def compare_passes(wm: WorldModel, passes: list[int], repeats: int, horizon: int = 8) -> None:
-    """Token-by-token (eager) vs P-pass parallel decoding, interleaved, and how many sequential transformer
-    calls each makes per rollout."""
+def compare_passes(wm: WorldModel, passes: list[int], repeats: int, horizon: int = 8, compiled: bool = False
+                   ) -> None:
+    """Token-by-token (eager) vs P-pass parallel decoding (eager, and with `compiled` also the compiled
+    fixed-shape passes), interleaved, and how many sequential transformer calls each makes per rollout."""
     device = next(wm.parameters()).device
     ctx, plan = inputs(wm.tokenizer.cfg.resolution, horizon, device)
     nd = wm.transformer.cfg.dynamics_tokens
     for samples in (1, 4):
         fns = {'token by token': lambda r, s=samples: wm.rollout(ctx, plan, n_samples=s, top_k=100, seed=max(r, 0))}
         for p in passes:
-            fns[f'{p} passes'] = (lambda r, s=samples, p=p: wm.rollout(ctx, plan, n_samples=s, top_k=100,
-                                                                       seed=max(r, 0), passes=p))
+            fns[f'{p} passes'] = (lambda r, s=samples, p=p: RolloutSession(
+                wm, ctx, s, 1.0, 100, max(r, 0), 'persistent', False, passes=p).step(plan))
+            if compiled:
+                t = time.perf_counter()
+                fast_decode.warm_up(wm, samples, passes=p)
+                print(f'  compile / warm-up of the {p}-pass decoding, {samples} sample(s): '
+                      f'{time.perf_counter() - t:.1f} s')
+                fns[f'{p} passes, compiled'] = (lambda r, s=samples, p=p: RolloutSession(
+                    wm, ctx, s, 1.0, 100, max(r, 0), 'persistent', True, passes=p).step(plan))
         res = interleaved(fns, device, repeats)
         base = statistics.median(res['token by token'])
         for k, ts in res.items():
             calls = horizon * (nd + 1) if k == 'token by token' else horizon * int(k.split()[0])
-            print(f'  {horizon}-frame rollout, {samples} sample(s), {k:14s}: {fmt(ts)}  '
+            print(f'  {horizon}-frame rollout, {samples} sample(s), {k:24s}: {fmt(ts)}  '
                   f'({calls} sequential transformer calls, {base / statistics.median(ts):.2f}x)')
 
 
@@ -143,13 +152,14 @@ def main() -> None:
           f'{count_parameters(default.transformer) / 1e6:.2f}M params; tokens per frame: context '
           f'{default.tokenizer.cfg.context_tokens}, future {default.tokenizer.cfg.dynamics_tokens}')
     print(f'load: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} {os.getloadavg()[2]:.2f} (1/5/15 min)')
-    if args.compiled:
+    if args.compiled and not args.passes:
         with torch.inference_mode():
             compare_compiled(default, args.compiled, args.repeats, mode=args.compile_mode)
         print(f'load after: {os.getloadavg()[0]:.2f}')
     if args.passes:
         with torch.inference_mode():
-            compare_passes(default, [int(v) for v in args.passes.split(',')], args.repeats)
+            compare_passes(default, [int(v) for v in args.passes.split(',')], args.repeats,
+                           compiled=args.compiled in ('on', 'both'))
         print(f'load after: {os.getloadavg()[0]:.2f}')
     if args.skip_variants:
         return

@@ -226,3 +226,34 @@ def test_fine_tune_from_a_checkpoint_adds_the_query_stream_and_evaluates_both_wa
     from rodyn_ros.config import ConfigError
     with pytest.raises(ConfigError, match='another tokenizer'):
         train(other, SAMPLE_DATASET, tmp_path / 'bad', progress=False)
+
+
+def test_compiled_passes_equal_eager_passes():
+    """The compiled fixed-shape pass (fast_decode) gives the eager pass's hidden states (float rounding) and,
+    here, the same tokens; a frame's first pass, with and without the previous frame's tokens, and the later
+    passes each compile once."""
+    from rodyn_ros.model import fast_decode
+    from rodyn_ros.model.rollout import RolloutSession
+
+    _, wm = parallel_world_model()
+    ctx, plan = sample_context()
+    tr = wm.transformer
+    dec = fast_decode.get_decoder(wm)
+    with torch.no_grad():
+        nd = tr.cfg.dynamics_tokens
+        for commit in (1, nd + 1):
+            a, b = tr.new_cache(2), tr.new_cache(2)
+            prefix = torch.randn(2, 9, tr.cfg.width)
+            tr.hidden(prefix, a), tr.hidden(prefix, b)
+            x = torch.randn(2, commit + nd, tr.cfg.width)
+            eager = tr.hidden(x, a, commit=commit)
+            comp = dec.passes(x, b, commit)
+            assert a.length == b.length == 9 + commit
+            torch.testing.assert_close(comp, eager, atol=5e-5, rtol=1e-4)
+            torch.testing.assert_close(b.k[0][:, :, :a.length], a.k[0][:, :, :a.length], atol=5e-5, rtol=1e-4)
+        for temperature in (0.0, 1.0):
+            runs = [RolloutSession(wm, ctx, 2, temperature, 10, 3, 'persistent', c, passes=2).step(plan)
+                    for c in (False, True)]
+            assert torch.equal(runs[0].tokens, runs[1].tokens)
+    nd = tr.cfg.dynamics_tokens     # the rollouts' three pass shapes (n, commit), beside the direct calls above
+    assert dec.failed is None and {(nd + 1, 1), (2 * nd + 1, nd + 1), (nd, 0)} <= {k[1:3] for k in dec.pass_shapes}

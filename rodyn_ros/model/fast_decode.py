@@ -17,7 +17,11 @@ Use:
     fast_decode.warm_up(world_model, samples)  # compile now (seconds), not in the first request
     fast_decode.disable(world_model)           # back to the eager step
 
-or per session: `RolloutSession(..., compiled=True)`. Prefill and the multi-token chunk that opens each frame
+or per session: `RolloutSession(..., compiled=True)`. Parallel-decoding sessions (`passes=P`) send their
+passes through `FastDecoder.passes` instead: one fixed-shape graph per (batch, chunk length, committed tokens),
+three per batch size (`warm_up(..., passes=P)` compiles them). Measured on the 2-core CPU (loaded, 1 thread) it
+gains nothing there (342 vs 351 ms, 1196 vs 1146 ms at 4 samples): a pass over 17-33 positions is bound by its
+matrix products, not by dispatch; it exists for GPUs, where launch overhead dominates. Prefill and the multi-token chunk that opens each frame
 stay eager; every single-token step (the last dynamic token of a frame and [S_t] are fed as two single
 steps) goes through the graph. If compilation or a compiled call fails, the decoder logs once and the
 sessions fall back to the eager `WorldTransformer.step` for good (`FastDecoder.failed`).
@@ -47,6 +51,7 @@ log = logging.getLogger(__name__)
 # compiling again. Dynamo's own per-code-object limit is raised to DYNAMO_LIMIT so several models in one
 # process (tests, benches) do not exhaust it.
 RECOMPILE_LIMIT = 4
+PASS_SHAPE_LIMIT = 12   # parallel-decoding passes: three shapes per flat batch size
 DYNAMO_LIMIT = 64
 
 
@@ -72,6 +77,39 @@ def _step(tr: WorldTransformer, x: torch.Tensor, pos: torch.Tensor, ks: list[tor
     return tr.norm(x)[:, -1]
 
 
+def _pass(tr: WorldTransformer, x: torch.Tensor, pos: torch.Tensor, commit: int, ks: list[torch.Tensor],
+          vs: list[torch.Tensor]) -> torch.Tensor:
+    """One parallel-decoding pass at fixed shapes (`WorldTransformer.hidden(x, cache, commit=commit)`): x (B, n, C)
+    at positions pos.. (pos a 0-d long tensor); the first `commit` tokens are written into the full-length
+    caches at pos.. and attend causally, the rest are a query block (not written) that sees everything up to
+    pos + commit - 1 and itself. Returns the final-norm hidden states (B, n, C)."""
+    b, n, c = x.shape
+    heads = tr.cfg.heads
+    max_len = ks[0].shape[2]
+    nq = n - commit
+    offs = torch.arange(n, device=x.device)
+    idx = pos + offs
+    cos, sin = tr.rope_cos.index_select(0, idx), tr.rope_sin.index_select(0, idx)
+    last = torch.where(offs < commit, pos + offs, pos + commit - 1)          # last cache column each row sees
+    mask = torch.arange(max_len, device=x.device)[None] <= last[:, None]        # (n, max_len)
+    if nq:
+        mask = torch.cat([mask, (offs >= commit)[:, None].expand(n, nq)], dim=1)
+    widx = pos + offs[:commit]
+    for i, blk in enumerate(tr.blocks):
+        attn = blk.attn
+        q, k, v = attn.qkv(blk.norm1(x)).view(b, n, 3, heads, c // heads).permute(2, 0, 3, 1, 4)
+        q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        if commit:
+            ks[i].index_copy_(2, widx, k[:, :, :commit])
+            vs[i].index_copy_(2, widx, v[:, :, :commit])
+        keys = torch.cat([ks[i], k[:, :, commit:]], dim=2) if nq else ks[i]
+        values = torch.cat([vs[i], v[:, :, commit:]], dim=2) if nq else vs[i]
+        y = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)
+        x = x + attn.out(y.transpose(1, 2).reshape(b, n, c))
+        x = x + blk.mlp(blk.norm2(x))
+    return tr.norm(x)
+
+
 class FastDecoder:
     """The compiled step of one `WorldTransformer` with its eager fallback (module docstring)."""
 
@@ -86,6 +124,8 @@ class FastDecoder:
         self.shapes: set[tuple] = set()    # the (batch, dtype, device, grad mode) keys compiled so far
         self._over_limit_logged = False
         self._fn = torch.compile(_step, fullgraph=True, dynamic=False, **(compile_options or {}))
+        self._pass_fn = torch.compile(_pass, fullgraph=True, dynamic=False, **(compile_options or {}))
+        self.pass_shapes: set[tuple] = set()   # (batch, n, commit, dtype, device, grad mode) of compiled passes
 
     def __call__(self, x: torch.Tensor, cache: KVCache) -> torch.Tensor:
         """Feed embedded tokens x (B, n, C) after what the cache holds; returns the last hidden state (B, C),
@@ -110,6 +150,30 @@ class FastDecoder:
                 # The tokens fed before the failure stay in the cache; feed the rest eagerly.
                 x = x[:, j:]
         return tr.step(x, cache)
+
+    def passes(self, x: torch.Tensor, cache: KVCache, commit: int) -> torch.Tensor:
+        """A parallel-decoding pass, like `WorldTransformer.hidden(x, cache, commit=commit)` (all hidden states,
+        the cache advanced by `commit`). Each (batch, n, commit) compiles once (a frame's first pass, with and
+        without the previous frame's tokens, and the later passes: three per batch size), at most
+        PASS_SHAPE_LIMIT shapes; past that, or after a failure, eager."""
+        tr = self.transformer
+        n = x.shape[1]
+        if cache.length + n > cache.max_len:
+            raise ValueError(f'sequence of {cache.length + n} tokens exceeds max_len {cache.max_len} '
+                             f'(max_future_frames={tr.cfg.max_future_frames})')
+        key = (x.shape[0], n, commit, x.dtype, x.device, torch.is_grad_enabled(), torch.is_inference_mode_enabled())
+        if self.failed is None and (key in self.pass_shapes or len(self.pass_shapes) < PASS_SHAPE_LIMIT):
+            self.pass_shapes.add(key)
+            try:
+                pos = torch.tensor(cache.length, dtype=torch.long, device=x.device)
+                h = self._pass_fn(tr, x.contiguous(), pos, commit, cache.k, cache.v)
+                cache.length += commit
+                self.calls += 1
+                return h
+            except Exception as e:  # noqa: BLE001 -- any compile / runtime failure: eager from here on
+                self.failed = f'{type(e).__name__}: {e}'
+                log.warning('compiled decode pass failed, falling back to eager for good: %s', self.failed)
+        return tr.hidden(x, cache, commit=commit)
 
     def _shape_ok(self, x: torch.Tensor) -> bool:
         key = (x.shape[0], x.dtype, x.device, torch.is_grad_enabled(), torch.is_inference_mode_enabled())
@@ -153,10 +217,11 @@ def decoder_of(model) -> FastDecoder | None:
     return tr.__dict__.get('_fast_decoder') if tr.__dict__.get('_fast_decode_on') else None
 
 
-def warm_up(model, samples: int = 1, batch: int = 1, compile_options: dict | None = None) -> float:
+def warm_up(model, samples: int = 1, batch: int = 1, compile_options: dict | None = None,
+            passes: int | None = None) -> float:
     """Compile the step for `batch` contexts x `samples` now: one short rollout from a blank context (the
     compile takes seconds; without this it lands in the first request). Returns the seconds it took; enables
-    the compiled step first if it is not (with `compile_options` for torch.compile, e.g. {'mode':
+    the compiled step first if it is not; `passes`: warm up the parallel-decoding passes instead (with `compile_options` for torch.compile, e.g. {'mode':
     'reduce-overhead'} for CUDA graphs on a GPU, when this makes the decoder). A failed compile leaves the
     model on the eager step (logged)."""
     dec = enable(model, compile_options)
@@ -173,7 +238,7 @@ def warm_up(model, samples: int = 1, batch: int = 1, compile_options: dict | Non
     plan = torch.zeros(batch, 2, cfg.action_dim, device=device)   # 2 frames: the second opens with a 2-token chunk
     t = time.perf_counter()
     with torch.no_grad():
-        wm.start(ctx, n_samples=samples, seed=0).step(plan)
+        wm.start(ctx, n_samples=samples, seed=0, passes=passes).step(plan)
     dt = time.perf_counter() - t
     if dec.failed:
         log.warning('compiled decode unavailable (%s); the model decodes eagerly', dec.failed)

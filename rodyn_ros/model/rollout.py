@@ -250,12 +250,12 @@ class RolloutSession:
         for p in range(self.passes):
             query = tr.embed_query(ids, ~known)
             if p == 0:
-                h = tr.hidden(torch.cat([commit, query], 1), self.cache, commit=commit.shape[1])
+                h = self._pass(torch.cat([commit, query], 1), commit.shape[1])
                 self.seq.append(commit)
                 reward = tr.predict_reward(h[:, commit.shape[1] - 1])
                 h = h[:, commit.shape[1]:]
             else:
-                h = tr.hidden(query, self.cache, commit=0)
+                h = self._pass(query, 0)
             logits = tr.logits(h)                                            # (B, Nd, V)
             sampled, conf = self._sample_with_confidence(logits.flatten(0, 1))
             sampled, conf = sampled.view(b, nd), conf.view(b, nd).masked_fill(known, float('inf'))
@@ -267,6 +267,12 @@ class RolloutSession:
             known |= newly
         self.pending = tr.embed_dynamics(ids, 0)
         return ids, reward
+
+    def _pass(self, x: torch.Tensor, commit: int) -> torch.Tensor:
+        """One parallel-decoding pass through the compiled fixed-shape pass when the session has one."""
+        if self.decoder is not None:
+            return self.decoder.passes(x, self.cache, commit)
+        return self.model.transformer.hidden(x, self.cache, commit=commit)
 
     def _sample_with_confidence(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Token ids (M,) from logits (M, V) as `_sample` draws them, and each one's sampling probability."""

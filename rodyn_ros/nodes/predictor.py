@@ -148,7 +148,7 @@ class PredictorNode(Node):
         decode = 'token-by-token decode' if passes is None else f'{passes}-pass parallel decode'
         if p.compiled_decode:
             from ..model import fast_decode
-            secs = fast_decode.warm_up(model, p.samples)   # compile now, not in the first request
+            secs = fast_decode.warm_up(model, p.samples, passes=passes)   # compile now, not in the first request
             dec = fast_decode.get_decoder(model)
             decode += (f', compiled decode step ({secs:.1f} s warm-up)' if dec.failed is None
                        else f', eager (compile failed: {dec.failed[:200]})')
