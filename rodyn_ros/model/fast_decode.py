@@ -21,7 +21,9 @@ or per session: `RolloutSession(..., compiled=True)`. Parallel-decoding sessions
 passes through `FastDecoder.passes` instead: one fixed-shape graph per (batch, chunk length, committed tokens),
 three per batch size (`warm_up(..., passes=P)` compiles them). Measured on the 2-core CPU (loaded, 1 thread) it
 gains nothing there (342 vs 351 ms, 1196 vs 1146 ms at 4 samples): a pass over 17-33 positions is bound by its
-matrix products, not by dispatch; it exists for GPUs, where launch overhead dominates. Prefill and the multi-token chunk that opens each frame
+matrix products, not by dispatch; it exists for GPUs, where launch overhead dominates.
+
+Prefill and the multi-token chunk that opens each frame
 stay eager; every single-token step (the last dynamic token of a frame and [S_t] are fed as two single
 steps) goes through the graph. If compilation or a compiled call fails, the decoder logs once and the
 sessions fall back to the eager `WorldTransformer.step` for good (`FastDecoder.failed`).
@@ -221,9 +223,9 @@ def warm_up(model, samples: int = 1, batch: int = 1, compile_options: dict | Non
             passes: int | None = None) -> float:
     """Compile the step for `batch` contexts x `samples` now: one short rollout from a blank context (the
     compile takes seconds; without this it lands in the first request). Returns the seconds it took; enables
-    the compiled step first if it is not; `passes`: warm up the parallel-decoding passes instead (with `compile_options` for torch.compile, e.g. {'mode':
-    'reduce-overhead'} for CUDA graphs on a GPU, when this makes the decoder). A failed compile leaves the
-    model on the eager step (logged)."""
+    the compiled step first if it is not (`compile_options` go to torch.compile when this makes the decoder,
+    e.g. {'mode': 'reduce-overhead'} for CUDA graphs on a GPU). `passes`: warm up the parallel-decoding passes
+    instead. A failed compile leaves the model on the eager step (logged)."""
     dec = enable(model, compile_options)
     wm = model
     cfg = wm.transformer.cfg
