@@ -3,7 +3,8 @@ imagined future image / depth / mask streams for the actions the robot is about 
 
 Wiring only: decoding, synchronization, history, plans, masks and the model live in `rodyn_ros.serving`.
 Callbacks never run the model: a timer or a new plan puts a request in a one-slot mailbox (a newer request
-replaces an unserved one, counted as dropped) and a worker thread serves it. See docs/node.md.
+replaces an unserved one, counted as dropped) and a worker thread serves it, re-reading the newest context and
+plan when it starts (a request may have waited a whole rollout). See docs/node.md.
 """
 from __future__ import annotations
 
@@ -333,6 +334,7 @@ class PredictorNode(Node):
             if not self.gate.still_fresh(req, self._now_ns()):
                 self.dropped[TOO_OLD] += 1
                 continue
+            req = self._refreshed(req)
             try:
                 for o in req.context:    # decode_on_demand: only the frames this request uses, once each
                     o.decode(self._decode_raw)
@@ -350,6 +352,14 @@ class PredictorNode(Node):
             self.latency.add(pred.latency_s)
             if rclpy.ok():
                 self._publish(pred, req)
+
+    def _refreshed(self, req: Request) -> Request:
+        """The request rebuilt from the newest history and plan at the moment the worker starts it: frames that
+        arrived while it waited in the mailbox (up to a whole rollout) make a newer context, and so fresher
+        futures. The original request is kept when no newer one can be made."""
+        with self.lock:
+            newer = self.gate.request(self._now_ns(), self.history, self.plan, req.reason)
+        return newer if isinstance(newer, Request) and newer.context[-1].stamp >= req.context[-1].stamp else req
 
     def _publish(self, pred, req: Request) -> None:
         rollout_id = self.rollouts
