@@ -40,7 +40,7 @@
                                       # the 2-core CPU, needs a C++ compiler; eager fallback, logged, if it fails).
                                       # ~1.3-1.5x faster rollouts; logits differ from eager by float rounding
                                       # (~1e-6), so a sampled token may rarely differ (docs/node.md, speed)
-    decode_passes: -1                 # -1 (auto): 2 parallel passes per frame where the checkpoint was trained
+    decode_passes: -1                 # -1 (auto): 1 parallel pass per frame where the checkpoint was trained
                                       # with parallel_decoding (the default one is), else token by token.
                                       # 0: token by token (the paper). P > 0: each frame's tokens in P passes
                                       # (MaskGIT-style; refused at start-up for a checkpoint without it).

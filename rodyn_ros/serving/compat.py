@@ -41,7 +41,7 @@ def frame_dt_s(facts: ModelFacts) -> float:
     return 1.0 / float(rate)
 
 
-AUTO_PASSES = 2   # decode_passes -1 on a parallel-decoding checkpoint (bench/RESULTS.md, issue 13: quality and speed)
+AUTO_PASSES = 1   # decode_passes -1 on a parallel-decoding checkpoint (bench/RESULTS.md, issue 13: quality and speed)
 
 
 def decode_passes(params: PredictorParams, facts: ModelFacts) -> int | None:

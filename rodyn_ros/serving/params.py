@@ -148,7 +148,7 @@ class PredictorParams:
                                   'fast_decode: ~1.3-1.5x faster rollouts, 15-45 s of compile at start, needs a '
                                   'C++ compiler; falls back to eager if compiling fails)')
     decode_passes: int = param(-1, 'tokens of a frame decoded in this many parallel passes (checkpoints trained '
-                               'with parallel_decoding); 0 = token by token; -1 = auto (2 passes where the '
+                               'with parallel_decoding); 0 = token by token; -1 = auto (1 pass where the '
                                'checkpoint has parallel decoding, else token by token)', range=(-1, 1024))
     resolution: int = param(64, 'expected model resolution (checked at start-up)', range=(8, 1024))
     action_space: str = param('ee_pose_gripper', 'expected action space (checked at start-up)',
