@@ -160,3 +160,19 @@ def test_metaworld_delta_adapter(wm):
     o, *_ = vec.step(np.array([[1, 0, 0, 0], [0, 0, -1, 0]], np.float32))
     np.testing.assert_allclose(o['ee_state'][:, :3] - obs['ee_state'][:, :3], [[0.04, 0, 0], [0, 0, -0.04]],
                                atol=1e-6)
+
+
+def test_parallel_decoding_env_steps_and_rejects_models_without_it(wm):
+    from dataclasses import replace
+
+    from rodyn_ros.model.transformer import WorldTransformer
+    from rodyn_ros.model.world_model import WorldModel
+
+    with pytest.raises(ValueError, match='parallel_decoding'):
+        WorldModelVectorEnv(wm, SAMPLE_DATASET, num_envs=1, horizon=2, decode_passes=1)
+    par = WorldModel(wm.tokenizer, WorldTransformer(replace(wm.transformer.cfg, parallel_decoding=True))).eval()
+    runs = [run(WorldModelVectorEnv(par, SAMPLE_DATASET, num_envs=2, horizon=6, decode_passes=p), 3, 5)
+            for p in (1, 1, 2)]
+    assert all(np.array_equal(a[0]['rgb'], b[0]['rgb']) and np.array_equal(a[1], b[1])   # seeded: reproducible
+               for a, b in zip(runs[0][1:], runs[1][1:]))
+    assert not all(np.array_equal(a[0]['rgb'], b[0]['rgb']) for a, b in zip(runs[0][1:], runs[2][1:]))

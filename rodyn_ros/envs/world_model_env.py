@@ -73,6 +73,8 @@ class WorldModelVectorEnv(VectorEnv):
     passes `options={'context': ...}`. horizon: an episode is truncated after this many imagined steps.
     Rewards are the model's reward head (0.0 and `reward_available = False` without one); `terminated` is
     always False (the model has no success head). Actions outside the action box are clipped to it.
+    decode_passes: imagine each frame in this many parallel passes (a model trained with parallel_decoding,
+    docs/model.md; ~3x faster with 1 pass); None decodes token by token.
     """
 
     metadata = {'autoreset_mode': AutoresetMode.SAME_STEP, 'render_modes': ['rgb_array']}
@@ -81,7 +83,8 @@ class WorldModelVectorEnv(VectorEnv):
                  horizon: int = 16, split: str = 'val', temperature: float = 1.0, top_k: int | None = None,
                  autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP, action_std_bound: float = 3.0,
                  max_depth_m: float = 10.0, val_fraction: float = 0.1, split_seed: int = 0,
-                 device: str | torch.device | None = None, render_mode: str | None = None):
+                 device: str | torch.device | None = None, render_mode: str | None = None,
+                 decode_passes: int | None = None):
         if isinstance(model, (str, Path)):
             from ..model.checkpoint_kinds import load_world_model
             model = load_world_model(model, device or 'cpu')
@@ -90,6 +93,11 @@ class WorldModelVectorEnv(VectorEnv):
         if num_envs < 1 or horizon < 1:
             raise ValueError(f'need num_envs >= 1 and horizon >= 1, got {num_envs}, {horizon}')
         mode = AutoresetMode(autoreset_mode)
+        tcfg = model.transformer.cfg
+        if decode_passes is not None and not (tcfg.parallel_decoding and 1 <= decode_passes <= tcfg.dynamics_tokens):
+            raise ValueError(f'decode_passes={decode_passes} needs a model trained with parallel_decoding and '
+                             f'1 <= decode_passes <= {tcfg.dynamics_tokens} (None: token by token)')
+        self.decode_passes = decode_passes
         self.model = model.eval()
         self.num_envs, self.horizon = num_envs, horizon
         self.temperature, self.top_k = temperature, top_k
@@ -234,7 +242,8 @@ class WorldModelVectorEnv(VectorEnv):
         for env in envs:
             self._kill(env)
         seed = int(self.np_random.integers(0, 2 ** 63 - 1))
-        session = self.model.start(ctx, n_samples=1, temperature=self.temperature, top_k=self.top_k, seed=seed)
+        session = self.model.start(ctx, n_samples=1, temperature=self.temperature, top_k=self.top_k, seed=seed,
+                                   passes=self.decode_passes)
         cohort = _Cohort(session, envs)
         self._cohorts.append(cohort)
         state = torch.cat([ctx['ee_pose'][:, -1].float(), ctx['gripper'][:, -1, None].float()], -1).numpy()
