@@ -94,9 +94,9 @@ class RecordingModel:
         self.data_info = {'rate_hz': rate_hz}
         self.calls = []
 
-    def rollout(self, context, plan, n_samples=1, temperature=1.0, top_k=None, seed=0):
+    def rollout(self, context, plan, n_samples=1, temperature=1.0, top_k=None, seed=0, passes=None):
         self.calls.append(dict(context=context, plan=plan, n_samples=n_samples, temperature=temperature,
-                               top_k=top_k, seed=seed))
+                               top_k=top_k, seed=seed, passes=passes))
         b, h = plan.shape[:2]
         size = context['rgb'].shape[2]
         prob = torch.zeros(b, n_samples, h, size, size)
