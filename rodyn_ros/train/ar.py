@@ -109,6 +109,9 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
         if meta['config']['tokenizer_sha256'] != tok_meta['sha256']:
             raise ckpt.CheckpointError(f'{out} was trained on another tokenizer checkpoint; use a new --out')
         cfg = dataclasses.replace(cfg, model=saved.model)
+    init_tensors = None
+    if tc.init and not resume:   # before the token cache: its masks are pooled at the checkpoint's mask_size
+        cfg, init_tensors = init_from(cfg, tc.init, tok_meta['sha256'])
     train_tok = token_cache(tok, tok_meta['sha256'], data, 'train', tc, cfg.model.mask_size, out, d.device,
                             progress, d.main)
     val_tok = None
@@ -117,10 +120,7 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
                               progress, d.main)
     except ValueError:
         pass
-    init_tensors = None
-    if tc.init and not resume:
-        cfg, init_tensors = init_from(cfg, tc.init, tok_meta['sha256'])
-    elif not resume:
+    if init_tensors is None and not resume:
         stats = ClipDataset(data, tc.context_frames, tc.future_frames, 'train', tc.val_fraction, tc.seed).stats
         a = stats.get('action', {})
         tcfg = tok.cfg
@@ -205,6 +205,11 @@ def init_from(cfg: ARRunConfig, init: str, tok_sha: str) -> tuple[ARRunConfig, d
     if meta['config'].get('tokenizer_sha256') != tok_sha:
         raise ConfigError(f'--init {init} was trained on another tokenizer than train.tokenizer')
     saved = from_dict(TransformerConfig, meta['config']['model'], where=f'{init} model config')
+    tc = cfg.train
+    if saved.context_frames != tc.context_frames or tc.future_frames > saved.max_future_frames:
+        raise ConfigError(f'--init {init} has {saved.context_frames} context frames and max_future_frames '
+                          f'{saved.max_future_frames}; train.context_frames={tc.context_frames} and '
+                          f'train.future_frames={tc.future_frames} must fit them')
     model = dataclasses.replace(saved, parallel_decoding=saved.parallel_decoding or cfg.model.parallel_decoding,
                                 parallel_weight=cfg.model.parallel_weight)
     return dataclasses.replace(cfg, model=model), {k[len('transformer.'):]: v.float() for k, v in tensors.items()
