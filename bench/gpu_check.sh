@@ -18,4 +18,5 @@ timeout 240 $PY bench/rollout.py --checkpoint "$CKPT" --device cuda --compiled o
 if $PY -c "import sys, json; sys.exit(0 if json.load(open('$CKPT.json'))['config']['model'].get('parallel_decoding') else 1)"; then
   timeout 180 $PY bench/rollout.py --checkpoint "$CKPT" --device cuda --passes 2,4 --repeats 20 --skip-variants
 fi
-timeout 180 $PY bench/synthesize.py --checkpoint "$CKPT" --device cuda --batch 8 32 128
+timeout 120 $PY bench/synthesize.py --checkpoint "$CKPT" --device cuda --batch 8 32 128
+timeout 120 $PY bench/synthesize.py --checkpoint "$CKPT" --device cuda --batch 8 32 128 --decode-passes 1

@@ -2,7 +2,7 @@
 the stepwise rollout with its window slides, decoding, and the clip-store commits), per batch size.
 
     .venv/bin/python bench/synthesize.py [--checkpoint models/default/world_model] [--batch 1 8 32]
-        [--samples 4] [--episodes 0-11] [--threads 2] [--device cpu|cuda] [--compiled]
+        [--samples 4] [--episodes 0-11] [--threads 2] [--device cpu|cuda] [--compiled] [--decode-passes P]
 
 Each batch size imagines the same rows (--episodes x --samples of samples/metaworld_64.zarr) into a fresh
 temporary store; frames/s counts imagined frames only (not the real context frames, not padding). Target
@@ -37,6 +37,7 @@ def main() -> int:
     p.add_argument('--threads', type=int, default=0)
     p.add_argument('--device', default='cpu')
     p.add_argument('--compiled', action='store_true')
+    p.add_argument('--decode-passes', type=int, help='parallel decoding passes per frame (default: token by token)')
     args = p.parse_args()
     dev = setup(args.device, args.threads)
     episodes = parse_episodes(args.episodes)
@@ -45,7 +46,8 @@ def main() -> int:
     print('| --- | --- | --- | --- | --- |')
     for b in args.batch:
         with tempfile.TemporaryDirectory() as tmp:
-            cfg = SynthConfig(samples=args.samples, batch=b, episodes=episodes, compiled=args.compiled)
+            cfg = SynthConfig(samples=args.samples, batch=b, episodes=episodes, compiled=args.compiled,
+                              decode_passes=args.decode_passes)
             s = synthesize(args.data, args.checkpoint, Path(tmp) / 'imagined.zarr', cfg, str(dev), progress=False)
         if dev.type == 'cuda':
             torch.cuda.synchronize()

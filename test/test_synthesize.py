@@ -113,6 +113,29 @@ def test_same_seed_same_frames_whatever_the_batch(tiny, imagined, tmp_path):
     assert not np.array_equal(s1.episode(0)['rgb'][T0:], one.episode(0)['rgb'][T0:])
 
 
+def test_parallel_decoding_rows_are_batch_independent_and_recorded(tiny, tmp_path):
+    """decode_passes on a parallel-decoding checkpoint: the same rows whatever the batch, the decoding in the
+    uid and the provenance (a rerun token by token into the same store adds new episodes), and a checkpoint
+    without the query stream is refused."""
+    from rodyn_ros.config import ConfigError
+
+    par, _ = write_tiny_checkpoints(tmp_path / 'par', parallel_decoding=True)
+    cfg = dict(samples=2, episodes=[0, 1], decode_passes=1)
+    synthesize(SAMPLE_DATASET, par, tmp_path / 'b3.zarr', SynthConfig(batch=3, **cfg), progress=False)
+    synthesize(SAMPLE_DATASET, par, tmp_path / 'b1.zarr', SynthConfig(batch=1, **cfg), progress=False)
+    b3, b1 = ClipStore(tmp_path / 'b3.zarr'), ClipStore(tmp_path / 'b1.zarr')
+    by_key = {e['uid']: i for i, e in enumerate(b3.episodes)}
+    assert len(by_key) == 4 and all(u.endswith(':passes1') for u in by_key)
+    for i, info in enumerate(b1.episodes):
+        assert info['provenance']['decode_passes'] == 1
+        assert _equal(b1.episode(i), b3.episode(by_key[info['uid']]))
+    summary = synthesize(SAMPLE_DATASET, par, tmp_path / 'b3.zarr', SynthConfig(samples=1, episodes=[0]),
+                         progress=False)
+    assert summary['new_episodes'] == 1 and ClipStore(tmp_path / 'b3.zarr').n_episodes == 5
+    with pytest.raises(ConfigError, match='parallel_decoding'):
+        synthesize(SAMPLE_DATASET, tiny, tmp_path / 'no.zarr', SynthConfig(**cfg), progress=False)
+
+
 def test_resume_after_ctrl_c_skips_finished_episodes(tiny, imagined, tmp_path):
     out = tmp_path / 'resumed.zarr'
     argv = ['--data', str(SAMPLE_DATASET), '--checkpoint', str(tiny), '--out', str(out), '--episodes', '0-3',

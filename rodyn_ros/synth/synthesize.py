@@ -15,7 +15,9 @@ last action and the padding frames dropped. Every row draws its tokens from its 
 from (seed, source uid, sample index): the same seed gives the same frames whatever the batch size, the
 order, or an interruption in between. Resumable: each finished episode is committed at once (the store's
 atomic append under its write lock), and a rerun skips the (source, sample, seed, checkpoint) rows already
-in the output.
+in the output. `decode_passes` P decodes each frame in P parallel passes (a checkpoint trained with
+parallel_decoding, docs/model.md): the rows' uids and provenance record it, so a rerun with another decoding
+makes new episodes instead of taking the old ones for its own.
 """
 from __future__ import annotations
 
@@ -59,12 +61,16 @@ class SynthConfig:
                                        # store: the store's masks only (absent stay absent); learned: mask net
     mask_net: str | None = None        # mask-net checkpoint (null: the bundled models/default/mask_net)
     compiled: bool = False             # compiled fixed-shape decode step (rodyn_ros.model.fast_decode)
+    decode_passes: int | None = None   # P: each frame in P parallel passes (parallel_decoding checkpoints);
+                                       # null: token by token
 
     def __post_init__(self) -> None:
         if self.samples < 1:
             raise ConfigError(f'samples must be >= 1, got {self.samples}')
         if self.batch < 1:
             raise ConfigError(f'batch must be >= 1, got {self.batch}')
+        if self.decode_passes is not None and self.decode_passes < 1:
+            raise ConfigError(f'decode_passes must be >= 1 or null, got {self.decode_passes}')
         if self.top_k is not None and self.top_k < 1:
             raise ConfigError(f'top_k must be >= 1 or null, got {self.top_k}')
         if self.split not in ('train', 'val', 'all'):
@@ -81,12 +87,12 @@ class Job:
     source_uid: str
     length: int
 
-    def key(self, seed: int, sha256: str) -> str:
-        return imagined_uid(self.source_uid, self.sample, seed, sha256)
+    def key(self, seed: int, sha256: str, passes: int | None = None) -> str:
+        return imagined_uid(self.source_uid, self.sample, seed, sha256, passes)
 
 
-def imagined_uid(source_uid: str, sample: int, seed: int, sha256: str) -> str:
-    return f'imagined:{source_uid}:seed{seed}:sample{sample}:{sha256[:16]}'
+def imagined_uid(source_uid: str, sample: int, seed: int, sha256: str, passes: int | None = None) -> str:
+    return f'imagined:{source_uid}:seed{seed}:sample{sample}:{sha256[:16]}' + (f':passes{passes}' if passes else '')
 
 
 def row_seed(seed: int, source_uid: str, sample: int) -> int:
@@ -101,11 +107,12 @@ class RowSeededSession(RolloutSession):
     which other rows share its batch."""
 
     def __init__(self, model: torch.nn.Module, context: dict[str, torch.Tensor], row_seeds: list[int],
-                 temperature: float = 1.0, top_k: int | None = None, compiled: bool = False):
+                 temperature: float = 1.0, top_k: int | None = None, compiled: bool = False,
+                 passes: int | None = None):
         if len(row_seeds) != context['rgb'].shape[0]:
             raise ValueError(f'{len(row_seeds)} row seeds for {context["rgb"].shape[0]} contexts')
         super().__init__(model, context, n_samples=1, temperature=temperature, top_k=top_k, seed=None,
-                         compiled=compiled)
+                         compiled=compiled, passes=passes)
         self.row_rngs = [np.random.default_rng(s) for s in row_seeds]
 
     def _sample(self, logits: torch.Tensor) -> torch.Tensor:
@@ -115,6 +122,20 @@ class RowSeededSession(RolloutSession):
         u = torch.from_numpy(np.array([g.random() for g in self.row_rngs]))[:, None] * cdf[:, -1:]
         ids = torch.searchsorted(cdf, u).squeeze(-1).clamp_(max=logits.shape[-1] - 1)
         return ids.to(logits.device)
+
+    def _sample_with_confidence(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Parallel decoding: logits (rows x Nd, V), row-major; each row draws its Nd uniforms from its own
+        stream, in slot order, so a row's tokens still do not depend on its batch."""
+        if self.temperature <= 0:
+            probs = torch.softmax(logits.float(), dim=-1)
+            ids = probs.argmax(-1)
+        else:
+            probs = sampling_probs(logits, self.temperature, self.top_k)
+            nd = logits.shape[0] // len(self.row_rngs)
+            cdf = probs.double().cpu().cumsum(-1)
+            u = torch.from_numpy(np.concatenate([g.random(nd) for g in self.row_rngs]))[:, None] * cdf[:, -1:]
+            ids = torch.searchsorted(cdf, u).squeeze(-1).clamp_(max=logits.shape[-1] - 1).to(logits.device)
+        return ids, probs.gather(1, ids[:, None]).squeeze(1)
 
 
 def default_checkpoint() -> Path:
@@ -318,7 +339,9 @@ def synthesize(data: str | Path, checkpoint: str | Path | None, out: str | Path,
                                      chunk_frames=int(src.attrs.get('chunk_frames', 16)),
                                      attrs={'converter': 'rodyn synthesize', 'imagined': True})
     have = {e.get('uid') for e in store.episodes}
-    todo = [j for j in jobs if j.key(cfg.seed, sha) not in have]
+    if cfg.decode_passes is not None and not model.transformer.cfg.parallel_decoding:
+        raise ConfigError(f'decode_passes={cfg.decode_passes}: {ckpt_path} was not trained with parallel_decoding')
+    todo = [j for j in jobs if j.key(cfg.seed, sha, cfg.decode_passes) not in have]
     masks = _ContextMasks(cfg.context_masks, cfg.mask_net, dev)
     total = sum(j.length - t0 for j in todo)
     bar = tqdm(total=total, desc='imagined frames', unit='frame', disable=not progress)
@@ -345,7 +368,7 @@ def synthesize(data: str | Path, checkpoint: str | Path | None, out: str | Path,
                                                        horizon - (j.length - t0), axis=0)])
                              for j in batch]).astype(np.float32)
             session = RowSeededSession(model, context, [row_seed(cfg.seed, j.source_uid, j.sample) for j in batch],
-                                       cfg.temperature, cfg.top_k, cfg.compiled)
+                                       cfg.temperature, cfg.top_k, cfg.compiled, cfg.decode_passes)
             parts: list[Any] = []
             for k0 in range(0, horizon, chunk):
                 res = session.step(torch.from_numpy(acts[:, k0:k0 + chunk]))
@@ -379,7 +402,7 @@ def _episode_info(src: Any, job: Job, cfg: SynthConfig, ckpt_path: Path, sha: st
     info_src = src.episodes[job.episode]
     source_store = info_src.get('store', str(src.path))
     info = {
-        'uid': job.key(cfg.seed, sha),
+        'uid': job.key(cfg.seed, sha, cfg.decode_passes),
         'source': f'rodyn synthesize: episode {job.episode} of {source_store}, sample {job.sample}',
         'source_kind': 'imagined',
         'imagined': True,
@@ -392,6 +415,7 @@ def _episode_info(src: Any, job: Job, cfg: SynthConfig, ckpt_path: Path, sha: st
             'seed': cfg.seed, 'sample_index': job.sample, 'samples': cfg.samples,
             'row_seed': row_seed(cfg.seed, job.source_uid, job.sample),
             'temperature': cfg.temperature, 'top_k': cfg.top_k,
+            'decode_passes': cfg.decode_passes,   # null: token by token
             'real_context_frames': t0,
             'note': f'frames 0..{t0 - 1} are the source episode\'s real context frames; frames {t0}.. are '
                     'imagined from its recorded actions',
@@ -429,6 +453,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--mask-net', help='mask-net checkpoint for --context-masks auto/learned '
                                       '(default models/default/mask_net)')
     p.add_argument('--compiled', action='store_true', help='compiled decode step (fast_decode)')
+    p.add_argument('--decode-passes', type=int, help='decode each frame in this many parallel passes (checkpoints '
+                                                     'trained with parallel_decoding; default: token by token)')
     p.add_argument('--device', default='cpu', help='cpu, cuda, cuda:1, or auto')
     p.add_argument('--threads', type=int, default=0, help='torch CPU threads (0: torch default)')
     p.add_argument('--no-progress', action='store_true')
@@ -439,6 +465,7 @@ def config_from_args(args: argparse.Namespace) -> SynthConfig:
     overrides = {k: v for k, v in (('samples', args.samples), ('split', args.split), ('batch', args.batch),
                                    ('seed', args.seed), ('temperature', args.temperature), ('top_k', args.top_k),
                                    ('context_masks', args.context_masks), ('mask_net', args.mask_net),
+                                   ('decode_passes', args.decode_passes),
                                    ('episodes', parse_episodes(args.episodes))) if v is not None}
     if args.compiled:
         overrides['compiled'] = True
