@@ -281,9 +281,7 @@ class RolloutSession:
             ids = probs.argmax(-1)
         else:
             probs = sampling_probs(logits, self.temperature, self.top_k)
-            gen = self.generator
-            ids = torch.multinomial(probs.cpu() if gen is not None and gen.device.type == 'cpu' else probs, 1,
-                                    generator=gen).squeeze(-1).to(logits.device)
+            ids = self._draw(probs)
         return ids, probs.gather(1, ids[:, None]).squeeze(1)
 
     def _feed(self, x: torch.Tensor, incremental: bool = False) -> torch.Tensor:
@@ -300,10 +298,13 @@ class RolloutSession:
         """Token ids (B,) from logits (B, V): argmax at temperature 0, else a draw from sampling_probs."""
         if self.temperature <= 0:
             return logits.argmax(-1)
-        probs = sampling_probs(logits, self.temperature, self.top_k)
+        return self._draw(sampling_probs(logits, self.temperature, self.top_k))
+
+    def _draw(self, probs: torch.Tensor) -> torch.Tensor:
+        """One id per row of probs (M, V), from the session's generator (subclasses change only this)."""
         gen = self.generator
         return torch.multinomial(probs.cpu() if gen is not None and gen.device.type == 'cpu' else probs, 1,
-                                 generator=gen).squeeze(-1).to(logits.device)
+                                 generator=gen).squeeze(-1).to(probs.device)
 
     # -- frames ------------------------------------------------------------------------------------------
     def _decode(self, ids: torch.Tensor, memory) -> dict[str, torch.Tensor]:

@@ -37,7 +37,7 @@ from ..config import ConfigError, load_config, to_dict
 from ..data.clip_dataset import episode_origin, open_stores
 from ..data.clip_store import REQUIRED_KEYS, ClipStore, ClipStoreError
 from ..model.checkpoint import CheckpointError, read_meta
-from ..model.rollout import CONTEXT_KEYS, RolloutSession, sampling_probs
+from ..model.rollout import CONTEXT_KEYS, RolloutSession
 
 log = logging.getLogger(__name__)
 
@@ -115,27 +115,13 @@ class RowSeededSession(RolloutSession):
                          compiled=compiled, passes=passes)
         self.row_rngs = [np.random.default_rng(s) for s in row_seeds]
 
-    def _sample(self, logits: torch.Tensor) -> torch.Tensor:
-        if self.temperature <= 0:
-            return logits.argmax(-1)
-        cdf = sampling_probs(logits, self.temperature, self.top_k).double().cpu().cumsum(-1)
-        u = torch.from_numpy(np.array([g.random() for g in self.row_rngs]))[:, None] * cdf[:, -1:]
-        ids = torch.searchsorted(cdf, u).squeeze(-1).clamp_(max=logits.shape[-1] - 1)
-        return ids.to(logits.device)
-
-    def _sample_with_confidence(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Parallel decoding: logits (rows x Nd, V), row-major; each row draws its Nd uniforms from its own
-        stream, in slot order, so a row's tokens still do not depend on its batch."""
-        if self.temperature <= 0:
-            probs = torch.softmax(logits.float(), dim=-1)
-            ids = probs.argmax(-1)
-        else:
-            probs = sampling_probs(logits, self.temperature, self.top_k)
-            nd = logits.shape[0] // len(self.row_rngs)
-            cdf = probs.double().cpu().cumsum(-1)
-            u = torch.from_numpy(np.concatenate([g.random(nd) for g in self.row_rngs]))[:, None] * cdf[:, -1:]
-            ids = torch.searchsorted(cdf, u).squeeze(-1).clamp_(max=logits.shape[-1] - 1).to(logits.device)
-        return ids, probs.gather(1, ids[:, None]).squeeze(1)
+    def _draw(self, probs: torch.Tensor) -> torch.Tensor:
+        """probs (rows x n, V), row-major (n = 1 token by token, Nd for a parallel pass): each row draws its n
+        uniforms from its own stream, in slot order (inverse CDF)."""
+        n = probs.shape[0] // len(self.row_rngs)
+        cdf = probs.double().cpu().cumsum(-1)
+        u = torch.from_numpy(np.concatenate([g.random(n) for g in self.row_rngs]))[:, None] * cdf[:, -1:]
+        return torch.searchsorted(cdf, u).squeeze(-1).clamp_(max=probs.shape[-1] - 1).to(probs.device)
 
 
 def default_checkpoint() -> Path:
