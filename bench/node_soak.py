@@ -4,12 +4,13 @@
 
 The predictor runs as its own process (as with `ros2 run`); this process publishes the inputs (a rendered
 synthetic scene, see rodyn_ros/data/synthetic_bag.py) and listens to /rodyn/rollout_info. Reported:
-end-to-end latency (receipt of a rollout here minus the capture stamp of the newest frame it used) p50 / p95,
+end-to-end latency (receipt of a rollout's rollout_info here, with stream_frames after its last frame, minus
+the capture stamp of the newest frame it used) p50 / p95, per step j the receipt of frame j after that stamp,
 inference latency inside the node, rollouts per second, the predictor's resident memory over time
 (growth after a warm-up minute), and the share of imagined frames (/rodyn/.../image) whose stamp is still in
 the future when they arrive here (a prediction, not a replay). --compiled starts the predictor with
 compiled_decode:=true (its warm-up is waited for before the clock starts), --decode-on-demand with
-decode_on_demand:=true.
+decode_on_demand:=true, --stream-frames on|off with stream_frames, --set NAME:=VALUE any other parameter.
 """
 from __future__ import annotations
 
@@ -49,6 +50,10 @@ def main() -> None:
     p.add_argument('--decode-passes', type=int, default=None,
                    help='predictor decode_passes (default: its own, -1 = auto; 0 = token by token)')
     p.add_argument('--torch-threads', type=int, default=None, help='predictor torch_threads (default: its own)')
+    p.add_argument('--stream-frames', choices=('on', 'off'), default=None,
+                   help='predictor stream_frames (default: its own, on)')
+    p.add_argument('--set', action='append', default=[], metavar='NAME:=VALUE',
+                   help='any other predictor parameter (repeatable)')
     args = p.parse_args()
 
     import rclpy
@@ -78,6 +83,10 @@ def main() -> None:
         cmd += ['-p', f'decode_passes:={args.decode_passes}']
     if args.torch_threads is not None:
         cmd += ['-p', f'torch_threads:={args.torch_threads}']
+    if args.stream_frames is not None:
+        cmd += ['-p', f'stream_frames:={"true" if args.stream_frames == "on" else "false"}']
+    for kv in args.set:
+        cmd += ['-p', kv]
     pred = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=domain)
@@ -89,18 +98,33 @@ def main() -> None:
             'pose': node.create_publisher(PoseStamped, C.EE_POSE_TOPIC, qos),
             'joints': node.create_publisher(JointState, C.JOINT_STATE_TOPIC, qos)}
     plan_pub = node.create_publisher(Float32MultiArray, C.ACTION_PLAN_TOPIC, 10)
-    e2e, infer, received = [], [], []
-    ahead = []   # per imagined frame received: its stamp minus the receipt time (s); > 0 = still in the future
+    e2e, infer, received, age = [], [], [], []
+    images = []   # per imagined frame received: (its stamp, the receipt time) in ns
+    info_dt = [0.05]
+    steps = {}    # stamp -> step j (from rollout_info; with samples 1 every stamp is one rollout's step)
 
     def on_image(msg):
-        ahead.append((msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec - time.time_ns()) / 1e9)
+        images.append((msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, time.time_ns()))
 
     def on_info(msg):
         info = json.loads(msg.data)
+        steps.update({st: j for j, st in enumerate(info['stamps_ns'])})
+        info_dt[:] = [info['frame_dt_s']]
         e2e.append((time.time_ns() - info['base_stamp_ns']) / 1e9)
         infer.append(info['latency_s'])
+        age.append(info.get('context_age_s', float('nan')))
         received.append(time.monotonic())
 
+    from diagnostic_msgs.msg import DiagnosticArray
+    diag = {}
+
+    def on_diag(msg):
+        for st in msg.status:
+            if st.name == 'rodyn_predictor':
+                diag.clear()
+                diag.update({kv.key: kv.value for kv in st.values})
+
+    node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
     node.create_subscription(String, C.ROLLOUT_INFO_TOPIC, on_info, QoSProfile(depth=50,
                                                                                 reliability=ReliabilityPolicy.RELIABLE))
     from rodyn_ros.serving.params import OUTPUT_PREFIX, output_topics
@@ -172,17 +196,30 @@ def main() -> None:
     if e2e:
         print(f'end-to-end latency: p50 {np.percentile(e2e, 50) * 1e3:.0f} ms, p95 {np.percentile(e2e, 95) * 1e3:.0f} '
               f'ms; inference in the node: p50 {np.percentile(infer, 50) * 1e3:.0f} ms, p95 '
-              f'{np.percentile(infer, 95) * 1e3:.0f} ms')
-    if ahead:
-        a = np.array(ahead)
+              f'{np.percentile(infer, 95) * 1e3:.0f} ms; newest context frame\'s age when the worker started it: '
+              f'p50 {np.percentile(age, 50) * 1e3:.0f} ms, p95 {np.percentile(age, 95) * 1e3:.0f} ms')
+    if images:
+        a = np.array([(st - rx) / 1e9 for st, rx in images])
         print(f'imagined frames received: {len(a)}; still in the future on receipt: {np.mean(a > 0) * 100:.1f}% '
               f'(stamp - receipt: p50 {np.median(a) * 1e3:+.0f} ms, max {a.max() * 1e3:+.0f} ms)')
+        by_step: dict[int, list[float]] = {}
+        for (st, rx), ahead in zip(images, a):
+            if st in steps:
+                by_step.setdefault(steps[st], []).append(ahead)
+        if by_step:   # arrival after the newest observed frame = (j + 1) * frame_dt - (stamp - receipt)
+            dt = info_dt[0]   # the node's frame interval (rollout_info)
+            print('per step j: receipt after the newest observed frame p50 (ms) / share still in the future: ' +
+                  ', '.join(f'{j + 1}: {((j + 1) * dt - np.median(v)) * 1e3:.0f} / {np.mean(np.array(v) > 0) * 100:.0f}%'
+                            for j, v in sorted(by_step.items())))
     warm = min(60.0, memory[-1][0] / 2) if memory else 0.0
     after = [m for t, m in memory if t >= warm]
     print('predictor RSS (MB) every 10 s: ' + ' '.join(f'{m:.0f}' for _, m in memory))
     if len(after) > 1:
         print(f'RSS growth after {warm:.0f} s of warm-up: {after[-1] - after[0]:+.1f} MB over '
               f'{memory[-1][0] - warm:.0f} s')
+    drops = {k: v for k, v in diag.items() if any(w in k for w in ('dropped', 'sync', 'bad input', 'future'))}
+    if drops:
+        print('predictor /diagnostics at the end: ' + '; '.join(f'{k}: {v}' for k, v in drops.items()))
     print(f'predictor exit code {pred.returncode}' + (' (traceback in its log!)' if 'Traceback' in out else ''))
 
 

@@ -36,6 +36,10 @@
                                       # the T0 frames a request uses, in the worker, not every frame in the
                                       # callbacks; range / validity warnings then come only for frames used.
                                       # CompressedImage inputs are always decoded on receipt
+    stream_frames: true               # publish step j's frames (every sample) as soon as step j is imagined,
+                                      # rollout_info after the last one (step-major order): the near future
+                                      # arrives before the far one is imagined. false: rollout_info first, then
+                                      # the whole rollout sample-major (docs/node.md, outputs)
     compiled_decode: false            # torch.compile the one-token decode step at start-up (warm-up 15-45 s on
                                       # the 2-core CPU, needs a C++ compiler; eager fallback, logged, if it fails).
                                       # ~1.3-1.5x faster rollouts; logits differ from eager by float rounding

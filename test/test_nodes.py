@@ -135,7 +135,8 @@ def test_player_to_predictor_to_subscriber(tiny):
         assert all(s - first['base_stamp_ns'] == round((j + 1) * 0.05e9) for j, s in enumerate(first['stamps_ns']))
         stamp = lambda m: m.header.stamp.sec * 10**9 + m.header.stamp.nanosec  # noqa: E731
         imgs = [m for m in col.msgs['/rodyn/future_image'] if stamp(m) in first['stamps_ns']]
-        assert [stamp(m) for m in imgs[:8]] == first['stamps_ns'] * 2            # sample-major order
+        assert first['streamed'] and first['order'].startswith('step-major')   # stream_frames: true (default)
+        assert [stamp(m) for m in imgs[:8]] == [s for s in first['stamps_ns'] for _ in range(2)]
         for topic, enc in (('/rodyn/future_image', 'rgb8'), ('/rodyn/future_depth', '32FC1'),
                            ('/rodyn/future_mask', 'mono8')):
             m = col.msgs[topic][0]
@@ -280,7 +281,8 @@ def test_player_publishes_a_dataset_episode_with_plans():
         col.close()
 
 
-def test_published_values_equal_an_in_process_prediction(tiny):
+@pytest.mark.parametrize('stream', [True, False])
+def test_published_values_equal_an_in_process_prediction(tiny, stream):
     """Known inputs (a fixed 64x64 image, 900 mm everywhere in 16UC1, a still arm): what the predictor publishes
     (rgb8, depth in metres, mask 0/255, camera_info) equals PredictorCore run here on the same inputs with the
     seed the rollout reports; so a scale on the way in (the context must hold 0.9 m) or out shows."""
@@ -300,7 +302,8 @@ def test_published_values_equal_an_in_process_prediction(tiny):
     wm, mask_ckpt = tiny
     domain = next_domain()
     col = Collector(domain)
-    pred = spawn(predictor_args(wm, mask_ckpt, '-p', 'trigger:=timer', '-p', 'seed:=5'), domain)
+    pred = spawn(predictor_args(wm, mask_ckpt, '-p', 'trigger:=timer', '-p', 'seed:=5', '-p',
+                                f'stream_frames:={str(stream).lower()}'), domain)
     rgb = np.random.default_rng(3).integers(0, 256, (64, 64, 3), dtype=np.uint8)
     pose7, grip = np.array([0.4, -0.1, 0.3, 0.0, 0.0, 0.0, 1.0]), 0.02
     intr = Intrinsics(64, 64, 50.0, 51.0, 31.5, 30.5)
@@ -343,7 +346,7 @@ def test_published_values_equal_an_in_process_prediction(tiny):
         col.close()
     assert code == 0 and 'Traceback' not in out, out[-3000:]
 
-    def frames(topic):   # the first rollout's: sample-major, in publication order
+    def frames(topic):   # the first rollout's, in publication order
         return [image_to_numpy(m) for m in col.msgs[topic] if stamp(m) in info['stamps_ns']][:8]
 
     # the same prediction in this process: context of T0 identical frames holding 0.9 m, the held plan
@@ -359,7 +362,9 @@ def test_published_values_equal_an_in_process_prediction(tiny):
     finally:
         torch.set_num_threads(threads)
     n, hzn = 2, 4
-    img, depth, mask = (np.stack(frames(t)).reshape(n, hzn, 64, 64, *s) for t, s in (
+    assert info['streamed'] is stream   # streamed frames come step-major (computed stepwise: the same tokens)
+    img, depth, mask = (np.stack(frames(t)).reshape(hzn, n, 64, 64, *s).swapaxes(0, 1) if stream else
+                        np.stack(frames(t)).reshape(n, hzn, 64, 64, *s) for t, s in (
         ('/rodyn/future_image', (3,)), ('/rodyn/future_depth', ()), ('/rodyn/future_mask', ())))
     assert np.array_equal(img, want.rgb)
     assert depth.dtype == np.float32

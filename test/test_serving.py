@@ -422,3 +422,44 @@ def test_published_depth_is_nan_exactly_where_the_validity_logit_says_invalid(tm
             back = image_to_numpy(msg)
             assert back.dtype == np.float32 and np.array_equal(np.isnan(back), invalid), (s, j)
             np.testing.assert_allclose(back[~invalid], 1.5, rtol=1e-6)
+
+
+def test_streamed_prediction_equals_one_call_and_hands_over_each_step(tmp_path):
+    """stream_frames (issue 13): PredictorCore.predict(..., on_step=) runs the real tiny model one action at a
+    time and hands every step's frames over in order; the frames, rewards and seed equal the one-call rollout's,
+    so streaming changes when frames arrive, not what they show."""
+    from tiny_models import write_tiny_checkpoints
+
+    from rodyn_ros.model.checkpoint_kinds import load_world_model
+    from rodyn_ros.serving.masks import make_mask_source
+    from rodyn_ros.serving.plan import hold_plan
+    from rodyn_ros.serving.predictor_core import PredictorCore
+
+    wm, _ = write_tiny_checkpoints(tmp_path)
+    model = load_world_model(wm)
+    rng = np.random.default_rng(4)
+    obs = [Observation(j, rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+                       np.full((64, 64), 0.8, np.float32), np.array([0.3, 0.05 * j, 0.2, 0, 0, 0, 1.0]), 0.01)
+           for j in range(model.context_frames)]
+    plan = hold_plan(obs[-1].ee_pose, 0.01, 3)
+    plan[:, 1] += np.arange(1, 4) * 0.02             # a moving plan: every step differs
+
+    def core():
+        return PredictorCore(model, make_mask_source('none'), horizon=3, samples=2, seed=7)
+
+    whole = core().predict(obs, plan)
+    steps = []
+    streamed = core().predict(obs, plan, on_step=steps.append)
+    assert [s.step for s in steps] == [0, 1, 2] and [s.stamp for s in steps] == whole.stamps
+    assert all(a.latency_s <= b.latency_s for a, b in zip(steps, steps[1:]))
+    assert steps[-1].latency_s <= streamed.latency_s
+    for j, s in enumerate(steps):
+        assert s.rgb.shape == (2, 64, 64, 3) and s.rgb.dtype == np.uint8 and s.mask.dtype == np.uint8
+        assert np.array_equal(s.rgb, whole.rgb[:, j]) and np.array_equal(s.mask, whole.mask[:, j])
+        np.testing.assert_array_equal(s.depth, whole.depth[:, j])
+    for key in ('rgb', 'depth', 'mask', 'reward'):
+        a, b = getattr(streamed, key), getattr(whole, key)
+        assert (a is None) == (b is None), key
+        if a is not None:
+            np.testing.assert_array_equal(a, b, err_msg=key)
+    assert streamed.seed == whole.seed == 7

@@ -335,14 +335,16 @@ class PredictorNode(Node):
                 self.dropped[TOO_OLD] += 1
                 continue
             req = self._refreshed(req)
+            started = self._now_ns()
             try:
                 for o in req.context:    # decode_on_demand: only the frames this request uses, once each
                     o.decode(self._decode_raw)
             except MessageFormatError:
                 self.dropped['bad context frame'] += 1
                 continue
+            on_step = self._step_publisher(req) if self.p.stream_frames else None
             try:
-                pred = self.core.predict(req.context, req.plan)
+                pred = self.core.predict(req.context, req.plan, on_step=on_step)
             except Exception as exc:  # noqa: BLE001 - a failed rollout must not kill the node
                 self.dropped['inference error'] += 1
                 self.failures.fail(exc)
@@ -351,7 +353,7 @@ class PredictorNode(Node):
             self.failures.ok()
             self.latency.add(pred.latency_s)
             if rclpy.ok():
-                self._publish(pred, req)
+                self._publish(pred, req, (started - req.context[-1].stamp) / 1e9)
 
     def _refreshed(self, req: Request) -> Request:
         """The request rebuilt from the newest history and plan at the moment the worker starts it: frames that
@@ -361,32 +363,58 @@ class PredictorNode(Node):
             newer = self.gate.request(self._now_ns(), self.history, self.plan, req.reason)
         return newer if isinstance(newer, Request) and newer.context[-1].stamp >= req.context[-1].stamp else req
 
-    def _publish(self, pred, req: Request) -> None:
+    def _publish(self, pred, req: Request, context_age_s: float) -> None:
+        """The finished rollout: its rollout_info, and its frames unless they were streamed step by step."""
         rollout_id = self.rollouts
         self.rollouts += 1
-        def header(ns: int) -> Header:
-            return make_header(Header, Time, ns, req.frame_id)
-
+        streamed = self.p.stream_frames
         info = {'rollout': rollout_id, 'base_stamp_ns': pred.base_stamp, 'stamps_ns': pred.stamps,
                 'samples': int(pred.rgb.shape[0]), 'horizon': len(pred.stamps), 'trigger': req.reason,
-                'order': 'sample-major: sample 0 steps 1..H, then sample 1 ...', 'latency_s': pred.latency_s,
-                'frame_dt_s': self.core.dt_s, 'seed': pred.seed}
+                'order': ('step-major: step 1 of samples 0..N-1, then step 2 ...' if streamed else
+                          'sample-major: sample 0 steps 1..H, then sample 1 ...'),
+                'streamed': streamed, 'context_age_s': round(context_age_s, 6), 'latency_s': pred.latency_s, 'frame_dt_s': self.core.dt_s, 'seed': pred.seed}
         if pred.reward is not None:
             info['reward'] = pred.reward.round(4).tolist()
         self.pub_rollout.publish(String(data=json.dumps(info)))
-        intr = self.intrinsics.get(req.context[-1].src_size)
-        small = intr.center_crop_resize(*self.size) if intr is not None else None   # same for every step
+        if streamed:
+            return
+        small = self._small_intrinsics(req)
         now = self._now_ns()
-        self.frames_published += pred.rgb.shape[0] * len(pred.stamps)
-        self.frames_ahead += pred.rgb.shape[0] * sum(st > now for st in pred.stamps)
         for s in range(pred.rgb.shape[0]):
             for j, stamp in enumerate(pred.stamps):
-                h = header(stamp)
-                self.pub_image.publish(numpy_to_image(pred.rgb[s, j], 'rgb8', Image, h))
-                self.pub_depth.publish(numpy_to_image(pred.depth[s, j], '32FC1', Image, h))
-                self.pub_mask.publish(numpy_to_image(pred.mask[s, j] * np.uint8(255), 'mono8', Image, h))
-                if small is not None and s == 0:
-                    self.pub_info.publish(intrinsics_to_camera_info(small, CameraInfo, h))
+                self._publish_frame(stamp, req, pred.rgb[s, j], pred.depth[s, j], pred.mask[s, j],
+                                    small if s == 0 else None, now)
+
+    def _step_publisher(self, req: Request):
+        """stream_frames: the callback that publishes every sample's frame j as soon as step j is imagined
+        (frame j is then late by the time of steps 1..j, not of the whole rollout)."""
+        small = self._small_intrinsics(req)
+
+        def publish(step) -> None:
+            if not rclpy.ok():
+                return
+            now = self._now_ns()
+            for s in range(step.rgb.shape[0]):
+                self._publish_frame(step.stamp, req, step.rgb[s], step.depth[s], step.mask[s],
+                                    small if s == 0 else None, now)
+        return publish
+
+    def _small_intrinsics(self, req: Request):
+        """The camera intrinsics at the predicted resolution (None before any camera_info)."""
+        intr = self.intrinsics.get(req.context[-1].src_size)
+        return intr.center_crop_resize(*self.size) if intr is not None else None
+
+    def _publish_frame(self, stamp: int, req: Request, rgb, depth, mask, small, now: int) -> None:
+        """One imagined frame on the image / depth / mask topics (and camera_info), stamped with the time it
+        depicts; counted for 'frames in the future at publish'."""
+        h = make_header(Header, Time, stamp, req.frame_id)
+        self.frames_published += 1
+        self.frames_ahead += int(stamp > now)
+        self.pub_image.publish(numpy_to_image(rgb, 'rgb8', Image, h))
+        self.pub_depth.publish(numpy_to_image(depth, '32FC1', Image, h))
+        self.pub_mask.publish(numpy_to_image(mask * np.uint8(255), 'mono8', Image, h))
+        if small is not None:
+            self.pub_info.publish(intrinsics_to_camera_info(small, CameraInfo, h))
 
     # -- health --------------------------------------------------------------------------------------------
     def publish_diagnostics(self) -> None:

@@ -144,6 +144,9 @@ class PredictorParams:
     torch_threads: int = param(1, 'intra-op threads of the model, 0 = torch default', range=(0, 256))
     decode_on_demand: bool = param(False, 'keep raw colour / depth Images in the history (header checked in the '
                                    'callback) and decode only the frames a request uses, in the worker')
+    stream_frames: bool = param(True, 'publish each step\'s imagined frames as soon as that step is imagined '
+                                '(step-major order, rollout_info after the last frame); false: the whole rollout at '
+                                'once after rollout_info (sample-major)')
     compiled_decode: bool = param(False, 'compile the single-token decode step at start (rodyn_ros.model.'
                                   'fast_decode: ~1.3-1.5x faster rollouts, 15-45 s of compile at start, needs a '
                                   'C++ compiler; falls back to eager if compiling fails)')

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,7 +48,12 @@ class PredictorCore:
     def context_frames(self) -> int:
         return self.model.context_frames
 
-    def predict(self, context: list[Observation], plan: np.ndarray) -> Prediction:
+    def predict(self, context: list[Observation], plan: np.ndarray,
+                on_step: Callable[[StepFrames], None] | None = None) -> Prediction:
+        """Imagine `horizon` frames (x samples) after `context` for `plan` (H, 8). With `on_step`, the rollout
+        runs one action at a time (`WorldModel.start` + `RolloutSession.step`: the same tokens for a seed as one
+        call) and each step's frames are handed over as soon as they exist, so a consumer can publish the near
+        future while the far future is still being imagined."""
         t = time.perf_counter()
         masks, valid = self.masks.masks(context)
         ctx = {'rgb': np.stack([o.rgb for o in context]), 'depth': np.stack([o.depth for o in context]),
@@ -56,15 +62,50 @@ class PredictorCore:
                'gripper': np.array([o.gripper for o in context], np.float32)}
         batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in ctx.items()}
         seed = self.seed + self.calls
-        r = self.model.rollout(batch, torch.from_numpy(plan[None].astype(np.float32)), n_samples=self.samples,
-                               temperature=self.temperature, top_k=self.top_k, seed=seed, passes=self.passes)
-        self.calls += 1
         base = context[-1].stamp
         stamps = [base + int(round((j + 1) * self.dt_s * NS)) for j in range(self.horizon)]
+        actions = torch.from_numpy(plan[None].astype(np.float32))
         h, w = context[0].rgb.shape[:2]
-        depth = r.depth[0].cpu().numpy() if r.depth is not None else np.full((self.samples, self.horizon, h, w),
-                                                                            np.nan, np.float32)
-        mask = (r.mask[0].cpu().numpy() > 0.5).astype(np.uint8) if r.mask is not None else np.zeros(
-            (self.samples, self.horizon, h, w), np.uint8)
-        return Prediction(base, stamps, r.rgb[0].cpu().numpy(), depth.astype(np.float32), mask,
-                          None if r.reward is None else r.reward[0].cpu().numpy(), time.perf_counter() - t, seed)
+        if on_step is None:
+            r = self.model.rollout(batch, actions, n_samples=self.samples, temperature=self.temperature,
+                                   top_k=self.top_k, seed=seed, passes=self.passes)
+            frames = _frames(r, (h, w))
+        else:
+            with torch.no_grad():
+                session = self.model.start(batch, n_samples=self.samples, temperature=self.temperature,
+                                           top_k=self.top_k, seed=seed, passes=self.passes)
+                steps = []
+                for j in range(self.horizon):
+                    rgb, depth, mask, reward = _frames(session.step(actions[:, j]), (h, w))
+                    step = StepFrames(j, stamps[j], rgb[:, 0], depth[:, 0], mask[:, 0],
+                                      None if reward is None else reward[:, 0], time.perf_counter() - t)
+                    on_step(step)
+                    steps.append((rgb, depth, mask, reward))
+            frames = tuple(None if parts[0] is None else np.concatenate(parts, 1) for parts in zip(*steps))
+        self.calls += 1      # after success: the seed of rollout i is seed + i (docs/node.md)
+        rgb, depth, mask, reward = frames
+        return Prediction(base, stamps, rgb, depth, mask, reward, time.perf_counter() - t, seed)
+
+
+@dataclass
+class StepFrames:
+    """One step of a streamed rollout (`PredictorCore.predict(..., on_step=)`): every sample's frame j."""
+    step: int                  # j: the frame depicts stamp = base_stamp + (j + 1) * frame_dt
+    stamp: int                 # ns
+    rgb: np.ndarray            # (N, h, w, 3) uint8
+    depth: np.ndarray          # (N, h, w) float32 metres, NaN invalid
+    mask: np.ndarray           # (N, h, w) uint8 {0, 1}
+    reward: np.ndarray | None  # (N,)
+    latency_s: float           # since the prediction started
+
+
+def _frames(r, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """A batch-1 RolloutResult as numpy (N, k, ...): rgb uint8, depth float32 (NaN where the model has no
+    depth), mask uint8 {0, 1} (zeros where it has no mask head), reward (N, k) or None."""
+    rgb = r.rgb[0].cpu().numpy()
+    n, k = rgb.shape[:2]
+    depth = (r.depth[0].cpu().numpy().astype(np.float32) if r.depth is not None
+             else np.full((n, k, *size), np.nan, np.float32))
+    mask = ((r.mask[0].cpu().numpy() > 0.5).astype(np.uint8) if r.mask is not None
+            else np.zeros((n, k, *size), np.uint8))
+    return rgb, depth, mask, None if r.reward is None else r.reward[0].cpu().numpy()
