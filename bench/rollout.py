@@ -8,8 +8,7 @@ samples, interleaved repeat by repeat in this one process (ratios are what to co
 the compile (warm-up) time is printed. --compiled on / off: only that step. --skip-variants: no cache /
 fusion variant rows (the quick latency run). --passes 2,4: token-by-token decoding vs P parallel passes per
 frame (a checkpoint trained with parallel_decoding), batch 1 and 4 samples, interleaved; with --compiled on /
-both also the compiled fixed-shape passes; with --whole-frames also each P decoding every frame whole instead
-of the mask head per frame and the other heads batched at the end (rodyn_ros.model.rollout, split_decode).
+both also the compiled fixed-shape passes.
 
     .venv/bin/python bench/rollout.py --checkpoint models/default/world_model --passes 2,4 --threads 2 --skip-variants
 
@@ -102,13 +101,8 @@ def compare_compiled(wm: WorldModel, which: str, repeats: int, horizon: int = 8,
             print(f'  {samples} sample(s): compiled speed-up {e / c:.2f}x (p50), tokens identical (seed 0): {same}')
 
 
-def _whole_frames(session: RolloutSession) -> RolloutSession:
-    session.split_decode = False    # every frame decoded whole (before issue 13's split decode)
-    return session
-
-
-def compare_passes(wm: WorldModel, passes: list[int], repeats: int, horizon: int = 8, compiled: bool = False,
-                   whole_frames: bool = False) -> None:
+def compare_passes(wm: WorldModel, passes: list[int], repeats: int, horizon: int = 8, compiled: bool = False
+                   ) -> None:
     """Token-by-token (eager) vs P-pass parallel decoding (eager, and with `compiled` also the compiled
     fixed-shape passes), interleaved, and how many sequential transformer calls each makes per rollout."""
     device = next(wm.parameters()).device
@@ -119,9 +113,6 @@ def compare_passes(wm: WorldModel, passes: list[int], repeats: int, horizon: int
         for p in passes:
             fns[f'{p} passes'] = (lambda r, s=samples, p=p: RolloutSession(
                 wm, ctx, s, 1.0, 100, max(r, 0), 'persistent', False, passes=p).step(plan))
-            if whole_frames:
-                fns[f'{p} passes, whole frames'] = (lambda r, s=samples, p=p: _whole_frames(RolloutSession(
-                    wm, ctx, s, 1.0, 100, max(r, 0), 'persistent', False, passes=p)).step(plan))
             if compiled:
                 t = time.perf_counter()
                 fast_decode.warm_up(wm, samples, passes=p)
@@ -152,8 +143,6 @@ def main() -> None:
     p.add_argument('--compile-mode', choices=('default', 'reduce-overhead', 'max-autotune-no-cudagraphs'),
                    help="torch.compile mode of the decode step (GPU: reduce-overhead = CUDA graphs)")
     p.add_argument('--skip-variants', action='store_true', help='skip the cache-mode and fusion rows')
-    p.add_argument('--whole-frames', action='store_true',
-                   help='with --passes: also each P decoding every frame whole (no split decode), interleaved')
     p.add_argument('--passes', help='comma-separated parallel decoding passes to compare with token-by-token '
                                     '(a checkpoint trained with parallel_decoding)')
     args = p.parse_args()
@@ -170,7 +159,7 @@ def main() -> None:
     if args.passes:
         with torch.inference_mode():
             compare_passes(default, [int(v) for v in args.passes.split(',')], args.repeats,
-                           compiled=args.compiled in ('on', 'both'), whole_frames=args.whole_frames)
+                           compiled=args.compiled in ('on', 'both'))
         print(f'load after: {os.getloadavg()[0]:.2f}')
     if args.skip_variants:
         return

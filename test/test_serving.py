@@ -392,14 +392,11 @@ def test_published_depth_is_nan_exactly_where_the_validity_logit_says_invalid(tm
     wm, _ = write_tiny_checkpoints(tmp_path)
     model = load_world_model(wm)
     tok = model.tokenizer
-    real_pixels = tok.dynamics_pixels
+    real_decode = tok.decode_dynamics
     seen = []
 
-    def pixels(*args, **kw):          # the real decoder heads, then validity logits of a known pattern
-        out = real_pixels(*args, **kw)
-        if 'depth' not in (out[0] if isinstance(out, tuple) else out):
-            return out                # the mask head alone (mask guidance)
-        assert not isinstance(out, tuple)
+    def decode(z_q, memory):          # the real decoder, then validity logits of a known pattern
+        out = real_decode(z_q, memory)
         d = out['depth'].clone()
         h, w = d.shape[-2:]
         yy, xx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing='ij')
@@ -410,7 +407,7 @@ def test_published_depth_is_nan_exactly_where_the_validity_logit_says_invalid(tm
         seen.append(logit)
         return {**out, 'depth': d}
 
-    tok.dynamics_pixels = pixels     # every decode path (a frame at once, or its heads batched) ends here
+    tok.decode_dynamics = decode
     core = PredictorCore(model, make_mask_source('none'), horizon=3, samples=2, seed=1)
     rng = np.random.default_rng(0)
     context = [Observation(j, rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
@@ -456,17 +453,13 @@ def test_streamed_prediction_equals_one_call_and_hands_over_each_step(tmp_path):
     assert [s.step for s in steps] == [0, 1, 2] and [s.stamp for s in steps] == whole.stamps
     assert all(a.latency_s <= b.latency_s for a, b in zip(steps, steps[1:]))
     assert steps[-1].latency_s <= streamed.latency_s
-    # One call decodes the frames' colour and depth heads batched at the end (the mask per frame, for the
-    # guidance), a streamed rollout each frame at once: the same tokens and masks, pixels equal up to float
-    # rounding of the batched kernels (bitwise on the dev CPU).
     for j, s in enumerate(steps):
         assert s.rgb.shape == (2, 64, 64, 3) and s.rgb.dtype == np.uint8 and s.mask.dtype == np.uint8
-        assert np.abs(s.rgb.astype(int) - whole.rgb[:, j]).max() <= 1 and np.array_equal(s.mask, whole.mask[:, j])
-        np.testing.assert_allclose(s.depth, whole.depth[:, j], rtol=1e-5, atol=1e-5, equal_nan=True)
+        assert np.array_equal(s.rgb, whole.rgb[:, j]) and np.array_equal(s.mask, whole.mask[:, j])
+        np.testing.assert_array_equal(s.depth, whole.depth[:, j])
     for key in ('rgb', 'depth', 'mask', 'reward'):
         a, b = getattr(streamed, key), getattr(whole, key)
         assert (a is None) == (b is None), key
         if a is not None:
-            np.testing.assert_allclose(a.astype(np.float64), b.astype(np.float64), rtol=1e-5, atol=1.0 if key == 'rgb'
-                                       else 1e-5, equal_nan=True, err_msg=key)
+            np.testing.assert_array_equal(a, b, err_msg=key)
     assert streamed.seed == whole.seed == 7

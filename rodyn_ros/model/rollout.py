@@ -77,10 +77,6 @@ class RolloutSession:
     """One stepwise rollout of B contexts x N samples (see the module docstring). `model` is the
     `WorldModel` (not imported here: world_model.py imports this module)."""
 
-    # A step with several actions runs only the decoder trunk + mask head per frame and the other heads batched
-    # at the end (the same frames); False decodes every frame whole (kept to benchmark the difference).
-    split_decode = True
-
     def __init__(self, model: torch.nn.Module, context: dict[str, torch.Tensor], n_samples: int = 1,
                  temperature: float = 1.0, top_k: int | None = None, seed: int | None = 0,
                  cache_mode: CacheMode = 'persistent', compiled: bool | None = None, passes: int | None = None):
@@ -140,12 +136,7 @@ class RolloutSession:
         acts = self._flat_actions(actions)
         k_total = acts.shape[1]
         tokens, rewards, decoded = [], [], []
-        # The next transition needs each frame's predicted mask (mask guidance). With several actions, only the
-        # decoder trunk and the mask head run per frame; the other heads run once at the end, batched over the
-        # frames of a context window. One action (a streamed rollout): the whole frame now.
-        guided = self.cfg.mask_guidance and 'mask' in self.model.tokenizer.cfg.modalities
-        split = guided and k_total > 1 and self.split_decode
-        pending = []     # (token slice, memory, trunk features or None, mask or None) of frames not decoded yet
+        pending_decode = []     # (token slice, memory) of frames not decoded yet (no mask guidance)
         for k in range(k_total):
             if self.window_frames >= self.cfg.max_future_frames:
                 self._slide()
@@ -153,18 +144,14 @@ class RolloutSession:
                            self._imagine_tokens_parallel(acts[:, k]))
             tokens.append(ids)
             rewards.append(reward)
-            if split:
-                feats, mask = self._decode_mask(ids[:, None], self.memory)
-                pending.append((ids[:, None], self.memory, feats, mask))
-                self._frame_done(None, acts[:, k], ids, mask=mask)
-            elif guided:
+            if self.cfg.mask_guidance:   # the next transition needs this frame's predicted mask
                 frame = self._decode(ids[:, None], self.memory)
                 decoded.append(frame)
                 self._frame_done(frame, acts[:, k])
             else:
-                pending.append((ids[:, None], self.memory, None, None))
+                pending_decode.append((ids[:, None], self.memory))
                 self._frame_done(None, acts[:, k], ids)
-        decoded += self._decode_many(pending)
+        decoded += self._decode_many(pending_decode)
         return self._result(decoded, torch.stack(tokens, 1), rewards, k_total)
 
     # -- context windows -------------------------------------------------------------------------------------
@@ -203,16 +190,13 @@ class RolloutSession:
         self.slides += 1
 
     def _frame_done(self, frame: dict[str, torch.Tensor] | None, action: torch.Tensor,
-                    ids: torch.Tensor | None = None, mask: torch.Tensor | None = None) -> None:
-        """Book-keeping after a frame: its mask feeds the next transition; it joins the newest T0 frames
-        (decoded, or as token ids a slide decodes). `mask`: the predicted mask of a frame not decoded yet."""
+                    ids: torch.Tensor | None = None) -> None:
+        """Book-keeping after a frame: its mask feeds the next transition; it joins the newest T0 frames."""
         self.frames_done += 1
         self.window_frames += 1
-        if frame is not None and 'mask' in frame:
-            mask = frame['mask']
-        if mask is not None:
-            self.next_mask = pooled_mask(mask, None, self.cfg.mask_size)[:, 0]
         if frame is not None:
+            if 'mask' in frame:
+                self.next_mask = pooled_mask(frame['mask'], None, self.cfg.mask_size)[:, 0]
             entry = self._as_context(frame, action)
         else:
             entry = {'ids': ids[:, None], 'memory': self.memory, 'action': action}
@@ -327,33 +311,14 @@ class RolloutSession:
         tok = self.model.tokenizer
         return tok.to_physical(tok.decode_dynamics(tok.dynamics_embed(ids), memory))
 
-    def _decode_mask(self, ids: torch.Tensor, memory) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """A frame's decoder trunk features and its predicted mask (B, 1, h, w), the mask head alone."""
-        tok = self.model.tokenizer
-        feats = tok.dynamics_trunk(tok.dynamics_embed(ids), memory)
-        out = tok.dynamics_pixels(feats, memory, ids.shape[0], ids.shape[1], ('mask',))
-        return feats, tok.to_physical(out)['mask']
-
-    def _decode_many(self, pending: list[tuple]) -> list[dict[str, torch.Tensor]]:
-        """Frames of one context window decode together (one batched decoder call per window); frames whose
-        trunk and mask are already known (`_decode_mask`) run only the other heads."""
-        tok = self.model.tokenizer
+    def _decode_many(self, pending: list[tuple[torch.Tensor, object]]) -> list[dict[str, torch.Tensor]]:
+        """Frames of one context window decode together (one batched decoder call per window)."""
         out, i = [], 0
         while i < len(pending):
             j = i
             while j < len(pending) and pending[j][1] is pending[i][1]:
                 j += 1
-            group, memory = pending[i:j], pending[i][1]
-            if group[0][2] is None:
-                out.append(self._decode(torch.cat([p[0] for p in group], 1), memory))
-            else:   # trunk features (B*1, L, C) per frame -> (B*k, L, C), b-major as dynamics_trunk orders them
-                k, b = len(group), group[0][0].shape[0]
-                feats = {m: torch.stack([p[2][m].view(b, -1, *p[2][m].shape[1:]) for p in group], 1).flatten(0, 2)
-                         for m in group[0][2]}
-                rest = tuple(m for m in tok.cfg.modalities if m != 'mask')
-                frame = tok.to_physical(tok.dynamics_pixels(feats, memory, b, k, rest)) if rest else {}
-                frame['mask'] = torch.cat([p[3] for p in group], 1)
-                out.append(frame)
+            out.append(self._decode(torch.cat([p[0] for p in pending[i:j]], 1), pending[i][1]))
             i = j
         return out
 

@@ -267,13 +267,9 @@ class Decoder(nn.Module):
         """reference: per modality (B, OUT_CHANNELS, H, W) in decoder-output space (see `reference_outputs`),
         required when this decoder blends (a dynamics decoder with cfg.reference). With return_content, also
         the new content before the blend (for the training loss that keeps that path learning)."""
-        return self.pixels(self.trunk(z_q, memory), reference, return_content=return_content)
-
-    def trunk(self, z_q: torch.Tensor, memory: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        """The shared part: post-quantization projection, trunk blocks, norm -> per modality the (B, L, C)
-        features its pixel head reads (one tensor for every modality when fused). `pixels` turns them into
-        images; `forward` is both."""
         cfg = self.cfg
+        if self.blend and reference is None:
+            raise ValueError('this dynamics decoder blends with the newest context frame and needs its reference')
         x = self.post_quant(z_q)
         if self.dynamics:
             x = unmerge(x, cfg.context_grid, self.f)
@@ -286,18 +282,11 @@ class Decoder(nn.Module):
         x = self.norm(x)
         if not cfg.fused:   # stream i decodes only its own modality
             x = x.view(-1, cfg.streams, *x.shape[1:])
-            return {m: x[:, i] for i, m in enumerate(cfg.modalities)}
-        return {m: x for m in cfg.modalities}
-
-    def pixels(self, feats: dict[str, torch.Tensor], reference: dict[str, torch.Tensor] | None = None,
-              modalities: tuple[str, ...] | None = None, return_content: bool = False):
-        """Pixel heads (and the blend with the reference) of `modalities` (default: all) from `trunk`'s
-        features; each modality's head reads only its own features, so a subset costs only its heads."""
-        if self.blend and reference is None:
-            raise ValueError('this dynamics decoder blends with the newest context frame and needs its reference')
+            chunks = {m: x[:, i] for i, m in enumerate(cfg.modalities)}
+        else:
+            chunks = {m: x for m in cfg.modalities}
         out, content = {}, {}
-        for m in (modalities or self.cfg.modalities):
-            xm = feats[m]
+        for m, xm in chunks.items():
             img = self._unpatchify(self.heads[m](xm), OUT_CHANNELS[m])
             img = img + self.refine[m](img) if self.refine is not None else img
             content[m] = img
@@ -431,21 +420,8 @@ class Tokenizer(nn.Module):
     def decode_dynamics(self, z_q: torch.Tensor, memory: ContextMemory, return_content: bool = False):
         """Future frames (B, K, ...) per modality; with return_content also the pre-blend content."""
         b, k = z_q.shape[:2]
-        return self.dynamics_pixels(self.dynamics_trunk(z_q, memory), memory, b, k, return_content=return_content)
-
-    def dynamics_trunk(self, z_q: torch.Tensor, memory: ContextMemory) -> dict[str, torch.Tensor]:
-        """The dynamics decoder's shared trunk for future frames (B, K, ...): per modality (B * K * ..., L, C)
-        features (the first half of `decode_dynamics`; `dynamics_pixels` is the second)."""
-        k = z_q.shape[1]
-        return self.dynamics_decoder.trunk(self._streams(z_q), self._expand_memory(memory, k))
-
-    def dynamics_pixels(self, feats: dict[str, torch.Tensor], memory: ContextMemory, b: int, k: int,
-                        modalities: tuple[str, ...] | None = None, return_content: bool = False):
-        """Decoder outputs (B, K, ...) of `modalities` (default all) from `dynamics_trunk` features of B x K
-        frames (b-major; frames of one context window, whose reference they blend with); with return_content
-        also the pre-blend content."""
-        out, content = self.dynamics_decoder.pixels(feats, self._expand_reference(memory, k), modalities,
-                                                    return_content=True)
+        out, content = self.dynamics_decoder(self._streams(z_q), self._expand_memory(memory, k),
+                                             self._expand_reference(memory, k), return_content=True)
         out = {m: v.view(b, k, *v.shape[1:]) for m, v in out.items()}
         if return_content:
             return out, {m: v.view(b, k, *v.shape[1:]) for m, v in content.items()}
@@ -489,12 +465,9 @@ class Tokenizer(nn.Module):
         return out
 
     def to_physical(self, out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Decoder outputs -> rgb uint8 (B,T,H,W,3), depth metres NaN invalid (B,T,H,W), mask prob (B,T,H,W);
-        the modalities present in `out`."""
+        """Decoder outputs -> rgb uint8 (B,T,H,W,3), depth metres NaN invalid (B,T,H,W), mask prob (B,T,H,W)."""
         cfg = self.cfg
-        res = {}
-        if 'rgb' in out:
-            res['rgb'] = ((out['rgb'].clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).permute(0, 1, 3, 4, 2)
+        res = {'rgb': ((out['rgb'].clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).permute(0, 1, 3, 4, 2)}
         if 'depth' in out:
             d = out['depth'][:, :, 0].float() * cfg.depth_std + cfg.depth_mean
             valid = out['depth'][:, :, 1] > 0
