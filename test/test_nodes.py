@@ -358,7 +358,7 @@ def test_published_values_equal_an_in_process_prediction(tiny, stream):
         core = PredictorCore(model, make_mask_source('learned', mask_ckpt), horizon=4, samples=2, temperature=1.0,
                              top_k=100, seed=info['seed'])
         context = [Observation(j, rgb, depth_m, pose7, grip) for j in range(core.context_frames)]
-        want = core.predict(context, hold_plan(pose7, grip, 4))
+        want = core.predict(context, hold_plan(pose7, grip, 4), on_step=(lambda _: None) if stream else None)
     finally:
         torch.set_num_threads(threads)
     n, hzn = 2, 4

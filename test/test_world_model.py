@@ -143,6 +143,9 @@ def test_stepping_one_action_at_a_time_equals_one_rollout(mask_guidance):
     steps = [session.step(plan[:, k]) for k in range(plan.shape[1])]          # (B, A): one action each
     assert torch.equal(torch.cat([s.tokens for s in steps], 2), whole.tokens)
     assert torch.equal(torch.cat([s.rgb for s in steps], 2), whole.rgb)
+    if mask_guidance:   # (the predictor's stream_frames relies on this: the same frames either way)
+        assert torch.equal(torch.cat([s.mask for s in steps], 2), whole.mask)
+        torch.testing.assert_close(torch.cat([s.depth for s in steps], 2), whole.depth, equal_nan=True)
     torch.testing.assert_close(torch.cat([s.reward for s in steps], 2), whole.reward, atol=1e-5, rtol=1e-5)
     chunked = wm.start(ctx, n_samples=2, temperature=1.0, top_k=10, seed=5)
     parts = [chunked.step(plan[:, :1]), chunked.step(plan[:, 1:3]), chunked.step(plan[:, 3:])]
