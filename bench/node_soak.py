@@ -203,14 +203,15 @@ def main() -> None:
         print(f'imagined frames received: {len(a)}; still in the future on receipt: {np.mean(a > 0) * 100:.1f}% '
               f'(stamp - receipt: p50 {np.median(a) * 1e3:+.0f} ms, max {a.max() * 1e3:+.0f} ms)')
         by_step: dict[int, list[float]] = {}
-        for (st, rx), ahead in zip(images, a):
+        for (st, _), ahead in zip(images, a):
             if st in steps:
                 by_step.setdefault(steps[st], []).append(ahead)
         if by_step:   # arrival after the newest observed frame = (j + 1) * frame_dt - (stamp - receipt)
             dt = info_dt[0]   # the node's frame interval (rollout_info)
-            print('per step j: receipt after the newest observed frame p50 (ms) / share still in the future: ' +
-                  ', '.join(f'{j + 1}: {((j + 1) * dt - np.median(v)) * 1e3:.0f} / {np.mean(np.array(v) > 0) * 100:.0f}%'
-                            for j, v in sorted(by_step.items())))
+            cells = [f'{j + 1}: {((j + 1) * dt - np.median(v)) * 1e3:.0f} / {np.mean(np.array(v) > 0) * 100:.0f}%'
+                     for j, v in sorted(by_step.items())]
+            print('per step j: receipt after the newest observed frame p50 (ms) / share still in the future: '
+                  + ', '.join(cells))
     warm = min(60.0, memory[-1][0] / 2) if memory else 0.0
     after = [m for t, m in memory if t >= warm]
     print('predictor RSS (MB) every 10 s: ' + ' '.join(f'{m:.0f}' for _, m in memory))

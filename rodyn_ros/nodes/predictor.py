@@ -372,7 +372,8 @@ class PredictorNode(Node):
                 'samples': int(pred.rgb.shape[0]), 'horizon': len(pred.stamps), 'trigger': req.reason,
                 'order': ('step-major: step 1 of samples 0..N-1, then step 2 ...' if streamed else
                           'sample-major: sample 0 steps 1..H, then sample 1 ...'),
-                'streamed': streamed, 'context_age_s': round(context_age_s, 6), 'latency_s': pred.latency_s, 'frame_dt_s': self.core.dt_s, 'seed': pred.seed}
+                'streamed': streamed, 'context_age_s': round(context_age_s, 6), 'latency_s': pred.latency_s,
+                'frame_dt_s': self.core.dt_s, 'seed': pred.seed}
         if pred.reward is not None:
             info['reward'] = pred.reward.round(4).tolist()
         self.pub_rollout.publish(String(data=json.dumps(info)))
