@@ -22,7 +22,7 @@ def with_params(monkeypatch, *params: str) -> None:
 def test_published_values_equal_an_in_process_prediction_decoding_on_demand(tiny, monkeypatch):
     """Same values as the decode-every-frame node: the lazily decoded context is the same context."""
     with_params(monkeypatch, 'decode_on_demand:=true')
-    T.test_published_values_equal_an_in_process_prediction(tiny)
+    T.test_published_values_equal_an_in_process_prediction(tiny, stream=True)
 
 
 def test_bad_inputs_are_reported_decoding_on_demand(tiny, monkeypatch):
@@ -55,7 +55,7 @@ def test_decode_passes_publishes_what_a_parallel_core_predicts(tmp_path_factory,
     par = T.write_tiny_checkpoints(tmp_path_factory.mktemp('parallel'), parallel_decoding=True)
     with_params(monkeypatch, 'decode_passes:=2')
     monkeypatch.setattr(predictor_core, 'PredictorCore', _with_passes(predictor_core.PredictorCore, 2))
-    T.test_published_values_equal_an_in_process_prediction(par)
+    T.test_published_values_equal_an_in_process_prediction(par, stream=True)
 
 
 def _with_passes(cls, passes):
