@@ -25,6 +25,40 @@ def test_published_values_equal_an_in_process_prediction_decoding_on_demand(tiny
     T.test_published_values_equal_an_in_process_prediction(tiny, stream=True)
 
 
+def test_reliable_camera_qos_receives_the_camera_and_publishes_the_same_values(tiny, monkeypatch):
+    """camera_qos:=reliable: the colour / depth / camera_info subscriptions are reliable (this test's publishers
+    are), so frames flow and the published values equal the in-process prediction."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    with_params(monkeypatch, 'camera_qos:=reliable')
+    monkeypatch.setattr(T.Collector, 'publisher', lambda self, cls, topic: self.node.create_publisher(
+        cls, topic, QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)))
+    T.test_published_values_equal_an_in_process_prediction(tiny, stream=True)
+
+
+def test_reliable_camera_qos_warns_about_a_best_effort_camera(tiny):
+    """A reliable subscription gets nothing from a best-effort publisher: the node's log says so (rclpy's
+    incompatible-QoS warning names the topic and the policy) instead of silently never predicting."""
+    import time
+
+    from sensor_msgs.msg import Image
+
+    domain = T.next_domain()
+    col = T.Collector(domain)
+    pred = T.spawn(T.predictor_args(*tiny, '-p', 'camera_qos:=reliable', '-p', 'mask_source:=none'), domain)
+    try:
+        color = col.publisher(Image, '/camera/camera/color/image_raw')    # sensor-data QoS: best effort
+        assert col.wait(lambda: bool(col.diagnostics()), 60), T.stop(pred)[1][-3000:]
+        for _ in range(20):
+            color.publish(Image())
+            time.sleep(0.1)
+    finally:
+        code, out = T.stop(pred)
+        col.close()
+    assert code == 0 and 'Traceback' not in out, out[-3000:]
+    assert 'incompatible QoS' in out and '/camera/camera/color/image_raw' in out, out[-3000:]
+
+
 def test_bad_inputs_are_reported_decoding_on_demand(tiny, monkeypatch):
     with_params(monkeypatch, 'decode_on_demand:=true')
     T.test_bad_inputs_are_reported_and_never_crash(tiny)

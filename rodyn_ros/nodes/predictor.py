@@ -99,10 +99,13 @@ class PredictorNode(Node):
         self.stop = threading.Event()
 
         sensor = qos_profile_sensor_data
+        # camera_qos reliable: large best-effort images are lost under CPU load (bench/RESULTS.md, issue 13)
+        camera = sensor if p.camera_qos == 'sensor_data' else QoSProfile(depth=5,
+                                                                          reliability=ReliabilityPolicy.RELIABLE)
         image_cls = {'image': Image, 'compressed': CompressedImage}
-        self.create_subscription(image_cls[p.color_type], p.color_topic, self.on_color, sensor)
-        self.create_subscription(image_cls[p.depth_type], p.depth_topic, self.on_depth, sensor)
-        self.create_subscription(CameraInfo, p.camera_info_topic, self.on_info, sensor)
+        self.create_subscription(image_cls[p.color_type], p.color_topic, self.on_color, camera)
+        self.create_subscription(image_cls[p.depth_type], p.depth_topic, self.on_depth, camera)
+        self.create_subscription(CameraInfo, p.camera_info_topic, self.on_info, camera)
         self.create_subscription(PoseStamped, p.ee_pose_topic, self.on_pose, sensor)
         self.create_subscription(JointState, p.joint_state_topic, self.on_joints, sensor)
         plan_cls = Float32MultiArray if p.plan_type == 'float32_multiarray' else PoseArray
