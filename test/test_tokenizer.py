@@ -257,3 +257,40 @@ def test_reference_content_loss_trains_the_pre_blend_content():
     assert 'dynamics/content' not in logs
     loss.backward()
     assert float(model.dynamics_decoder.heads['rgb'].weight.grad.abs().sum()) < 1e-6
+
+
+def test_sigterm_saves_the_last_checkpoint_and_the_run_resumes(tmp_path):
+    """`kill` (SIGTERM) of a training run saves `last` at the step it reached, as Ctrl-C does (exit 143 and
+    a message saying how to resume), instead of losing everything since the last periodic checkpoint."""
+    import signal
+    import time
+
+    cfg = _tiny_yaml(tmp_path / 'long.yaml', 100000)
+    cfg.write_text(cfg.read_text().replace('ckpt_every: 2', 'ckpt_every: 100000').replace('val_every: 2',
+                                                                                         'val_every: 100000'))
+    out = tmp_path / 'run'
+    env = {**os.environ, 'PYTHONPATH': str(REPO), 'OMP_NUM_THREADS': '1'}
+    proc = subprocess.Popen([sys.executable, '-m', 'rodyn_ros.cli', 'train-tokenizer', '--data', str(SAMPLE_DATASET),
+                             '--out', str(out), '--config', str(cfg), '--no-progress'], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = out / 'log.jsonl'
+
+    def steps() -> list[int]:
+        if not log.is_file():
+            return []
+        return [r['step'] for r in map(json.loads, log.read_text().splitlines()) if r['event'] == 'train']
+
+    try:
+        deadline = time.monotonic() + 240
+        while len(steps()) < 3 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        assert len(steps()) >= 3, proc.communicate(timeout=30)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, err[-3000:]
+    assert 'terminated (SIGTERM)' in err and 'run the same command to resume' in err
+    saved = ckpt.read_meta(out / 'last', 'tokenizer')['extra']['step']
+    assert saved >= 3 and saved >= max(steps()), (saved, steps())

@@ -6,9 +6,13 @@ loaders live in `rodyn_ros.runtime`.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -137,6 +141,30 @@ class Throughput:
         return r
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM during a single-process training run: handled like Ctrl-C (save `last`, then stop)."""
+
+
+@contextlib.contextmanager
+def terminate_saves():
+    """While training, SIGTERM (`kill`, a scheduler's preemption, a session ending) saves `last` as Ctrl-C does,
+    instead of losing the steps since the last checkpoint. Single-process runs only: under torchrun the launcher
+    sends SIGTERM to every worker when one fails, and the ranks must not diverge into saving."""
+    if (threading.current_thread() is not threading.main_thread()
+            or int(os.environ.get('WORLD_SIZE', '1')) > 1):
+        yield
+        return
+
+    def raise_terminated(signum, frame):
+        raise Terminated()
+
+    previous = signal.signal(signal.SIGTERM, raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def parse_overrides(pairs: list[str]) -> dict[str, Any]:
     """`--set a.b=VALUE` pairs (VALUE parsed as YAML) -> {'a.b': value}."""
     import yaml
@@ -157,13 +185,14 @@ def run_command(args: argparse.Namespace, cfg_cls: type, default_yaml: str, trai
     overrides.update({k: v for k, v in flags.items() if v is not None})
     cfg = load_config(cfg_cls, args.config or config_path(default_yaml), overrides)
     try:
-        summary = train_fn(cfg, args.data, args.out, progress=not args.no_progress)
+        with terminate_saves():
+            summary = train_fn(cfg, args.data, args.out, progress=not args.no_progress)
     except (CheckpointError, ValueError) as exc:   # bad checkpoints, configs or data: a message, not a traceback
         print(f'error: {exc}', file=sys.stderr)
         return 2, None
-    except KeyboardInterrupt:
-        print(f'\ninterrupted: the last checkpoint is in {args.out}; run the same command to resume.',
-              file=sys.stderr)
-        return 130, None
+    except KeyboardInterrupt as exc:
+        why = 'terminated (SIGTERM)' if isinstance(exc, Terminated) else 'interrupted'
+        print(f'\n{why}: the last checkpoint is in {args.out}; run the same command to resume.', file=sys.stderr)
+        return (143 if isinstance(exc, Terminated) else 130), None
     print(f'trained to step {summary["step"]}: {summary["checkpoint"]}')
     return 0, summary
