@@ -49,3 +49,6 @@ train:
   val_fraction: 0.1                # episodes without an explicit split go to val below this hash score
   device: auto                     # auto | cpu | cuda
   disc_lr: 1.0e-4
+  init: ''                         # tokenizer or world-model checkpoint prefix a new run starts from (or --init):
+                                   #   its architecture, depth normalization and weights replace model:; the run
+                                   #   records it, so train-ar --init accepts world models of that tokenizer

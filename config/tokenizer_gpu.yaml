@@ -50,3 +50,6 @@ train:
   val_fraction: 0.1
   device: auto
   disc_lr: 1.0e-4
+  init: ''                         # tokenizer or world-model checkpoint prefix a new run starts from (or --init):
+                                   #   its architecture, depth normalization and weights replace model:; the run
+                                   #   records it, so train-ar --init accepts world models of that tokenizer

@@ -294,3 +294,57 @@ def test_sigterm_saves_the_last_checkpoint_and_the_run_resumes(tmp_path):
     assert 'terminated (SIGTERM)' in err and 'run the same command to resume' in err
     saved = ckpt.read_meta(out / 'last', 'tokenizer')['extra']['step']
     assert saved >= 3 and saved >= max(steps()), (saved, steps())
+
+
+def test_init_fine_tunes_from_a_tokenizer_or_a_world_model_and_train_ar_follows_the_lineage(tmp_path):
+    """train-tokenizer --init: a new run starts from another checkpoint's tokenizer (its architecture and
+    weights, not the config's), records where it came from, and train-ar --init then accepts a world model of
+    the tokenizer it was fine-tuned from; an unrelated tokenizer is still refused."""
+    from tiny_models import write_tiny_checkpoints
+
+    from rodyn_ros.config import ConfigError, load_config, to_dict
+    from rodyn_ros.train import ar
+    from rodyn_ros.train.reconstruction import train
+
+    run = TokenizerRunConfig(model=TokenizerConfig(**TINY, depth_mean=1.2, depth_std=0.3))
+    torch.manual_seed(0)
+    start = Tokenizer(run.model)
+    ckpt.save(tmp_path / 'tok', 'tokenizer', to_dict(run), {f'model.{k}': v for k, v in start.state_dict().items()})
+    tiny = {'train.steps': 2, 'train.batch_size': 2, 'train.val_every': 100, 'train.ckpt_every': 100,
+            'train.log_every': 1, 'train.warmup_steps': 1, 'train.device': 'cpu', 'train.lr': 1e-12,
+            'model.width': 16}                           # ignored: the architecture is the init's
+    for source, prefix in ((tmp_path / 'tok', 'model.'), (write_tiny_checkpoints(tmp_path)[0], 'tokenizer.')):
+        out = tmp_path / f'ft_{source.name}'
+        train(load_config(TokenizerRunConfig, overrides={**tiny, 'train.init': str(source)}), SAMPLE_DATASET, out,
+              progress=False)
+        got = load_tokenizer(out / 'tokenizer').state_dict()
+        _, want = ckpt.load(source)
+        names = [k[len(prefix):] for k in want if k.startswith(prefix)]
+        assert set(got) == set(names)
+        # lr ~0: every weight is the init's, but for the codebooks' running statistics
+        assert all(torch.allclose(got[k], want[prefix + k].float(), atol=1e-6) for k in names if 'vq' not in k)
+        meta = ckpt.read_meta(out / 'tokenizer', 'tokenizer')
+        src_sha = ckpt.read_meta(source)['sha256'] if prefix == 'model.' else 'tiny'
+        assert meta['extra']['init'] == {'from': str(source), 'kind': ckpt.read_meta(source)['kind'],
+                                         'tokenizer_sha256': src_sha}
+        assert meta['config']['model']['width'] == 32
+        start_event = json.loads((out / 'log.jsonl').read_text().splitlines()[0])
+        assert start_event['init']['from'] == str(source)
+    with pytest.raises(ConfigError, match='expected a tokenizer or a world model'):
+        train(load_config(TokenizerRunConfig, overrides={**tiny, 'train.init': str(tmp_path / 'mask_net')}),
+              SAMPLE_DATASET, tmp_path / 'bad', progress=False)
+
+    common = {'train.future_frames': 2, 'train.batch_size': 4, 'train.steps': 2, 'train.val_every': 100,
+              'train.ckpt_every': 100, 'train.device': 'cpu', 'model.width': 32, 'model.depth': 1,
+              'model.heads': 2, 'model.max_future_frames': 2}
+    ar.train(load_config(ar.ARRunConfig, overrides={**common, 'train.tokenizer': str(tmp_path / 'tok')}),
+             SAMPLE_DATASET, tmp_path / 'ar', progress=False)
+    follow = {**common, 'train.tokenizer': str(tmp_path / 'ft_tok' / 'tokenizer'),
+              'train.init': str(tmp_path / 'ar' / 'world_model')}
+    ar.train(load_config(ar.ARRunConfig, overrides=follow), SAMPLE_DATASET, tmp_path / 'ar_ft', progress=False)
+    assert ckpt.read_meta(tmp_path / 'ar_ft' / 'world_model')['config']['tokenizer_sha256'] == \
+        ckpt.read_meta(tmp_path / 'ft_tok' / 'tokenizer')['sha256']
+    unrelated = {**follow, 'train.tokenizer': str(tmp_path / 'ft_world_model' / 'tokenizer')}
+    with pytest.raises(ConfigError, match='another tokenizer'):
+        ar.train(load_config(ar.ARRunConfig, overrides=unrelated), SAMPLE_DATASET, tmp_path / 'ar_bad',
+                 progress=False)

@@ -111,7 +111,7 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
         cfg = dataclasses.replace(cfg, model=saved.model)
     init_tensors = None
     if tc.init and not resume:   # before the token cache: its masks are pooled at the checkpoint's mask_size
-        cfg, init_tensors = init_from(cfg, tc.init, tok_meta['sha256'])
+        cfg, init_tensors = init_from(cfg, tc.init, tok_meta)
     train_tok = token_cache(tok, tok_meta['sha256'], data, 'train', tc, cfg.model.mask_size, out, d.device,
                             progress, d.main)
     val_tok = None
@@ -197,13 +197,17 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
     return {'step': step, 'results': results, 'checkpoint': str(out / 'world_model')}
 
 
-def init_from(cfg: ARRunConfig, init: str, tok_sha: str) -> tuple[ARRunConfig, dict[str, torch.Tensor]]:
+def init_from(cfg: ARRunConfig, init: str, tok_meta: dict[str, Any]) -> tuple[ARRunConfig, dict[str, torch.Tensor]]:
     """The run config of a run that starts from the world-model checkpoint `init`: its transformer's
     architecture and data statistics (they must fit its weights), with the parallel-decoding keys of this
-    config (what a fine-tune from it may add). The checkpoint must be of the same tokenizer."""
+    config (what a fine-tune from it may add). The checkpoint must be of the same tokenizer, or of the one
+    train.tokenizer was fine-tuned from (`rodyn train-tokenizer --init`: its codes start as that one's)."""
     meta, tensors = ckpt.load(init, KIND)
-    if meta['config'].get('tokenizer_sha256') != tok_sha:
-        raise ConfigError(f'--init {init} was trained on another tokenizer than train.tokenizer')
+    lineage = tok_meta.get('extra', {}).get('init') or {}
+    allowed = {tok_meta['sha256'], lineage.get('tokenizer_sha256')} - {None}
+    if meta['config'].get('tokenizer_sha256') not in allowed:
+        raise ConfigError(f'--init {init} was trained on another tokenizer than train.tokenizer (nor on the one '
+                          'train.tokenizer was fine-tuned from)')
     saved = from_dict(TransformerConfig, meta['config']['model'], where=f'{init} model config')
     tc = cfg.train
     if saved.context_frames != tc.context_frames or tc.future_frames > saved.max_future_frames:

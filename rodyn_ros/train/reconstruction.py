@@ -17,12 +17,12 @@ from typing import Any
 import torch
 from torch.nn.parallel import DistributedDataParallel as DDP
 
-from ..config import from_dict, to_dict
+from ..config import ConfigError, from_dict, to_dict
 from ..data.clip_dataset import ClipDataset
 from ..eval.reconstruction import KEYS, evaluate, keys_for, save_grid
 from ..model import checkpoint as ckpt
 from ..model.checkpoint_kinds import TOKENIZER as KIND
-from ..model.checkpoint_kinds import save_tokenizer, state_tensors
+from ..model.checkpoint_kinds import WORLD_MODEL, save_tokenizer, state_tensors
 from ..model.losses import (
     LossConfig,
     PatchDiscriminator,
@@ -55,6 +55,7 @@ class TrainConfig:
     val_fraction: float = 0.1
     device: str = 'auto'
     disc_lr: float = 1e-4
+    init: str = ''                  # tokenizer or world-model checkpoint a new run starts from (--init)
 
 
 @dataclass
@@ -116,6 +117,8 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
     start_step, start_epoch = 0, 0
     last = out / 'last'
     resume = ckpt.paths(last)[1].is_file()
+    lineage: dict[str, Any] | None = None   # the checkpoint a fine-tune started from (--init), kept in every save
+    init_tensors = None
     if resume:
         meta, tensors = ckpt.load(last, KIND, device='cpu')
         saved = from_dict(TokenizerRunConfig, meta['config'], where=f'{last} config')
@@ -126,6 +129,10 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
                                        'use a new --out or the same config')
         cfg = dataclasses.replace(cfg, model=saved.model)
         start_step, start_epoch = int(meta['extra']['step']), int(meta['extra'].get('epoch', 0))
+        lineage = meta['extra'].get('init')
+    elif tc.init:
+        model_cfg, init_tensors, lineage = init_from(tc.init)
+        cfg = dataclasses.replace(cfg, model=model_cfg)
     else:
         stats = train_ds.stats.get('depth')
         if stats and 'depth' in cfg.model.modalities:
@@ -138,6 +145,8 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
     perceptual = PerceptualLoss(cfg.loss.perceptual_weights).to(d.device) if cfg.loss.perceptual > 0 else None
     disc = PatchDiscriminator().to(d.device) if cfg.loss.adversarial > 0 else None
     disc_opt = torch.optim.AdamW(disc.parameters(), lr=tc.disc_lr, betas=(0.5, 0.9)) if disc is not None else None
+    if init_tensors is not None:
+        ckpt.load_into(model, init_tensors, 'model.')
     if resume:
         ckpt.load_into(model, tensors, 'model.')
         ckpt.load_optimizer(opt, tensors, meta['extra']['optim'], 'optim.')
@@ -151,7 +160,7 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
     log = engine.JsonlLog(out / 'log.jsonl', d.main)
     if d.main and not resume:
         log.write(event='start', params=count_parameters(model), config=to_dict(cfg), train_windows=len(train_ds),
-                  val_windows=len(val_ds), world=d.world)
+                  val_windows=len(val_ds), world=d.world, init=lineage)
     frames_per_step = train_dl.batch_size * (tc.context_frames + tc.future_frames)
     batches = infinite(train_dl, start_epoch)
     epoch = start_epoch
@@ -194,13 +203,16 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
             return
         opt_t, opt_meta = ckpt.optimizer_tensors(opt, 'optim.')
         extra: dict[str, Any] = {'step': step, 'epoch': epoch, 'optim': opt_meta, 'data': str(data)}
+        if lineage is not None:
+            extra['init'] = lineage
         tensors = {**state_tensors(model, 'model.'), **opt_t}
         if disc is not None:
             dt, dmeta = ckpt.optimizer_tensors(disc_opt, 'disc_optim.')
             tensors.update({**state_tensors(disc, 'disc.'), **dt})
             extra['disc_optim'] = dmeta
         ckpt.save(last, KIND, to_dict(cfg), tensors, extra)
-        save_tokenizer(out / 'tokenizer', model, to_dict(cfg), {'step': step, 'data': str(data), 'results': results})
+        save_tokenizer(out / 'tokenizer', model, to_dict(cfg), {'step': step, 'data': str(data), 'results': results,
+                                                                **({'init': lineage} if lineage else {})})
 
     step, results = engine.run_loop(
         'tokenizer', cadence, start_step, step_fn, d=d, log=log, optimizers=[opt], save=save,
@@ -208,6 +220,27 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
         postfix=lambda logs, rate: {'loss': f'{logs["loss"]:.4f}', 'img_s': f'{rate:.0f}',
                                     'codes': f'{logs["code_usage/context"]:.2f}'})
     return {'step': step, 'results': results, 'checkpoint': str(out / 'tokenizer'), 'model': model}
+
+
+def init_from(init: str) -> tuple[TokenizerConfig, dict[str, torch.Tensor], dict[str, Any]]:
+    """A fine-tune's start: the tokenizer of checkpoint `init` (a tokenizer, or a world model such as
+    models/default/world_model, whose tokenizer half is used): its model config (the architecture and depth
+    normalization its weights were trained with replace the config's), float32 weights, and the lineage
+    recorded in the new run's checkpoints ({'from', 'kind', 'tokenizer_sha256'}). The lineage lets `rodyn
+    train-ar --init` start from a world model of the tokenizer this one was fine-tuned from."""
+    kind = ckpt.read_meta(init).get('kind')
+    if kind not in (KIND, WORLD_MODEL):
+        raise ConfigError(f'--init {init}: a {kind!r} checkpoint; expected a tokenizer or a world model')
+    meta, tensors = ckpt.load(init, kind)
+    if kind == KIND:
+        model_cfg, prefix, sha = ckpt.config_of(TokenizerConfig, meta, init, 'model'), 'model.', meta['sha256']
+    else:
+        model_cfg = ckpt.config_of(TokenizerConfig, meta, init, 'tokenizer')
+        prefix, sha = 'tokenizer.', meta['config'].get('tokenizer_sha256')
+    weights = {'model.' + k[len(prefix):]: v.float() for k, v in tensors.items() if k.startswith(prefix)}
+    if not weights:
+        raise ckpt.CheckpointError(f'--init {init}: no tokenizer weights ({prefix}*) in it')
+    return model_cfg, weights, {'from': str(init), 'kind': kind, 'tokenizer_sha256': sha}
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
@@ -218,6 +251,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--steps', type=int, help='override train.steps')
     p.add_argument('--batch-size', type=int, help='override train.batch_size (per process)')
     p.add_argument('--device', help='auto | cpu | cuda (override train.device)')
+    p.add_argument('--init', help='tokenizer or world-model checkpoint prefix a new run starts from (fine-tuning, '
+                                  'e.g. models/default/world_model on new data); overrides train.init')
     p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                    help='override any config key, e.g. --set model.width=256 --set loss.robot_weight=2')
     p.add_argument('--no-progress', action='store_true')
@@ -226,7 +261,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
 
 def run(args: argparse.Namespace) -> int:
     code, summary = engine.run_command(args, TokenizerRunConfig, 'tokenizer_cpu.yaml', train, {
-        'train.steps': args.steps, 'train.batch_size': args.batch_size, 'train.device': args.device})
+        'train.steps': args.steps, 'train.batch_size': args.batch_size, 'train.device': args.device,
+        'train.init': args.init})
     for part, r in (summary or {}).get('results', {}).items():
         print(f'  val {part}: ' + ', '.join(f'{k}={v:.4f}' for k, v in sorted(r.items())))
     return code
