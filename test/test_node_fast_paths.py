@@ -4,6 +4,7 @@ and decode_passes (parallel decoding of a frame's tokens). Reuses test_nodes' en
 parameters added. Cost: ~1 min (the compile of the tiny model's decode step at node start is most of it)."""
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import test_nodes as T
 
@@ -119,3 +120,53 @@ def test_auto_decode_passes_follows_the_checkpoint():
     assert compat.decode_passes(auto, facts(False)) is None
     assert compat.decode_passes(off, facts(True)) is None
     assert compat.decode_passes(four, facts(True)) == 4
+
+
+def test_published_values_equal_an_in_process_prediction_from_an_inference_process(tiny, monkeypatch):
+    """inference_process:=true: the rollout runs in a child process of the node and the published frames are
+    still exactly what PredictorCore computes here."""
+    with_params(monkeypatch, 'inference_process:=true')
+    T.test_published_values_equal_an_in_process_prediction(tiny, stream=True)
+
+
+def test_inference_process_serves_restarts_after_it_dies_and_reports_start_failures(tiny):
+    """ProcessRunner: the same frames as LocalRunner for a seed (one call and streamed), a killed child is
+    reported by the call it breaks and replaced by the next call, a bad checkpoint is a start-up error, and
+    close() leaves no process behind."""
+    import os
+    import signal
+
+    from rodyn_ros.model.checkpoint_kinds import load_world_model
+    from rodyn_ros.serving.inference_process import InferenceProcessError, ProcessRunner, RunnerSpec
+    from rodyn_ros.serving.predictor_core import LocalRunner
+
+    wm = str(tiny[0])
+    rng = np.random.default_rng(0)
+    ctx = {'rgb': rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8), 'depth': np.full((2, 64, 64), 0.9, np.float32),
+           'robot_mask': np.zeros((2, 64, 64), np.float32), 'robot_mask_valid': np.ones(2, bool),
+           'ee_pose': np.tile(np.array([0.4, 0, 0.3, 0, 0, 0, 1], np.float32), (2, 1)),
+           'gripper': np.zeros(2, np.float32)}
+    plan = np.tile(np.array([0.4, 0, 0.3, 0, 0, 0, 1, 0], np.float32), (3, 1))
+    local = LocalRunner(load_world_model(wm), samples=2, top_k=10)
+    want = local.run(ctx, plan, seed=4)
+    runner = ProcessRunner(RunnerSpec(wm, samples=2, top_k=10))
+    try:
+        got = runner.run(ctx, plan, seed=4)
+        for a, b in zip(want, got):
+            assert (a is None and b is None) or np.array_equal(a, b, equal_nan=True)
+        steps = []
+        streamed = runner.run(ctx, plan, seed=4, on_step=lambda j, *frames: steps.append((j, frames)))
+        assert [j for j, _ in steps] == [0, 1, 2]
+        assert np.array_equal(streamed[0], want[0]) and np.array_equal(steps[1][1][0], want[0][:, 1])
+        first = runner.info['pid']
+        os.kill(first, signal.SIGKILL)
+        with pytest.raises(InferenceProcessError, match='exited'):
+            runner.run(ctx, plan, seed=4)
+        again = runner.run(ctx, plan, seed=4)          # a fresh child, the same frames
+        assert runner.restarts == 1 and runner.info['pid'] != first and np.array_equal(again[0], want[0])
+        child = runner.proc
+    finally:
+        runner.close()
+    assert not child.is_alive()
+    with pytest.raises(InferenceProcessError, match='failed to start: CheckpointError'):
+        ProcessRunner(RunnerSpec(str(tiny[1])))      # a mask net is not a world model

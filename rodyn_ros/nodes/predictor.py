@@ -46,6 +46,7 @@ from ..serving.compat import IncompatibleCheckpoint, ModelFacts
 from ..serving.diagnostics import HealthInputs, RolloutHealth, assemble
 from ..serving.gating import SUPERSEDED, TOO_OLD, Request, RequestGate, Skip, TimedPlan
 from ..serving.history import ContextHistory, Observation
+from ..serving.inference_process import InferenceProcessError
 from ..serving.limits import InputLimits, OutOfRange, check_gripper, check_plan, check_pose, clean_depth, too_far_ahead
 from ..serving.masks import make_mask_source
 from ..serving.params import ParamError, PredictorParams, output_topics
@@ -145,12 +146,24 @@ class PredictorNode(Node):
         mask_ckpt = p.mask_checkpoint or (str(model_path('default/mask_net')) if p.mask_source == 'learned'
                                           else None)
         masks = make_mask_source(p.mask_source, mask_ckpt, p.device, params=p)
+        passes = compat.decode_passes(p, facts)
+        runner = None
+        if p.inference_process:   # the rollout in a child process: no interpreter lock shared with the callbacks
+            from ..serving.inference_process import ProcessRunner, RunnerSpec
+            runner = ProcessRunner(RunnerSpec(ckpt, p.device, p.torch_threads, p.samples, p.temperature,
+                                              p.top_k or None, passes, p.compiled_decode))
         self.core = PredictorCore(model, masks, p.horizon, p.samples, p.temperature, p.top_k or None, p.seed,
-                                  frame_dt_s=compat.frame_dt_s(facts), passes=compat.decode_passes(p, facts))
+                                  frame_dt_s=compat.frame_dt_s(facts), passes=passes, runner=runner)
         res = facts.resolution
         passes = self.core.passes
         decode = 'token-by-token decode' if passes is None else f'{passes}-pass parallel decode'
-        if p.compiled_decode:
+        if runner is not None:
+            decode += f', in inference process {runner.info["pid"]}'
+            if p.compiled_decode:
+                failed = runner.info.get('compile_failed')
+                decode += (f', compiled decode step ({runner.info["compile_s"]:.1f} s warm-up)' if failed is None
+                           else f', eager (compile failed: {failed[:200]})')
+        elif p.compiled_decode:
             from ..model import fast_decode
             secs = fast_decode.warm_up(model, p.samples, passes=passes)   # compile now, not in the first request
             dec = fast_decode.get_decoder(model)
@@ -448,6 +461,7 @@ class PredictorNode(Node):
         with self.cv:
             self.cv.notify_all()
         self.worker.join(timeout=5.0)
+        self.core.close()
 
 
 def main(args: list[str] | None = None) -> int:
@@ -458,7 +472,8 @@ def main(args: list[str] | None = None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ParamError, IncompatibleCheckpoint, FileNotFoundError, CheckpointError, ValueError) as exc:
+    except (ParamError, IncompatibleCheckpoint, FileNotFoundError, CheckpointError, ValueError,
+            InferenceProcessError) as exc:
         print(f'rodyn predictor: cannot start: {exc}', flush=True)
         return 2
     finally:

@@ -151,6 +151,8 @@ class PredictorParams:
     stream_frames: bool = param(True, 'publish each step\'s imagined frames as soon as that step is imagined '
                                 '(step-major order, rollout_info after the last frame); false: the whole rollout at '
                                 'once after rollout_info (sample-major)')
+    inference_process: bool = param(False, 'run the world model in a child process of its own (no interpreter '
+                                    'lock shared with the callbacks; serving/inference_process.py)')
     compiled_decode: bool = param(False, 'compile the single-token decode step at start (rodyn_ros.model.'
                                   'fast_decode: ~1.3-1.5x faster rollouts, 15-45 s of compile at start, needs a '
                                   'C++ compiler; falls back to eager if compiling fails)')

@@ -26,14 +26,53 @@ class Prediction:
     seed: int = 0              # the sampling seed of this rollout (seed parameter + call index)
 
 
+Frames = tuple[np.ndarray, np.ndarray, np.ndarray, 'np.ndarray | None']   # rgb, depth, mask, reward: (N, k, ...)
+
+
+class LocalRunner:
+    """The world model in this process: a context batch (numpy, one request) + a plan -> every sample's frames.
+    `serving.inference_process.ProcessRunner` runs one of these in a child process behind the same `run`."""
+
+    def __init__(self, model: WorldModel, samples: int = 1, temperature: float = 1.0, top_k: int | None = 100,
+                 passes: int | None = None):
+        self.model, self.samples, self.temperature, self.top_k = model, samples, temperature, top_k
+        self.passes = passes
+
+    def run(self, ctx: dict[str, np.ndarray], plan: np.ndarray, seed: int,
+            on_step: Callable[..., None] | None = None) -> Frames:
+        """ctx: the model's context arrays without the batch axis; plan (H, 8). With `on_step`, one action at a
+        time (`WorldModel.start` + `RolloutSession.step`, the same tokens for a seed as one call), calling
+        on_step(j, rgb, depth, mask, reward) with every sample's frame j as soon as it exists."""
+        batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in ctx.items()}
+        actions = torch.from_numpy(plan[None].astype(np.float32))
+        size = ctx['rgb'].shape[1:3]
+        if on_step is None:
+            r = self.model.rollout(batch, actions, n_samples=self.samples, temperature=self.temperature,
+                                   top_k=self.top_k, seed=seed, passes=self.passes)
+            return _frames(r, size)
+        with torch.no_grad():
+            session = self.model.start(batch, n_samples=self.samples, temperature=self.temperature,
+                                       top_k=self.top_k, seed=seed, passes=self.passes)
+            steps = []
+            for j in range(actions.shape[1]):
+                parts = _frames(session.step(actions[:, j]), size)
+                on_step(j, *(None if x is None else x[:, 0] for x in parts))
+                steps.append(parts)
+        return tuple(None if parts[0] is None else np.concatenate(parts, 1) for parts in zip(*steps))
+
+
 class PredictorCore:
+    """Context observations + a plan -> a Prediction: the robot masks (here), the rollout (in `runner`: this
+    process by default, or a child process), the future stamps and the seed of each call."""
+
     def __init__(self, model: WorldModel, masks: MaskSource, horizon: int, samples: int = 1,
                  temperature: float = 1.0, top_k: int | None = 100, seed: int = 0, frame_dt_s: float | None = None,
-                 passes: int | None = None):
+                 passes: int | None = None, runner=None):
         self.model, self.masks = model, masks
         self.horizon, self.samples, self.temperature, self.top_k = horizon, samples, temperature, top_k
         self.seed = seed
         self.passes = passes or None     # parallel decoding passes per frame; None = token by token
+        self.runner = runner if runner is not None else LocalRunner(model, samples, temperature, top_k, self.passes)
         if frame_dt_s is None:
             rate = getattr(model, 'data_info', {}).get('rate_hz')
             if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0:
@@ -50,9 +89,8 @@ class PredictorCore:
 
     def predict(self, context: list[Observation], plan: np.ndarray,
                 on_step: Callable[[StepFrames], None] | None = None) -> Prediction:
-        """Imagine `horizon` frames (x samples) after `context` for `plan` (H, 8). With `on_step`, the rollout
-        runs one action at a time (`WorldModel.start` + `RolloutSession.step`: the same tokens for a seed as one
-        call) and each step's frames are handed over as soon as they exist, so a consumer can publish the near
+        """Imagine `horizon` frames (x samples) after `context` for `plan` (H, 8). With `on_step`, each step's
+        frames are handed over as soon as they exist (`LocalRunner.run`), so a consumer can publish the near
         future while the far future is still being imagined."""
         t = time.perf_counter()
         masks, valid = self.masks.masks(context)
@@ -60,31 +98,20 @@ class PredictorCore:
                'robot_mask': masks, 'robot_mask_valid': valid,
                'ee_pose': np.stack([o.ee_pose for o in context]).astype(np.float32),
                'gripper': np.array([o.gripper for o in context], np.float32)}
-        batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in ctx.items()}
         seed = self.seed + self.calls
         base = context[-1].stamp
         stamps = [base + int(round((j + 1) * self.dt_s * NS)) for j in range(self.horizon)]
-        actions = torch.from_numpy(plan[None].astype(np.float32))
-        h, w = context[0].rgb.shape[:2]
-        if on_step is None:
-            r = self.model.rollout(batch, actions, n_samples=self.samples, temperature=self.temperature,
-                                   top_k=self.top_k, seed=seed, passes=self.passes)
-            frames = _frames(r, (h, w))
-        else:
-            with torch.no_grad():
-                session = self.model.start(batch, n_samples=self.samples, temperature=self.temperature,
-                                           top_k=self.top_k, seed=seed, passes=self.passes)
-                steps = []
-                for j in range(self.horizon):
-                    rgb, depth, mask, reward = _frames(session.step(actions[:, j]), (h, w))
-                    step = StepFrames(j, stamps[j], rgb[:, 0], depth[:, 0], mask[:, 0],
-                                      None if reward is None else reward[:, 0], time.perf_counter() - t)
-                    on_step(step)
-                    steps.append((rgb, depth, mask, reward))
-            frames = tuple(None if parts[0] is None else np.concatenate(parts, 1) for parts in zip(*steps))
+        step_cb = None
+        if on_step is not None:
+            def step_cb(j, rgb, depth, mask, reward):
+                on_step(StepFrames(j, stamps[j], rgb, depth, mask, reward, time.perf_counter() - t))
+        rgb, depth, mask, reward = self.runner.run(ctx, plan, seed, step_cb)
         self.calls += 1      # after success: the seed of rollout i is seed + i (docs/node.md)
-        rgb, depth, mask, reward = frames
         return Prediction(base, stamps, rgb, depth, mask, reward, time.perf_counter() - t, seed)
+
+    def close(self) -> None:
+        if hasattr(self.runner, 'close'):
+            self.runner.close()
 
 
 @dataclass
