@@ -34,10 +34,28 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def rss_mb(pid: int) -> float:
-    for line in Path(f'/proc/{pid}/status').read_text().splitlines():
-        if line.startswith('VmRSS:'):
-            return int(line.split()[1]) / 1024
-    return float('nan')
+    """Resident memory of `pid` and its child processes (the predictor's inference process)."""
+    total = 0.0
+    for q in [pid, *child_pids(pid)]:
+        try:
+            for line in Path(f'/proc/{q}/status').read_text().splitlines():
+                if line.startswith('VmRSS:'):
+                    total += int(line.split()[1]) / 1024
+        except OSError:
+            pass
+    return total or float('nan')
+
+
+def child_pids(pid: int) -> list[int]:
+    kids = []
+    for stat in Path('/proc').glob('[0-9]*/stat'):
+        try:
+            fields = stat.read_text().rsplit(')', 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:          # field 4 of /proc/PID/stat: the parent pid
+            kids.append(int(stat.parent.name))
+    return kids
 
 
 def main() -> None:
@@ -214,7 +232,7 @@ def main() -> None:
                   + ', '.join(cells))
     warm = min(60.0, memory[-1][0] / 2) if memory else 0.0
     after = [m for t, m in memory if t >= warm]
-    print('predictor RSS (MB) every 10 s: ' + ' '.join(f'{m:.0f}' for _, m in memory))
+    print('predictor RSS (MB, the node + its child processes) every 10 s: ' + ' '.join(f'{m:.0f}' for _, m in memory))
     if len(after) > 1:
         print(f'RSS growth after {warm:.0f} s of warm-up: {after[-1] - after[0]:+.1f} MB over '
               f'{memory[-1][0] - warm:.0f} s')

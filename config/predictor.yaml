@@ -43,10 +43,14 @@
                                       # rollout_info after the last one (step-major order): the near future
                                       # arrives before the far one is imagined. false: rollout_info first, then
                                       # the whole rollout sample-major (docs/node.md, outputs)
-    inference_process: false          # run the world model in a child process (spawned at start-up, loads the
+    inference_process: true           # run the world model in a child process (spawned at start-up, loads the
                                       # checkpoint itself): the callbacks and the rollout then no longer share
-                                      # one interpreter lock. Restarted by the next request if it dies
-                                      # (serving/inference_process.py; measured in bench/RESULTS.md, issue 13)
+                                      # one interpreter lock (35-40% faster rollouts in the 30 Hz soak).
+                                      # Restarted by the next request if it dies. false: a worker thread
+                                      # (serving/inference_process.py; bench/RESULTS.md, issue 13)
+    inference_nice: 10                # niceness added to that child (0 .. 19): the callbacks get the CPU first
+                                      # when camera frames arrive, the rollout takes the rest (without it the
+                                      # starved callbacks lose 4x more best-effort frames on 2 cores)
     compiled_decode: false            # torch.compile the one-token decode step at start-up (warm-up 15-45 s on
                                       # the 2-core CPU, needs a C++ compiler; eager fallback, logged, if it fails).
                                       # ~1.3-1.5x faster rollouts; logits differ from eager by float rounding

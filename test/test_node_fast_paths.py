@@ -122,10 +122,10 @@ def test_auto_decode_passes_follows_the_checkpoint():
     assert compat.decode_passes(four, facts(True)) == 4
 
 
-def test_published_values_equal_an_in_process_prediction_from_an_inference_process(tiny, monkeypatch):
-    """inference_process:=true: the rollout runs in a child process of the node and the published frames are
-    still exactly what PredictorCore computes here."""
-    with_params(monkeypatch, 'inference_process:=true')
+def test_published_values_equal_an_in_process_prediction_from_the_worker_thread(tiny, monkeypatch):
+    """inference_process:=false: the rollout runs in the node's worker thread instead of its child process (the
+    default, which test_nodes.py covers) and the published frames are the same."""
+    with_params(monkeypatch, 'inference_process:=false')
     T.test_published_values_equal_an_in_process_prediction(tiny, stream=True)
 
 

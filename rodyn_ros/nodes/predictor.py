@@ -151,7 +151,8 @@ class PredictorNode(Node):
         if p.inference_process:   # the rollout in a child process: no interpreter lock shared with the callbacks
             from ..serving.inference_process import ProcessRunner, RunnerSpec
             runner = ProcessRunner(RunnerSpec(ckpt, p.device, p.torch_threads, p.samples, p.temperature,
-                                              p.top_k or None, passes, p.compiled_decode))
+                                              p.top_k or None, passes, p.compiled_decode,
+                                              p.inference_nice))
         self.core = PredictorCore(model, masks, p.horizon, p.samples, p.temperature, p.top_k or None, p.seed,
                                   frame_dt_s=compat.frame_dt_s(facts), passes=passes, runner=runner)
         res = facts.resolution

@@ -20,6 +20,7 @@ that dies is reported by the call it breaks and started again by the next one.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import signal
 import time
 from collections.abc import Callable
@@ -40,6 +41,7 @@ class RunnerSpec:
     top_k: int | None = 100
     passes: int | None = None
     compiled_decode: bool = False
+    nice: int = 0                  # added to the child's scheduling niceness (> 0: the callbacks go first)
 
 
 class InferenceProcessError(RuntimeError):
@@ -151,6 +153,8 @@ def _build(spec: RunnerSpec):
     from ..model.checkpoint_kinds import load_world_model
     from .predictor_core import LocalRunner
 
+    if spec.nice:
+        os.nice(spec.nice)
     if spec.torch_threads > 0:
         torch.set_num_threads(spec.torch_threads)
     model = load_world_model(spec.checkpoint, spec.device)

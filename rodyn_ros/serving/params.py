@@ -151,8 +151,11 @@ class PredictorParams:
     stream_frames: bool = param(True, 'publish each step\'s imagined frames as soon as that step is imagined '
                                 '(step-major order, rollout_info after the last frame); false: the whole rollout at '
                                 'once after rollout_info (sample-major)')
-    inference_process: bool = param(False, 'run the world model in a child process of its own (no interpreter '
+    inference_process: bool = param(True, 'run the world model in a child process of its own (no interpreter '
                                     'lock shared with the callbacks; serving/inference_process.py)')
+    inference_nice: int = param(10, 'inference_process: niceness added to the child process (> 0: the callbacks '
+                                'get the CPU first when frames arrive; the rollout takes what is left)',
+                                range=(0, 19))
     compiled_decode: bool = param(False, 'compile the single-token decode step at start (rodyn_ros.model.'
                                   'fast_decode: ~1.3-1.5x faster rollouts, 15-45 s of compile at start, needs a '
                                   'C++ compiler; falls back to eager if compiling fails)')
