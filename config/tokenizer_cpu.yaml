@@ -26,6 +26,7 @@ loss:
   mask_dice: 0.5
   vq: 1.0
   robot_weight: 1.0                # robot pixels weigh 1 + robot_weight in the reconstruction terms
+  object_weight: 0.0               # movable-object pixels (object_mask, stores from rodyn sim) weigh that much more
   perceptual: 0.0                  # > 0 needs perceptual_weights (torchvision vgg16 .pth / .safetensors)
   perceptual_weights: null
   content: 0.5                     # the same terms on the blend's new content alone (reference: true; keeps it learning)

@@ -27,6 +27,7 @@ loss:
   mask_dice: 0.5
   vq: 1.0
   robot_weight: 1.0
+  object_weight: 0.0               # movable-object pixels (object_mask, stores from rodyn sim) weigh that much more
   perceptual: 0.0                  # set 0.1 with perceptual_weights: /path/to/vgg16.pth
   perceptual_weights: null
   content: 0.5                     # the same terms on the blend's new content alone (reference: true; keeps it learning)

@@ -348,3 +348,24 @@ def test_init_fine_tunes_from_a_tokenizer_or_a_world_model_and_train_ar_follows_
     with pytest.raises(ConfigError, match='another tokenizer'):
         ar.train(load_config(ar.ARRunConfig, overrides=unrelated), SAMPLE_DATASET, tmp_path / 'ar_bad',
                  progress=False)
+
+
+def test_object_weight_raises_the_cost_of_errors_on_object_pixels_only():
+    """loss.object_weight: an error on movable-object pixels costs more with it, an error elsewhere costs less
+    (the weighted mean's denominator grows), and no object mask (or weight 0) is the plain loss."""
+    from rodyn_ros.model.losses import reconstruction_losses
+
+    target = {'rgb': torch.zeros(2, 3, 8, 8)}
+    objects = torch.zeros(2, 1, 8, 8)
+    objects[:, :, 2:4, 2:4] = 1
+    on_object, elsewhere = torch.zeros(2, 3, 8, 8), torch.zeros(2, 3, 8, 8)
+    on_object[:, :, 2:4, 2:4] = 1
+    elsewhere[:, :, 6:8, 6:8] = 1
+    robot = torch.zeros(2, 1, 8, 8)
+    plain, weighted = LossConfig(), LossConfig(object_weight=4.0)
+
+    def l1(pred, cfg, obj):
+        return float(reconstruction_losses({'rgb': pred}, target, robot, cfg, obj)['rgb_l1'])
+    assert l1(on_object, weighted, objects) > 3 * l1(on_object, plain, objects)
+    assert l1(elsewhere, weighted, objects) < l1(elsewhere, plain, objects)
+    assert l1(on_object, weighted, None) == l1(on_object, plain, objects) == l1(on_object, plain, None)

@@ -2,7 +2,9 @@
 perceptual (VGG16 features, weights by path) and adversarial (PatchGAN, hinge) terms.
 
 Pixels inside the robot mask weigh `1 + robot_weight` in the reconstruction terms: with the mask-driven
-fusion this makes the tokenizer spend its capacity where the dynamics are.
+fusion this makes the tokenizer spend its capacity where the dynamics are. Pixels of the movable objects (the
+store's `object_mask`, where it has one) add `object_weight`: they are ~1.5% of a 64x64 frame, so an unweighted
+loss can draw them blurred or drop them at almost no cost (issue 10).
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ class LossConfig:
     mask_dice: float = 0.5
     vq: float = 1.0                 # codebook + commitment (beta inside the quantizer)
     robot_weight: float = 1.0       # extra weight of robot pixels in the reconstruction terms
+    object_weight: float = 0.0      # extra weight of movable-object pixels (stores with object_mask only)
     perceptual: float = 0.0         # VGG16 feature loss; needs perceptual_weights
     perceptual_weights: str | None = None   # path to torchvision vgg16 weights (.pth / .safetensors)
     adversarial: float = 0.0        # PatchGAN hinge loss on RGB; off by default at 64x64
@@ -49,9 +52,12 @@ def dice_loss(logits: torch.Tensor, target: torch.Tensor, present: torch.Tensor)
 
 
 def reconstruction_losses(pred: dict[str, torch.Tensor], target: dict[str, torch.Tensor], robot: torch.Tensor,
-                          cfg: LossConfig) -> dict[str, torch.Tensor]:
-    """Per-term losses; tensors are (N, C, H, W) with N = frames; `robot` is the (N, 1, H, W) robot mask."""
+                          cfg: LossConfig, objects: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Per-term losses; tensors are (N, C, H, W) with N = frames; `robot` is the (N, 1, H, W) robot mask,
+    `objects` the (N, 1, H, W) movable-object mask (zeros where a frame has none) or None."""
     w = 1.0 + cfg.robot_weight * robot
+    if objects is not None and cfg.object_weight:
+        w = w + cfg.object_weight * objects
     terms = {'rgb_l1': _wmean((pred['rgb'] - target['rgb']).abs(), w.expand_as(pred['rgb']))}
     if 'depth' in pred:
         valid = target['depth'][:, 1:2]

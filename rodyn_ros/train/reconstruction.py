@@ -75,6 +75,9 @@ def compute_loss(model: Tokenizer, out: dict, inputs: dict[str, torch.Tensor], b
     t0 = cfg.train.context_frames
     lc = cfg.loss
     robot = (batch['robot_mask'].float() * batch['robot_mask_valid'].float()[:, :, None, None]).unsqueeze(2)
+    objects = None
+    if lc.object_weight and 'object_mask' in batch:
+        objects = (batch['object_mask'].float() * batch['object_mask_valid'].float()[:, :, None, None]).unsqueeze(2)
     total = inputs['rgb'].new_zeros(())
     logs: dict[str, float] = {}
     for part, sl in (('context', slice(0, t0)), ('dynamics', slice(t0, None))):
@@ -82,12 +85,13 @@ def compute_loss(model: Tokenizer, out: dict, inputs: dict[str, torch.Tensor], b
             continue
         pred = {m: v.flatten(0, 1).float() for m, v in out[part].items()}
         target = _frames(inputs, sl)
-        terms = reconstruction_losses(pred, target, robot[:, sl].flatten(0, 1), lc)
+        obj = None if objects is None else objects[:, sl].flatten(0, 1)
+        terms = reconstruction_losses(pred, target, robot[:, sl].flatten(0, 1), lc, obj)
         if lc.content > 0 and f'{part}_content' in out:
             # The blend's new content must reconstruct the frame by itself as well: where the gate copies the
             # reference its gradient is small, and without this term the content path stops learning.
             content = {m: v.flatten(0, 1).float() for m, v in out[f'{part}_content'].items()}
-            c_terms = reconstruction_losses(content, target, robot[:, sl].flatten(0, 1), lc)
+            c_terms = reconstruction_losses(content, target, robot[:, sl].flatten(0, 1), lc, obj)
             terms['content'] = sum(getattr(lc, name) * value for name, value in c_terms.items())
         enc = out[f'{part}_enc']
         terms['vq'] = enc.vq_loss
@@ -111,7 +115,10 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
     d = setup_distributed(tc.device)
     out = Path(out)
     torch.manual_seed(tc.seed + d.rank)
-    train_ds = ClipDataset(data, tc.context_frames, tc.future_frames, 'train', tc.val_fraction, tc.seed, keys=KEYS)
+    # the object masks are read for training only when their loss weight needs them
+    train_keys = keys_for(data) if cfg.loss.object_weight else KEYS
+    train_ds = ClipDataset(data, tc.context_frames, tc.future_frames, 'train', tc.val_fraction, tc.seed,
+                           keys=train_keys)
     val_ds = ClipDataset(data, tc.context_frames, tc.future_frames, 'val', tc.val_fraction, tc.seed,
                          keys=keys_for(data), stride=tc.context_frames + tc.future_frames)
     start_step, start_epoch = 0, 0
