@@ -107,7 +107,7 @@ def main() -> None:
         cmd += ['-p', kv]
     pred = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=domain)
+    rclpy.init(args=[sys.argv[0]], context=ctx, domain_id=domain)   # not our argv: --set values are no remaps
     node = rclpy.create_node('soak_driver', context=ctx)
     qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
     pubs = {'color': node.create_publisher(Image, C.COLOR_TOPIC, qos),

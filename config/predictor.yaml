@@ -45,7 +45,7 @@
                                       # the whole rollout sample-major (docs/node.md, outputs)
     inference_process: true           # run the world model in a child process (spawned at start-up, loads the
                                       # checkpoint itself): the callbacks and the rollout then no longer share
-                                      # one interpreter lock (35-40% faster rollouts in the 30 Hz soak).
+                                      # one interpreter lock (28-49% faster rollouts in the 30 Hz soak).
                                       # Restarted by the next request if it dies. false: a worker thread
                                       # (serving/inference_process.py; bench/RESULTS.md, issue 13)
     inference_nice: 10                # niceness added to that child (0 .. 19): the callbacks get the CPU first

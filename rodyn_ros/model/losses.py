@@ -3,8 +3,8 @@ perceptual (VGG16 features, weights by path) and adversarial (PatchGAN, hinge) t
 
 Pixels inside the robot mask weigh `1 + robot_weight` in the reconstruction terms: with the mask-driven
 fusion this makes the tokenizer spend its capacity where the dynamics are. Pixels of the movable objects (the
-store's `object_mask`, where it has one) add `object_weight`: they are ~1.5% of a 64x64 frame, so an unweighted
-loss can draw them blurred or drop them at almost no cost (issue 10).
+store's `object_mask`, where it has one) add `object_weight`: they cover 5-364 of a 64x64 frame's 4096 pixels
+(docs/sim_tasks.md), so an unweighted loss can draw them blurred or drop them at almost no cost (issue 10).
 """
 from __future__ import annotations
 
