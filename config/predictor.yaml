@@ -9,7 +9,9 @@
     color_type: image                 # image (sensor_msgs/Image) | compressed (sensor_msgs/CompressedImage)
     depth_topic: /camera/camera/aligned_depth_to_color/image_raw  # depth aligned to colour
     depth_type: image                 # image (16UC1 mm or 32FC1 m) | compressed (compressedDepth)
-    camera_qos: sensor_data           # colour / depth / camera_info subscriptions: sensor_data (best effort,
+    camera_qos: auto                  # colour / depth / camera_info subscriptions: auto (reliable while every
+                                      # publisher of the topic is reliable, else best effort; the topic's
+                                      # publishers are re-checked every second) | sensor_data (best effort,
                                       # matches every publisher) | reliable (frames are not lost in
                                       # transport under load; matches reliable publishers only)
     camera_info_topic: /camera/camera/color/camera_info  # CameraInfo of the colour stream

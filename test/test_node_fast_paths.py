@@ -60,6 +60,48 @@ def test_reliable_camera_qos_warns_about_a_best_effort_camera(tiny):
     assert 'incompatible QoS' in out and '/camera/camera/color/image_raw' in out, out[-3000:]
 
 
+def test_auto_camera_qos_follows_the_publishers(tiny, monkeypatch):
+    """camera_qos auto (the default): reliable subscriptions while every camera publisher is reliable (no frame
+    lost in transport), best effort again as soon as a best-effort publisher joins (a reliable subscription
+    would get nothing from it); /diagnostics and the log say which, and frames flow throughout."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import CameraInfo, Image
+
+    domain = T.next_domain()
+    col = T.Collector(domain)
+    pred = T.spawn(T.predictor_args(*tiny, '-p', 'mask_source:=none'), domain)
+    reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    qos = lambda: col.diagnostics().get('camera QoS', '')  # noqa: E731
+    try:
+        assert col.wait(lambda: bool(col.diagnostics()), 60), T.stop(pred)[1][-3000:]
+        assert qos() == 'color best effort, depth best effort, camera_info best effort (auto)'
+        pubs = [col.node.create_publisher(cls, topic, reliable) for cls, topic in (
+            (Image, '/camera/camera/color/image_raw'), (Image, '/camera/camera/aligned_depth_to_color/image_raw'),
+            (CameraInfo, T.CAMERA_INFO_IN))]
+        assert col.wait(lambda: qos() == 'color reliable, depth reliable, camera_info reliable (auto)', 30), qos()
+        col.publisher(Image, '/camera/camera/color/image_raw')    # a second colour publisher, best effort
+        assert col.wait(lambda: qos().startswith('color best effort, depth reliable'), 30), qos()
+        assert pubs
+    finally:
+        code, out = T.stop(pred)
+        col.close()
+    assert code == 0 and 'Traceback' not in out, out[-3000:]
+    assert 'camera_qos auto: /camera/camera/color/image_raw has 1 publisher(s), all reliable: subscribing ' \
+        'reliable' in out, out[-3000:]
+    assert 'has 2 publisher(s), some best effort: subscribing best effort' in out, out[-3000:]
+    assert 'incompatible QoS' not in out, out[-3000:]
+
+
+def test_auto_camera_qos_publishes_the_same_values_from_a_reliable_camera(tiny, monkeypatch):
+    """With reliable camera publishers, auto switches to reliable subscriptions and the node's frames still
+    equal the in-process prediction."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    monkeypatch.setattr(T.Collector, 'publisher', lambda self, cls, topic: self.node.create_publisher(
+        cls, topic, QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)))
+    T.test_published_values_equal_an_in_process_prediction(tiny, stream=True)
+
+
 def test_bad_inputs_are_reported_decoding_on_demand(tiny, monkeypatch):
     with_params(monkeypatch, 'decode_on_demand:=true')
     T.test_bad_inputs_are_reported_and_never_crash(tiny)

@@ -13,6 +13,7 @@ import math
 import threading
 import time
 from collections import Counter
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -21,6 +22,7 @@ import torch
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseArray, PoseStamped
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -55,6 +57,18 @@ from ..serving.predictor_core import PredictorCore
 from ..serving.stats import EventWindow, Latency, RateMeter
 from ..serving.synchronizer import ApproximateSync, StreamSpec
 from .params import declare_typed
+
+RELIABLE, BEST_EFFORT = 'reliable', 'best effort'
+CAMERA_QOS_CHECK_S = 1.0     # camera_qos auto: how often the camera topics' publishers are looked up
+
+
+@dataclass
+class CameraSubscription:
+    msg_type: type
+    topic: str
+    callback: Any
+    handle: Any = None
+    reliability: str | None = None
 
 
 def _reason(exc: MessageFormatError) -> str:
@@ -100,13 +114,18 @@ class PredictorNode(Node):
         self.stop = threading.Event()
 
         sensor = qos_profile_sensor_data
-        # camera_qos reliable: large best-effort images are lost under CPU load (bench/RESULTS.md, issue 13)
-        camera = sensor if p.camera_qos == 'sensor_data' else QoSProfile(depth=5,
-                                                                          reliability=ReliabilityPolicy.RELIABLE)
         image_cls = {'image': Image, 'compressed': CompressedImage}
-        self.create_subscription(image_cls[p.color_type], p.color_topic, self.on_color, camera)
-        self.create_subscription(image_cls[p.depth_type], p.depth_topic, self.on_depth, camera)
-        self.create_subscription(CameraInfo, p.camera_info_topic, self.on_info, camera)
+        # camera_qos: large best-effort images are lost under CPU load, a reliable subscription is not served by
+        # a best-effort publisher; auto follows the publishers (bench/RESULTS.md, issue 13; docs/node.md)
+        self.camera_subs = {name: CameraSubscription(cls, topic, cb) for name, cls, topic, cb in (
+            ('color', image_cls[p.color_type], p.color_topic, self.on_color),
+            ('depth', image_cls[p.depth_type], p.depth_topic, self.on_depth),
+            ('camera_info', CameraInfo, p.camera_info_topic, self.on_info))}
+        for name in self.camera_subs:
+            self._subscribe_camera(name, RELIABLE if p.camera_qos == 'reliable' else BEST_EFFORT)
+        if p.camera_qos == 'auto':
+            self.create_timer(CAMERA_QOS_CHECK_S, self._match_camera_qos)
+            self._match_camera_qos()
         self.create_subscription(PoseStamped, p.ee_pose_topic, self.on_pose, sensor)
         self.create_subscription(JointState, p.joint_state_topic, self.on_joints, sensor)
         plan_cls = Float32MultiArray if p.plan_type == 'float32_multiarray' else PoseArray
@@ -172,6 +191,38 @@ class PredictorNode(Node):
                        else f', eager (compile failed: {dec.failed[:200]})')
         return (f'{ckpt} ({res}x{res}, {self.core.context_frames} context frames at '
                 f'{1 / self.core.dt_s:g} Hz, {decode})')
+
+    # -- camera subscriptions -------------------------------------------------------------------------------
+    def _subscribe_camera(self, name: str, reliability: str) -> None:
+        sub = self.camera_subs[name]
+        if sub.handle is not None:
+            self.destroy_subscription(sub.handle)
+        qos = (QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE) if reliability == RELIABLE
+               else qos_profile_sensor_data)
+        events = None
+        if self.p.camera_qos == 'auto':   # a best-effort publisher joining is handled by the next check, not a warning
+            def incompatible(_status, topic=sub.topic) -> None:
+                self.get_logger().info(f'camera_qos auto: a best-effort publisher joined {topic}; re-subscribing '
+                                       f'within {CAMERA_QOS_CHECK_S:g} s')
+            events = SubscriptionEventCallbacks(incompatible_qos=incompatible)
+        sub.handle = self.create_subscription(sub.msg_type, sub.topic, sub.callback, qos, event_callbacks=events)
+        sub.reliability = reliability
+
+    def _match_camera_qos(self) -> None:
+        """camera_qos auto: subscribe reliably to a topic whose publishers are all reliable (no frame lost in
+        transport), best effort as soon as one is not (it would get nothing otherwise). No publisher yet: keep
+        the current subscription."""
+        for name, sub in self.camera_subs.items():
+            pubs = self.get_publishers_info_by_topic(sub.topic)
+            if not pubs:
+                continue
+            want = (RELIABLE if all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in pubs)
+                    else BEST_EFFORT)
+            if want != sub.reliability:
+                self._subscribe_camera(name, want)
+                self.get_logger().info(f'camera_qos auto: {sub.topic} has {len(pubs)} publisher(s), '
+                                       f'{"all reliable" if want == RELIABLE else "some best effort"}: '
+                                       f'subscribing {want}')
 
     # -- input callbacks (light: decode, synchronize, remember) --------------------------------------------
     def _warn(self, key: str, text: str) -> None:
@@ -447,6 +498,8 @@ class PredictorNode(Node):
             window_s=self.p.health_window_s, failures=self.failures,
             error_after_failures=self.p.error_after_failures))
         values = dict(health.values)
+        values['camera QoS'] = ', '.join(f'{name} {sub.reliability}' for name, sub in self.camera_subs.items()) + (
+            ' (auto)' if self.p.camera_qos == 'auto' else '')
         if self.frames_published:   # imagined frames stamped later than the node clock when published
             values['frames in the future at publish'] = (
                 f'{100.0 * self.frames_ahead / self.frames_published:.1f}% of {self.frames_published}')

@@ -113,7 +113,7 @@ def as_dict(params: Any) -> dict[str, Any]:
 
 # -- the predictor ------------------------------------------------------------------------------------------
 IMAGE_TYPES = ('image', 'compressed')
-CAMERA_QOS = ('sensor_data', 'reliable')
+CAMERA_QOS = ('auto', 'sensor_data', 'reliable')
 
 
 @dataclass(frozen=True)
@@ -122,9 +122,10 @@ class PredictorParams:
     color_type: str = param('image', 'image (sensor_msgs/Image) | compressed (CompressedImage)', choices=IMAGE_TYPES)
     depth_topic: str = param(C.DEPTH_TOPIC, 'depth aligned to colour (16UC1 mm or 32FC1 m)')
     depth_type: str = param('image', 'image | compressed (compressedDepth)', choices=IMAGE_TYPES)
-    camera_qos: str = param('sensor_data', 'QoS of the colour / depth / camera_info subscriptions: sensor_data '
-                            '(best effort, matches any publisher) | reliable (no frame lost in transport; only '
-                            'matches reliable publishers)', choices=CAMERA_QOS)
+    camera_qos: str = param('auto', 'QoS of the colour / depth / camera_info subscriptions: auto (reliable while '
+                            'every publisher of the topic is, else best effort; re-checked every second) | '
+                            'sensor_data (best effort, matches any publisher) | reliable (no frame lost in '
+                            'transport; only matches reliable publishers)', choices=CAMERA_QOS)
     camera_info_topic: str = param(C.CAMERA_INFO_TOPIC, 'CameraInfo of the colour stream')
     ee_pose_topic: str = param(C.EE_POSE_TOPIC, 'end-effector pose (geometry_msgs/PoseStamped)')
     joint_state_topic: str = param(C.JOINT_STATE_TOPIC, 'JointState carrying the gripper joint')
