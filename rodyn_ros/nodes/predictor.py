@@ -4,7 +4,8 @@ imagined future image / depth / mask streams for the actions the robot is about 
 Wiring only: decoding, synchronization, history, plans, masks and the model live in `rodyn_ros.serving`.
 Callbacks never run the model: a timer or a new plan puts a request in a one-slot mailbox (a newer request
 replaces an unserved one, counted as dropped) and a worker thread serves it, re-reading the newest context and
-plan when it starts (a request may have waited a whole rollout). See docs/node.md.
+plan when it starts (a request may have waited a whole rollout); the rollout itself runs in a child process
+(inference_process, serving/inference_process.py) unless it is turned off. See docs/node.md.
 """
 from __future__ import annotations
 
