@@ -172,8 +172,8 @@ def test_published_values_equal_an_in_process_prediction_from_the_worker_thread(
 
 
 def test_inference_process_serves_restarts_after_it_dies_and_reports_start_failures(tiny):
-    """ProcessRunner: the same frames as LocalRunner for a seed (one call and streamed), a killed child is
-    reported by the call it breaks and replaced by the next call, a bad checkpoint is a start-up error, and
+    """ProcessRunner: the same frames as LocalRunner for a seed (one call and streamed), a killed or hung child
+    is reported by the call it breaks and replaced by the next call, a bad checkpoint is a start-up error, and
     close() leaves no process behind."""
     import os
     import signal
@@ -206,6 +206,11 @@ def test_inference_process_serves_restarts_after_it_dies_and_reports_start_failu
             runner.run(ctx, plan, seed=4)
         again = runner.run(ctx, plan, seed=4)          # a fresh child, the same frames
         assert runner.restarts == 1 and runner.info['pid'] != first and np.array_equal(again[0], want[0])
+        runner.rollout_timeout_s = 2.0
+        os.kill(runner.info['pid'], signal.SIGSTOP)     # hung, not dead
+        with pytest.raises(InferenceProcessError, match='sent nothing for 2 s'):
+            runner.run(ctx, plan, seed=4)
+        assert np.array_equal(runner.run(ctx, plan, seed=4)[0], want[0]) and runner.restarts == 2
         child = runner.proc
     finally:
         runner.close()

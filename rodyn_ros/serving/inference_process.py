@@ -15,7 +15,8 @@ are tens of kB at 64x64.
 
 The child ignores SIGINT (a terminal's Ctrl-C reaches the whole process group; the parent closes the child
 when it shuts down) and exits when the pipe closes, so it never outlives a parent killed outright. A child
-that dies is reported by the call it breaks and started again by the next one.
+that dies, or sends nothing for `rollout_timeout_s` (hung; it is then killed), is reported by the call it
+breaks and started again by the next one.
 """
 from __future__ import annotations
 
@@ -52,8 +53,8 @@ class ProcessRunner:
     """`LocalRunner.run` in a child process. Start-up blocks until the child has loaded the model (and compiled
     the decode step when asked); `info` then holds what the child reported ('compile_s', 'compile_failed')."""
 
-    def __init__(self, spec: RunnerSpec, start_timeout_s: float = 600.0):
-        self.spec, self.start_timeout_s = spec, start_timeout_s
+    def __init__(self, spec: RunnerSpec, start_timeout_s: float = 600.0, rollout_timeout_s: float = 120.0):
+        self.spec, self.start_timeout_s, self.rollout_timeout_s = spec, start_timeout_s, rollout_timeout_s
         self.proc = self.conn = None
         self.info: dict[str, Any] = {}
         self.restarts = 0
@@ -100,6 +101,11 @@ class ProcessRunner:
         except (BrokenPipeError, OSError) as exc:
             raise InferenceProcessError(f'the inference process is gone ({exc})') from exc
         while True:
+            if not self.conn.poll(self.rollout_timeout_s):   # hung, not dead: replace it rather than wait forever
+                self.proc.kill()
+                self.proc.join(5.0)
+                raise InferenceProcessError(f'the inference process sent nothing for {self.rollout_timeout_s:g} s '
+                                            '(killed; the next request starts a new one)')
             msg = self._recv()
             if msg[0] == 'step':
                 on_step(*msg[1:])
@@ -143,8 +149,13 @@ def _child_main(conn, spec: dict[str, Any]) -> None:
         try:
             send_step = (lambda *step: conn.send(('step', *step))) if stream else None
             conn.send(('done', *runner.run(ctx, plan, seed, send_step)))
+        except (BrokenPipeError, EOFError, OSError):
+            return               # the parent closed the pipe mid-rollout (shutting down)
         except Exception as exc:  # noqa: BLE001 - a failed rollout is the parent's to count and log
-            conn.send(('error', f'{type(exc).__name__}: {exc}'))
+            try:
+                conn.send(('error', f'{type(exc).__name__}: {exc}'))
+            except OSError:
+                return
 
 
 def _build(spec: RunnerSpec):
