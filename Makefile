@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat setup.py | sha1sum | cut -c1-12)
 DEMO_OUT ?= out/demo
 
-.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation clean
+.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation many-task clean
 
 # Offscreen OpenGL for MuJoCo (rodyn sim): EGL on Mesa, OSMesa as the alternative backend.
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
@@ -58,7 +58,7 @@ bench: setup
 	$(PY) bench/rollout.py --checkpoint models/default/world_model
 	$(PY) bench/node_soak.py --seconds 180
 
-# The recipe of models/default (CPU, about an hour on 2 cores; every step resumes where it stopped).
+# The recipe of models/default (CPU, about two hours on 2 cores; every step resumes where it stopped).
 R := $(VENV)/bin/rodyn
 DATA := out/data/sim.zarr
 default-checkpoint: setup
@@ -72,10 +72,13 @@ default-checkpoint: setup
 	# then 400 fine-tuning steps that add the parallel-decoding query stream (docs/model.md "Parallel decoding")
 	$(R) train-ar --data $(DATA) --tokenizer out/runs/tok_rd/tokenizer --init out/runs/ar_full/world_model \
 	  --out out/runs/ar_par --steps 400 --set model.parallel_decoding=true --set train.lr=4.0e-4
-	$(R) export out/runs/ar_par/world_model models/default/world_model --half
+	# then the many-task fine-tune (46 tasks, object-weighted tokenizer loss) from those fp32 run folders: the
+	# shipped default since session 6 (docs/model.md "Many tasks")
+	$(MAKE) many-task MT=out/runs/many_task MT_TOK_INIT=out/runs/tok_rd/tokenizer MT_AR_INIT=out/runs/ar_par/world_model
+	$(R) export out/runs/many_task/ar/world_model models/default/world_model --half
 	$(R) export out/runs/mask/mask_net models/default/mask_net
 	$(R) evaluate --checkpoint models/default/world_model --data $(DATA) --split val --samples 4 \
-	  --max-windows 40 --passes 2 --passes 4 --out out/eval_default
+	  --max-windows 40 --passes 1 --out out/eval_default
 
 # The paper's ablation rows on the default data at one reduced, identical budget per row (ABL_TOK_STEPS tokenizer
 # steps, ABL_AR_STEPS world-model steps; "+ mask-guided AR" is the full recipe here: the perceptual loss that
@@ -98,6 +101,29 @@ ablation: setup
 	$(R) evaluate --checkpoint $(ABL)/ar_full/world_model --ablation "2D baseline=$(ABL)/ar_2d/world_model" \
 	  --ablation "naive concat=$(ABL)/ar_naive/world_model" --ablation "+ RD tokenizer=$(ABL)/ar_rd/world_model" \
 	  --data $(DATA) --split val --samples 4 --max-windows 40 --no-rewards --out $(ABL)/eval
+
+# Many tasks (issue 10 item 5): fine-tune a world model on the 46 training tasks (family:train), evaluate on
+# the held-out family (family:heldout, never trained on) and on the default data's validation layouts. Starts
+# from MT_INIT (the shipped default; the measured run in docs/model.md started from the fp32 run folders of
+# make default-checkpoint: MT_TOK_INIT=out/runs/tok_rd/tokenizer MT_AR_INIT=out/runs/ar_par/world_model).
+# A few CPU hours on 2 cores; every step resumes.
+MT := out/many_task
+MT_TOK_INIT ?= models/default/world_model
+MT_AR_INIT ?= models/default/world_model
+many-task: setup
+	$(R) sim --episodes 50 --val-episodes 5 --seed 1 --out $(DATA)
+	$(R) sim --tasks family:train --episodes 6 --val-episodes 1 --seed 11 --out out/data/train46.zarr
+	$(R) sim --tasks family:heldout --episodes 0 --val-episodes 10 --seed 7 --out out/data/heldout.zarr
+	$(R) train-tokenizer --data out/data/train46.zarr --init $(MT_TOK_INIT) --out $(MT)/tok --steps 600 \
+	  --batch-size 8 --set train.future_frames=8 --set train.lr=2.0e-4 --set train.warmup_steps=50 \
+	  --set train.val_every=200 --set train.ckpt_every=100 --set loss.object_weight=10
+	$(R) train-ar --data out/data/train46.zarr --tokenizer $(MT)/tok/tokenizer --init $(MT_AR_INIT) --out $(MT)/ar \
+	  --steps 600 --set train.lr=4.0e-4 --set train.ckpt_every=100 --set train.val_every=200
+	$(R) export $(MT)/ar/world_model $(MT)/world_model --half
+	$(R) evaluate --checkpoint $(MT)/world_model --data out/data/heldout.zarr --split all --samples 4 \
+	  --max-windows 40 --no-rewards --out $(MT)/eval_heldout
+	$(R) evaluate --checkpoint $(MT)/world_model --data $(DATA) --split val --samples 4 --max-windows 40 \
+	  --no-rewards --out $(MT)/eval_val
 
 # Regenerates the small sample data shipped in samples/ (see samples/README.md).
 samples: setup
