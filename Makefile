@@ -104,9 +104,10 @@ ablation: setup
 
 # Many tasks (issue 10 item 5): fine-tune a world model on the 46 training tasks (family:train), evaluate on
 # the held-out family (family:heldout, never trained on) and on the default data's validation layouts. Starts
-# from MT_INIT (the shipped default; the measured run in docs/model.md started from the fp32 run folders of
-# make default-checkpoint: MT_TOK_INIT=out/runs/tok_rd/tokenizer MT_AR_INIT=out/runs/ar_par/world_model).
-# A few CPU hours on 2 cores; every step resumes.
+# from MT_TOK_INIT / MT_AR_INIT: by default the shipped model (itself this recipe's output since session 6, so
+# this fine-tunes it further); make default-checkpoint passes its 4-task fp32 run folders instead
+# (MT_TOK_INIT=out/runs/tok_rd/tokenizer MT_AR_INIT=out/runs/ar_par/world_model), as the measured run did.
+# About an hour on 2 cores; every step resumes.
 MT := out/many_task
 MT_TOK_INIT ?= models/default/world_model
 MT_AR_INIT ?= models/default/world_model
