@@ -4,9 +4,11 @@ from __future__ import annotations
 import ast
 import os
 import re
+import signal
 import subprocess
 import sys
 import sysconfig
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -53,6 +55,30 @@ def test_colcon_style_install_layout(tmp_path):
     assert module.startswith(str(prefix)) and config == str(prefix / 'share/rodyn_ros/config/bag2dataset.yaml')
     assert model == str(prefix / 'share/rodyn_ros/models/default/world_model')
     assert sample == str(bag) and launch == str(prefix / 'share/rodyn_ros/launch/predictor.launch.py')
+    # `ros2 run rodyn_ros predictor` starts the installed executable, whose inference process (spawned: it
+    # re-runs that script as its main module) must start from the installed copy too, then stop on Ctrl-C
+    from test_nodes import next_domain
+    from tiny_models import write_tiny_checkpoints
+
+    wm, mask = write_tiny_checkpoints(tmp_path)
+    node_env = {**env, 'ROS_DOMAIN_ID': next_domain(), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+                'PYTHONUNBUFFERED': '1'}
+    pred = subprocess.Popen([str(prefix / 'lib/rodyn_ros/predictor'), '--ros-args', '-p', f'checkpoint:={wm}', '-p',
+                             f'mask_checkpoint:={mask}'], env=node_env, cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    lines = []
+    try:
+        for line in pred.stdout:                  # until the ready line (or the process ends)
+            lines.append(line)
+            if 'ready:' in line:
+                break
+    finally:
+        time.sleep(1.0)        # into rclpy.spin: a SIGINT inside its executor's constructor makes rclpy print noise
+        pred.send_signal(signal.SIGINT)
+        rest, _ = pred.communicate(timeout=60)
+    out = ''.join(lines) + rest
+    assert pred.returncode == 0 and 'Traceback' not in out, out[-3000:]
+    assert re.search(r'ready: .* in inference process \d+', out), out[-3000:]
 
 
 def _setup_lists() -> dict[str, list[str]]:
