@@ -68,9 +68,7 @@ class PredictorCore:
     def __init__(self, model: WorldModel, masks: MaskSource, horizon: int, samples: int = 1,
                  temperature: float = 1.0, top_k: int | None = 100, seed: int = 0, frame_dt_s: float | None = None,
                  passes: int | None = None, runner=None):
-        self.model, self.masks = model, masks
-        self.horizon, self.samples, self.temperature, self.top_k = horizon, samples, temperature, top_k
-        self.seed = seed
+        self.model, self.masks, self.horizon, self.seed = model, masks, horizon, seed
         self.passes = passes or None     # parallel decoding passes per frame; None = token by token
         self.runner = runner if runner is not None else LocalRunner(model, samples, temperature, top_k, self.passes)
         if frame_dt_s is None:

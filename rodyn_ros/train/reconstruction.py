@@ -69,15 +69,18 @@ def _frames(x: dict[str, torch.Tensor], sl: slice) -> dict[str, torch.Tensor]:
     return {m: v[:, sl].flatten(0, 1) for m, v in x.items()}
 
 
+def _present_mask(batch: dict[str, torch.Tensor], key: str) -> torch.Tensor:
+    """(B, T, 1, H, W) float mask `key`, zero in frames whose `<key>_valid` flag is off."""
+    return (batch[key].float() * batch[f'{key}_valid'].float()[:, :, None, None]).unsqueeze(2)
+
+
 def compute_loss(model: Tokenizer, out: dict, inputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
                  cfg: TokenizerRunConfig, perceptual=None, disc=None, adversarial_on: bool = False
                  ) -> tuple[torch.Tensor, dict[str, float]]:
     t0 = cfg.train.context_frames
     lc = cfg.loss
-    robot = (batch['robot_mask'].float() * batch['robot_mask_valid'].float()[:, :, None, None]).unsqueeze(2)
-    objects = None
-    if lc.object_weight and 'object_mask' in batch:
-        objects = (batch['object_mask'].float() * batch['object_mask_valid'].float()[:, :, None, None]).unsqueeze(2)
+    robot = _present_mask(batch, 'robot_mask')
+    objects = _present_mask(batch, 'object_mask') if lc.object_weight and 'object_mask' in batch else None
     total = inputs['rgb'].new_zeros(())
     logs: dict[str, float] = {}
     for part, sl in (('context', slice(0, t0)), ('dynamics', slice(t0, None))):
