@@ -10,6 +10,8 @@
     loop: false                       # play the source again and again until stopped
     restamp: true                     # shift header stamps to now (false: recorded stamps, stale for the predictor)
     start_delay_s: 1.0                # wait this long for subscribers before the first message
+    wait_for_subscribers: 0           # then wait until every image topic and the plan topic have this many matched
+                                      # subscriptions (0: do not wait); no message is lost to late discovery
     topics: ''                        # bag topics to play, comma or space separated ('' = all)
     plan_topic: /rodyn/action_plan    # std_msgs/Float32MultiArray [H, 8] plans from the recorded future poses
     plan_horizon: 8                   # actions per plan (0: publish no plan)

@@ -263,17 +263,25 @@ def test_player_publishes_a_dataset_episode_with_plans():
     from sensor_msgs.msg import Image
     from std_msgs.msg import Float32MultiArray
 
+    from rodyn_ros.data.clip_store import ClipStore
+
     domain = next_domain()
     col = Collector(domain)
     got = defaultdict(list)
-    col.node.create_subscription(Image, '/camera/camera/color/image_raw', lambda m: got['img'].append(m), 10)
-    col.node.create_subscription(Float32MultiArray, '/rodyn/action_plan', lambda m: got['plan'].append(m), 10)
+    col.node.create_subscription(Image, '/camera/camera/color/image_raw', lambda m: got['img'].append(m), 1000)
+    col.node.create_subscription(Image, '/camera/camera/aligned_depth_to_color/image_raw',
+                                 lambda m: got['depth'].append(m), 1000)
+    col.node.create_subscription(Float32MultiArray, '/rodyn/action_plan', lambda m: got['plan'].append(m), 1000)
+    # wait_for_subscribers: playback starts once this collector is matched, however slow discovery is (CI)
     player = spawn(['rodyn_ros.nodes.player', str(SAMPLE_DATASET), '--episode', '0', '--rate', '4',
-                    '--start-delay', '1.5'], domain)
+                    '--start-delay', '0.2', '--ros-args', '-p', 'wait_for_subscribers:=1'], domain)
     try:
         code, out = stop_after(player, 60)
         assert code == 0, out
         assert col.wait(lambda: len(got['img']) > 5 and len(got['plan']) > 5, 5)
+        n = len(ClipStore(SAMPLE_DATASET).episode(0)['rgb'])
+        assert col.wait(lambda: len(got['img']) == len(got['depth']) == len(got['plan']) == n, 5), \
+            (n, len(got['img']), len(got['depth']), len(got['plan']))   # reliable + matched: none lost
         plan = got['plan'][0]
         assert [d.size for d in plan.layout.dim] == [8, 8]
         assert (got['img'][0].width, got['img'][0].encoding) == (64, 'rgb8')

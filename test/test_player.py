@@ -81,3 +81,29 @@ def test_player_exits_2_without_traceback_on_paths_that_are_not_bags(tmp_path):
         assert f'player: cannot play {path}' in out, (path.name, out[-3000:])
     code, out = play(tmp_path / 'missing')
     assert code == 2 and 'does not exist' in out
+
+
+def test_player_waits_for_subscribers_before_the_first_message(tmp_path):
+    """wait_for_subscribers:=1 and nobody listening: nothing is played (no 'done'), the wait is logged with the
+    topic it waits on, and Ctrl-C still ends it with status 0."""
+    import signal
+    import time
+
+    bag = write_bag(tmp_path / 'ok')
+    _domain[0] += 1
+    env = {**os.environ, 'ROS_DOMAIN_ID': str(_domain[0]), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+           'PYTHONPATH': str(REPO), 'PYTHONUNBUFFERED': '1'}
+    proc = subprocess.Popen([sys.executable, '-m', 'rodyn_ros.nodes.player', str(bag), '--ros-args', '-p',
+                             'start_delay_s:=0.0', '-p', 'rate:=20.0', '-p', 'wait_for_subscribers:=1'], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        time.sleep(9)
+        assert proc.poll() is None, proc.communicate()[0]
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, out
+    assert 'waiting for 1 subscriber(s) on /rodyn/action_plan' in out and 'done:' not in out, out

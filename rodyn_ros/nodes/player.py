@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import rclpy
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -139,6 +140,7 @@ class Player(Node):
                     self.play_bag(self.source)
                 if not self.p.loop or not rclpy.ok():
                     break
+            self._flush()
             if self.context.ok():   # after Ctrl-C the context is shut down: rosout would fail
                 self.get_logger().info(f'done: {self.published} messages published')
         except Exception as exc:  # noqa: BLE001 - reported by main, which then exits non-zero
@@ -147,6 +149,14 @@ class Player(Node):
         finally:
             if not self.finished.done():
                 self.finished.set_result(self.published)
+
+    def _flush(self, timeout_s: float = 2.0) -> None:
+        """Before exiting: wait (bounded) until every reliable subscriber acknowledged the last messages, so the
+        tail of a recording is not lost when the process ends right after publishing it."""
+        for pub in [*self.pubs.values(), self.plan_pub]:
+            if self.stopped.is_set() or not self.context.ok():
+                return
+            pub.wait_for_all_acked(Duration(seconds=timeout_s))
 
     def stop(self) -> None:
         self.stopped.set()
@@ -165,6 +175,24 @@ class Player(Node):
             time.sleep(min(dt, 0.05))
         return False
 
+    def wait_for_subscribers(self, topics: list[str], plans: bool) -> bool:
+        """After start_delay_s: wait until each of `topics` (and the plan topic, when `plans`) has
+        `wait_for_subscribers` matched subscriptions, so a late-discovered subscriber loses no message. False when
+        stopped first."""
+        self.stopped.wait(self.p.start_delay_s)
+        need = self.p.wait_for_subscribers
+        pubs = [self.pubs[t] for t in topics] + ([self.plan_pub] if plans else [])
+        next_log = time.monotonic() + 5.0
+        while need and not self.stopped.is_set() and rclpy.ok():
+            missing = [p.topic_name for p in pubs if p.get_subscription_count() < need]
+            if not missing:
+                break
+            if time.monotonic() >= next_log:
+                self.get_logger().info(f'waiting for {need} subscriber(s) on {", ".join(missing)}')
+                next_log += 5.0
+            self.stopped.wait(0.05)
+        return not self.stopped.is_set()
+
     def play_bag(self, path: Path) -> None:
         a = self.p
         with BagSource(path) as src:
@@ -177,7 +205,10 @@ class Player(Node):
             topics = [t for t in src.topics if not wanted or t in wanted]
             for t in topics:
                 self.publisher(t, src.topics[t])
-            self.stopped.wait(a.start_delay_s)   # let subscribers discover us
+            images = [t for t in topics if src.topics[t] in ('sensor_msgs/msg/Image',
+                                                              'sensor_msgs/msg/CompressedImage')]
+            if not self.wait_for_subscribers(images, track is not None):   # let subscribers discover us
+                return
             first_recv, wall0 = None, time.monotonic()
             shift = 0
             next_plan = None
@@ -217,7 +248,8 @@ class Player(Node):
             ('info', a.camera_info_topic, 'sensor_msgs/msg/CameraInfo'),
             ('pose', a.ee_pose_topic, 'geometry_msgs/msg/PoseStamped'),
             ('joints', a.joint_state_topic, 'sensor_msgs/msg/JointState'))}
-        self.stopped.wait(a.start_delay_s)
+        if not self.wait_for_subscribers([a.color_topic, a.depth_topic], a.plan_horizon > 0):
+            return
         wall0, base = time.monotonic(), time.time_ns()
         w, h = store.resolution
         for t in range(len(ep['rgb'])):

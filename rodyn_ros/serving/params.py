@@ -209,6 +209,8 @@ class PlayerParams:
     loop: bool = param(False, 'play the source again and again until stopped')
     restamp: bool = param(True, 'shift header stamps to now (false: recorded stamps, stale for the predictor)')
     start_delay_s: float = param(1.0, 'seconds to wait for subscribers before the first message', range=(0.0, 60.0))
+    wait_for_subscribers: int = param(0, 'then wait until every image topic and the plan topic have this many '
+                                         'matched subscriptions (0: do not wait)', range=(0, 1000))
     topics: str = param('', "bag topics to play, comma or space separated ('' = all)")
     plan_topic: str = param(C.ACTION_PLAN_TOPIC, 'where the plans go (std_msgs/Float32MultiArray [H, 8])')
     plan_horizon: int = param(8, 'actions per plan (0: publish no plan)', range=(0, 1000))
