@@ -491,3 +491,34 @@ def test_absurd_values_and_future_stamps_are_rejected_counted_and_shown(tiny):
     late = time.time_ns() + 10**9
     infos = [json.loads(m.data) for m in col.msgs['/rodyn/rollout_info']]
     assert infos and all(max(i['stamps_ns']) < late for i in infos)
+
+
+def test_ctrl_c_in_the_middle_of_a_streamed_rollout_is_a_clean_exit(tiny):
+    """SIGINT the moment the first imagined frame of a rollout arrives, i.e. while the worker is still streaming
+    the rest: rclpy shuts the context down at once, so the publishes that follow fail. That is shutdown, not a
+    failed rollout: exit 0, no 'rollout failed', no traceback, nothing logged to a closed rosout. The window is
+    narrow (between a context check and a publish): before the fix about 1 attempt in 6 failed here (CI stop 21
+    saw it in another test), hence two attempts."""
+    from sensor_msgs.msg import Image
+
+    for attempt in range(2):
+        domain = next_domain()
+        col = Collector(domain)
+        pred = spawn(predictor_args(*tiny, '-p', 'horizon:=8', '-p', 'mask_source:=none'), domain)
+        sent = threading.Event()
+
+        def interrupt(_msg, pred=pred, sent=sent):
+            if not sent.is_set():
+                sent.set()
+                pred.send_signal(signal.SIGINT)
+        col.node.create_subscription(Image, '/rodyn/future_depth', interrupt, 10)
+        player = spawn(['rodyn_ros.nodes.player', str(SAMPLE_BAG), '--ros-args', '-p', 'loop:=true'], domain)
+        try:
+            assert col.wait(sent.is_set, 90), stop(pred)[1][-3000:]
+            code, out = stop_after(pred, 30)   # the one SIGINT must be enough
+        finally:
+            stop(player)
+            col.close()
+        assert code == 0, out[-3000:]
+        for bad in ('rollout failed', 'Traceback', 'context is invalid'):
+            assert bad not in out, (attempt, out[-3000:])

@@ -415,14 +415,25 @@ class PredictorNode(Node):
             try:
                 pred = self.core.predict(req.context, req.plan, on_step=on_step)
             except Exception as exc:  # noqa: BLE001 - a failed rollout must not kill the node
+                if self._shutting_down():   # Ctrl-C mid-rollout: publishing on a closed context fails; no error
+                    break
                 self.dropped['inference error'] += 1
                 self.failures.fail(exc)
                 self.get_logger().error(f'rollout failed: {exc!r}', throttle_duration_sec=self.p.log_throttle_s)
                 continue
             self.failures.ok()
             self.latency.add(pred.latency_s)
-            if rclpy.ok():
+            try:
                 self._publish(pred, req, (started - req.context[-1].stamp) / 1e9)
+            except Exception as exc:  # noqa: BLE001 - the worker must outlive one bad publish
+                if self._shutting_down():
+                    break
+                self.get_logger().error(f'publishing rollout failed: {exc!r}',
+                                        throttle_duration_sec=self.p.log_throttle_s)
+
+    def _shutting_down(self) -> bool:
+        """Ctrl-C shuts the context down at once (rclpy's signal handler), while this worker may be publishing."""
+        return self.stop.is_set() or not self.context.ok()
 
     def _refreshed(self, req: Request) -> Request:
         """The request rebuilt from the newest history and plan at the moment the worker starts it: frames that
@@ -461,7 +472,7 @@ class PredictorNode(Node):
         small = self._small_intrinsics(req)
 
         def publish(step) -> None:
-            if not rclpy.ok():
+            if self._shutting_down():
                 return
             now = self._now_ns()
             for s in range(step.rgb.shape[0]):
@@ -533,7 +544,10 @@ def main(args: list[str] | None = None) -> int:
         return 2
     finally:
         if node is not None:
-            node.shutdown()
+            try:
+                node.shutdown()
+            except KeyboardInterrupt:   # a second Ctrl-C while the worker finishes: stop waiting, still close
+                node.core.close()
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
