@@ -137,7 +137,7 @@ def test_farthest_point_sampling():
     t = time.perf_counter()
     for _ in range(5):
         farthest_point_sample(pts, 512, 0)
-    assert (time.perf_counter() - t) / 5 < 0.05     # ~5 ms here; loose for a loaded machine
+    assert (time.perf_counter() - t) / 5 < 0.5      # ~5 ms here: only catches a per-point Python loop
 
 
 def test_store_without_camera_pose_needs_one(tmp_path):

@@ -201,16 +201,22 @@ def test_inference_process_serves_restarts_after_it_dies_and_reports_start_failu
         assert [j for j, _ in steps] == [0, 1, 2]
         assert np.array_equal(streamed[0], want[0]) and np.array_equal(steps[1][1][0], want[0][:, 1])
         first = runner.info['pid']
-        os.kill(first, signal.SIGKILL)
+        send = runner.conn.send
+        runner.conn.send = lambda m: (send(m), os.kill(first, signal.SIGKILL))   # dies during the rollout
         with pytest.raises(InferenceProcessError, match='exited'):
             runner.run(ctx, plan, seed=4)
         again = runner.run(ctx, plan, seed=4)          # a fresh child, the same frames
         assert runner.restarts == 1 and runner.info['pid'] != first and np.array_equal(again[0], want[0])
+        second = runner.info['pid']
+        os.kill(second, signal.SIGKILL)                 # dies between rollouts: the next one is served by a new one
+        runner.proc.join(10.0)
+        assert np.array_equal(runner.run(ctx, plan, seed=4)[0], want[0]) and runner.restarts == 2
         runner.rollout_timeout_s = 2.0
         os.kill(runner.info['pid'], signal.SIGSTOP)     # hung, not dead
         with pytest.raises(InferenceProcessError, match='sent nothing for 2 s'):
             runner.run(ctx, plan, seed=4)
-        assert np.array_equal(runner.run(ctx, plan, seed=4)[0], want[0]) and runner.restarts == 2
+        runner.rollout_timeout_s = 120.0                # a cold child on a loaded machine may take more than 2 s
+        assert np.array_equal(runner.run(ctx, plan, seed=4)[0], want[0]) and runner.restarts == 3
         child = runner.proc
     finally:
         runner.close()

@@ -153,7 +153,8 @@ def test_player_to_predictor_to_subscriber(tiny):
                                    [src.k[0] * s, src.k[4] * s, (src.k[2] - 40 + 0.5) * s - 0.5,
                                     (src.k[5] + 0.5) * s - 0.5], rtol=1e-9)
         infos_at = [stamp(m) for m in col.msgs['/rodyn/camera_info']]
-        assert all(t in infos_at for t in first['stamps_ns'])   # one per step, stamped like the frames
+        # one per step, stamped like the frames (a rollout made before the first camera_info arrived has none)
+        assert any(all(t in infos_at for t in i['stamps_ns']) for i in infos)
         diag = col.diagnostics()
         assert int(diag['rollouts published']) >= 2 and diag['inference latency p50 (s)'] != 'n/a'
         assert diag['camera_info'] == 'ok' and float(diag['rate color (Hz)']) > 0
@@ -203,9 +204,14 @@ def test_bad_inputs_are_reported_and_never_crash(tiny):
         for i in range(20):                                    # good frames, no camera_info
             frame(now + i * 50_000_000)
             time.sleep(0.05)
-        frame(now + 21 * 50_000_000, enc='yuv422')             # unsupported encoding
-        for i in range(22, 30):                                 # size changes mid-stream, NaN depth
-            frame(now + i * 50_000_000, size=(64, 48), nan_depth=True)
+        for k in range(3):                                      # unsupported encoding (best effort: not once)
+            frame(now + 21 * 50_000_000 + k * 15_000_000, enc='yuv422')
+            time.sleep(0.05)
+        # size changes mid-stream, NaN depth: until counted (decode_on_demand counts it only when a request
+        # uses such a frame), stamped now so they stay fresh however slow this loop runs
+        end = time.time() + 20
+        while time.time() < end and 'bad input: depth: all invalid' not in col.diagnostics():
+            frame(time.time_ns(), size=(64, 48), nan_depth=True)
             time.sleep(0.05)
         for i in range(5):                                      # clock jumps back 10 s
             frame(now - 10 * 10**9 + i * 50_000_000, size=(64, 48))
@@ -332,7 +338,8 @@ def test_published_values_equal_an_in_process_prediction(tiny, stream):
 
     try:
         t0 = time.time_ns()
-        for i in range(600):                       # from before the predictor is up until a rollout is complete
+        for i in range(2400):                      # from before the predictor is up until a rollout is complete
+                                                   # (up to 120 s: two cold starts of torch on a loaded machine)
             h = make_header(Header, Time, t0 + i * 50_000_000, 'camera_color_optical_frame')
             pubs['color'].publish(numpy_to_image(rgb, 'rgb8', Image, h))
             pubs['depth'].publish(numpy_to_image(np.full((64, 64), 900, np.uint16), '16UC1', Image, h))
@@ -482,6 +489,7 @@ def test_absurd_values_and_future_stamps_are_rejected_counted_and_shown(tiny):
         diag = col.diagnostics()
         assert ok, (json.dumps(diag), stop(pred)[1][-3000:])
         assert diag['rollouts failed'] == '0' and diag['last rollout error'] == 'none'
+        assert diag['inference process'].endswith(', 0 restart(s)'), diag   # inference_process: true
         assert pred.poll() is None
     finally:
         code, out = stop(pred)

@@ -124,6 +124,7 @@ class Player(Node):
         self.pubs: dict[str, object] = {}
         self.plan_pub = self.create_publisher(Float32MultiArray, self.p.plan_topic, 10)
         self.published = 0
+        self.plays = 0
         self.stopped = threading.Event()
         self.finished = Future()
         self.thread = threading.Thread(target=self._run, name='rodyn-player', daemon=True)
@@ -182,16 +183,22 @@ class Player(Node):
         self.stopped.wait(self.p.start_delay_s)
         need = self.p.wait_for_subscribers
         pubs = [self.pubs[t] for t in topics] + ([self.plan_pub] if plans else [])
-        next_log = time.monotonic() + 5.0
+        next_log = time.monotonic()
         while need and not self.stopped.is_set() and rclpy.ok():
             missing = [p.topic_name for p in pubs if p.get_subscription_count() < need]
-            if not missing:
+            if not missing:   # this side sees the match first: give the subscribers' side a moment to complete it
+                self.stopped.wait(0.5)
                 break
             if time.monotonic() >= next_log:
                 self.get_logger().info(f'waiting for {need} subscriber(s) on {", ".join(missing)}')
                 next_log += 5.0
             self.stopped.wait(0.05)
-        return not self.stopped.is_set()
+        if self.stopped.is_set() or not rclpy.ok():
+            return False
+        if not self.plays:
+            self.get_logger().info(f'playing {self.source} at {self.p.rate:g}x' + (' (loop)' if self.p.loop else ''))
+        self.plays += 1
+        return True
 
     def play_bag(self, path: Path) -> None:
         a = self.p
@@ -334,6 +341,10 @@ def main(args: list[str] | None = None) -> int:
     except (BagError, ClipStoreError) as exc:   # not a bag / not a store / unreadable: like a missing path
         print(f'player: cannot play {source}: {exc}', file=sys.stderr, flush=True)
         return 2
+    except Exception:
+        if node is not None and not rclpy.ok():   # a publish failing as Ctrl-C closed the context: shutdown
+            return 0
+        raise
     finally:
         if node is not None:
             node.stop()

@@ -49,7 +49,7 @@ from ..serving.compat import IncompatibleCheckpoint, ModelFacts
 from ..serving.diagnostics import HealthInputs, RolloutHealth, assemble
 from ..serving.gating import SUPERSEDED, TOO_OLD, Request, RequestGate, Skip, TimedPlan
 from ..serving.history import ContextHistory, Observation
-from ..serving.inference_process import InferenceProcessError
+from ..serving.inference_process import InferenceProcessError, ProcessRunner, RunnerSpec
 from ..serving.limits import InputLimits, OutOfRange, check_gripper, check_plan, check_pose, clean_depth, too_far_ahead
 from ..serving.masks import make_mask_source
 from ..serving.params import ParamError, PredictorParams, output_topics
@@ -169,7 +169,6 @@ class PredictorNode(Node):
         passes = compat.decode_passes(p, facts)
         runner = None
         if p.inference_process:   # the rollout in a child process: no interpreter lock shared with the callbacks
-            from ..serving.inference_process import ProcessRunner, RunnerSpec
             runner = ProcessRunner(RunnerSpec(ckpt, p.device, p.torch_threads, p.samples, p.temperature,
                                               p.top_k or None, passes, p.compiled_decode,
                                               p.inference_nice))
@@ -512,6 +511,9 @@ class PredictorNode(Node):
         values = dict(health.values)
         values['camera QoS'] = ', '.join(f'{name} {sub.reliability}' for name, sub in self.camera_subs.items()) + (
             ' (auto)' if self.p.camera_qos == 'auto' else '')
+        runner = self.core.runner
+        if isinstance(runner, ProcessRunner):   # a child that died is replaced by the next request: count it
+            values['inference process'] = f'pid {runner.info.get("pid")}, {runner.restarts} restart(s)'
         if self.frames_published:   # imagined frames stamped later than the node clock when published
             values['frames in the future at publish'] = (
                 f'{100.0 * self.frames_ahead / self.frames_published:.1f}% of {self.frames_published}')
@@ -540,8 +542,14 @@ def main(args: list[str] | None = None) -> int:
         pass
     except (ParamError, IncompatibleCheckpoint, FileNotFoundError, CheckpointError, ValueError,
             InferenceProcessError) as exc:
+        if node is not None and not rclpy.ok():   # raised by a callback as Ctrl-C closed the context
+            return 0
         print(f'rodyn predictor: cannot start: {exc}', flush=True)
         return 2
+    except Exception:
+        if node is not None and not rclpy.ok():   # a timer publishing as Ctrl-C closed the context: shutdown
+            return 0
+        raise
     finally:
         if node is not None:
             try:
