@@ -367,3 +367,54 @@ def test_export_half_round_trip(tmp_path):
     a, b = load_world_model(wm_path), load_world_model(tmp_path / 'half')
     for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
         assert y.dtype == x.dtype and torch.allclose(x.float(), y.float(), atol=1e-2, rtol=1e-2), k
+
+
+def test_samples_of_a_context_share_one_prefill():
+    """n samples of a context: its prefix is prefilled once and the cache rows copied; the cache then holds
+    what prefilling every sample's copy would, and the rollout is the one-context rollout repeated."""
+    from rodyn_ros.model.rollout import RolloutSession
+
+    wm = tiny_world_model(True, reward_head=True)
+    ctx, plan = sample_context()
+    session = RolloutSession(wm, ctx, n_samples=3, temperature=0)
+    tr = wm.transformer
+    full = tr.new_cache(6)
+    with torch.no_grad():
+        tr.step(session.seq[0], full)     # the repeated prefix, fed whole
+    assert session.cache.length == full.length == session.seq[0].shape[1]
+    for a, b in zip(session.cache.k + session.cache.v, full.k + full.v):
+        torch.testing.assert_close(a[:, :, :full.length], b[:, :, :full.length], atol=1e-5, rtol=1e-5)
+    greedy = session.step(plan)
+    for s in range(3):                     # temperature 0: every sample equals the 1-sample rollout
+        one = wm.rollout(ctx, plan, n_samples=1, temperature=0)
+        assert torch.equal(greedy.tokens[:, s], one.tokens[:, 0])
+
+
+def test_few_out_conv_matches_conv2d_and_trains_as_conv2d():
+    """FewOutConv2d (the decoder's pixel heads): without autograd on CPU its GEMM + shifted adds equal
+    nn.Conv2d up to rounding; with autograd it is nn.Conv2d (same output, gradients), and other shapes fall back."""
+    from torch import nn
+
+    from rodyn_ros.model.layers import FewOutConv2d
+
+    torch.manual_seed(0)
+    for b, cin, cout, h, w in ((1, 32, 1, 64, 64), (4, 32, 3, 64, 48), (2, 16, 2, 9, 7), (3, 5, 4, 1, 1)):
+        fast = FewOutConv2d(cin, cout, 3, padding=1)
+        ref = nn.Conv2d(cin, cout, 3, padding=1)
+        ref.load_state_dict(fast.state_dict())
+        x = torch.randn(b, cin, h, w)
+        with torch.no_grad():
+            torch.testing.assert_close(fast(x), ref(x), atol=1e-5, rtol=1e-5)
+    xg = torch.randn(2, 8, 16, 16, requires_grad=True)
+    fast = FewOutConv2d(8, 1, 3, padding=1)
+    ref = nn.Conv2d(8, 1, 3, padding=1)
+    ref.load_state_dict(fast.state_dict())
+    assert torch.equal(fast(xg), ref(xg))                 # the autograd path is nn.Conv2d's
+    fast(xg).sum().backward()
+    assert xg.grad is not None and fast.weight.grad is not None
+    wide = FewOutConv2d(8, 8, 3, padding=1)               # more outputs than the fast path takes: nn.Conv2d
+    with torch.no_grad():
+        assert torch.equal(wide(xg), nn.Conv2d.forward(wide, xg))
+    no_bias = FewOutConv2d(8, 2, 3, padding=1, bias=False)
+    with torch.no_grad():
+        torch.testing.assert_close(no_bias(xg), nn.Conv2d.forward(no_bias, xg), atol=1e-5, rtol=1e-5)

@@ -88,3 +88,30 @@ class CrossAttention(nn.Module):
 
     def forward(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         return x + self.attn(self.norm_q(x), self.norm_kv(context))
+
+
+class FewOutConv2d(nn.Conv2d):
+    """A 3x3 'same' convolution with few output channels (the decoder's pixel heads: 1-3), with an inference
+    path that is ~2-3x faster on CPU: oneDNN runs such a convolution at batch > 1 far below its arithmetic
+    cost (1.5 ms for 32 -> 1 channels at 4 x 64 x 64 here), so without autograd it is one GEMM over the input
+    channels for all 9 taps and 9 shifted adds (equal up to float rounding, ~1e-6 relative). Training, and
+    any other shape of convolution, use nn.Conv2d. Parameters and state dict are nn.Conv2d's."""
+
+    FAST_MAX_OUT = 4
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if (torch.is_grad_enabled() or x.device.type != 'cpu' or x.dim() != 4 or self.kernel_size != (3, 3)
+                or self.padding != (1, 1) or self.stride != (1, 1) or self.dilation != (1, 1) or self.groups != 1
+                or self.out_channels > self.FAST_MAX_OUT):
+            return super().forward(x)
+        n, c, h, w = x.shape
+        k = self.out_channels
+        taps = self.weight.permute(2, 3, 0, 1).reshape(9 * k, c)       # rows: (dy, dx, out channel)
+        z = F.pad(torch.matmul(taps, x.reshape(n, c, h * w)).view(n, 9, k, h, w), (1, 1, 1, 1))
+        out = z[:, 0, :, 0:h, 0:w].clone()
+        for t in range(1, 9):
+            dy, dx = divmod(t, 3)
+            out += z[:, t, :, dy:dy + h, dx:dx + w]
+        if self.bias is not None:
+            out += self.bias.view(1, k, 1, 1)
+        return out

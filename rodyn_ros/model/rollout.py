@@ -156,26 +156,32 @@ class RolloutSession:
 
     # -- context windows -------------------------------------------------------------------------------------
     def _begin_window(self, ctx: dict[str, torch.Tensor], repeat: int) -> None:
-        """Encode T0 frames, fill the cache with Z_1^c [S_1] ... Z_T0^c; the next step feeds [S_T0]."""
+        """Encode T0 frames, fill the cache with Z_1^c [S_1] ... Z_T0^c; the next step feeds [S_T0].
+        `repeat`: samples per row of ctx; they share the prefix, so it is prefilled once per row."""
         tok, tr = self.model.tokenizer, self.model.transformer
         enc, memory = tok.encode_context(tok.prepare(ctx))
         self.memory = memory.repeat_interleave(repeat, 0)
-        ctx_ids = enc.ids.repeat_interleave(repeat, 0)
-        acts = context_actions(ctx).repeat_interleave(repeat, 0)
-        masks = pooled_mask(ctx['robot_mask'], ctx['robot_mask_valid'], self.cfg.mask_size).repeat_interleave(
-            repeat, 0)
+        masks = pooled_mask(ctx['robot_mask'], ctx['robot_mask_valid'], self.cfg.mask_size)
+        acts = context_actions(ctx)
         t0 = self.cfg.context_frames
         parts = []
         for t in range(t0):
-            parts.append(tr.embed_context(ctx_ids[:, t]))
+            parts.append(tr.embed_context(enc.ids[:, t]))
             if t < t0 - 1:
                 parts.append(tr.transition(acts[:, t], masks[:, t]))
-        self.next_mask = masks[:, t0 - 1]          # m_t of the frame the next transition leaves
+        prefix = torch.cat(parts, dim=1)
+        self.next_mask = masks[:, t0 - 1].repeat_interleave(repeat, 0)   # m_t of the frame the next step leaves
         self.pending = None                        # the last dynamic token of the previous frame, not fed yet
         self.seq: list[torch.Tensor] = []          # everything fed (for the reprefill / none modes)
         self.cache = tr.new_cache(self.flat_batch) if self.cache_mode != 'none' else None
         self.window_frames = 0
-        self._feed(torch.cat(parts, dim=1))
+        if self.cache is not None and repeat > 1:
+            shared = tr.new_cache(prefix.shape[0])
+            tr.step(prefix, shared)
+            self.cache.repeat_rows_from(shared, repeat)
+            self.seq.append(prefix.repeat_interleave(repeat, 0))
+        else:
+            self._feed(prefix.repeat_interleave(repeat, 0))
 
     def _slide(self) -> None:
         """Re-encode the newest T0 imagined frames as the new context (module docstring)."""

@@ -25,7 +25,7 @@ from typing import Literal
 import torch
 from torch import nn
 
-from .layers import Block, CrossAttention, RMSNorm
+from .layers import Block, CrossAttention, FewOutConv2d, RMSNorm
 from .vq import VectorQuantizer
 
 MODALITIES = ('rgb', 'depth', 'mask')
@@ -242,14 +242,14 @@ class Decoder(nn.Module):
         self.heads = nn.ModuleDict({m: nn.Linear(cfg.width, OUT_CHANNELS[m] * p2) for m in cfg.modalities})
         r = cfg.refine_channels
         self.refine = nn.ModuleDict({m: nn.Sequential(
-            nn.Conv2d(OUT_CHANNELS[m], r, 3, padding=1), nn.SiLU(), nn.Conv2d(r, OUT_CHANNELS[m], 3, padding=1))
+            nn.Conv2d(OUT_CHANNELS[m], r, 3, padding=1), nn.SiLU(), FewOutConv2d(r, OUT_CHANNELS[m], 3, padding=1))
             for m in cfg.modalities}) if r else None
         self.blend = dynamics and cfg.reference
         if self.blend:   # per-modality gate: a coarse logit per pixel from the tokens, refined beside the reference
             self.gate_heads = nn.ModuleDict({m: nn.Linear(cfg.width, p2) for m in cfg.modalities})
             g = max(r, 16)
             self.gate_refine = nn.ModuleDict({m: nn.Sequential(
-                nn.Conv2d(1 + 2 * OUT_CHANNELS[m], g, 3, padding=1), nn.SiLU(), nn.Conv2d(g, 1, 3, padding=1))
+                nn.Conv2d(1 + 2 * OUT_CHANNELS[m], g, 3, padding=1), nn.SiLU(), FewOutConv2d(g, 1, 3, padding=1))
                 for m in cfg.modalities})
             for m in cfg.modalities:   # start by copying where nothing says otherwise
                 nn.init.zeros_(self.gate_heads[m].weight)

@@ -127,6 +127,15 @@ class KVCache:
     def reset(self) -> None:
         self.length = 0
 
+    def repeat_rows_from(self, other: KVCache, repeat: int) -> None:
+        """Fill this cache (batch B * repeat) with `other`'s (batch B), each row `repeat` times in a row (as
+        repeat_interleave): the samples of one context share its prefix, so it is computed once."""
+        n = other.length
+        for dst, src in ((self.k, other.k), (self.v, other.v)):
+            for d, s in zip(dst, src):
+                d[:, :, :n] = s[:, :, :n].repeat_interleave(repeat, 0)
+        self.length = n
+
 
 class CausalAttention(nn.Module):
     def __init__(self, cfg: TransformerConfig):
