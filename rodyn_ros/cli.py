@@ -67,7 +67,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                        "a clip store (real / imagined) into 3D Diffusion Policy's zarr layout with point clouds"),
     }
     for name, (build, _, help_text) in commands.items():
-        build(sub.add_parser(name, help=help_text, description=help_text))
+        # help strings are %-formatted by argparse (description is not): 'Wilson 95% interval' must be '95%%'
+        build(sub.add_parser(name, help=help_text.replace('%', '%%'), description=help_text))
     args = parser.parse_args(argv)
     try:
         return commands[args.command][1](args)

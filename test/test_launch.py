@@ -151,3 +151,31 @@ def test_player_without_argument_plays_and_stops_cleanly_on_ctrl_c():
     assert 'playing' in out, out
     assert proc.returncode == 0, out
     assert 'Failed to publish log message' not in out and 'context is invalid' not in out, out
+
+
+def test_every_command_line_has_a_help_page(capsys):
+    """`rodyn --help`, `rodyn COMMAND --help` for every subcommand, `predictor --help` and `player --help` print
+    usage and exit 0 (argparse %-formats help strings: a bare '%' once crashed `rodyn --help`); the predictor
+    refuses a stray argument instead of starting with it ignored."""
+    from rodyn_ros import cli
+
+    with pytest.raises(SystemExit) as done:
+        cli.main(['--help'])
+    top = capsys.readouterr().out
+    assert done.value.code == 0 and 'Wilson 95% interval' in top
+    commands = re.findall(r'^    ([a-z][a-z0-9-]+)\s', top, re.M)
+    assert {'bag2dataset', 'sim', 'train-tokenizer', 'evaluate', 'synthesize', 'mbrl'} <= set(commands), commands
+    for name in commands:
+        with pytest.raises(SystemExit) as done:
+            cli.main([name, '--help'])
+        assert done.value.code == 0 and f'rodyn {name}' in capsys.readouterr().out, name
+    env = {**os.environ, 'PYTHONPATH': str(REPO)}
+    for node in ('predictor', 'player'):
+        run = subprocess.run([sys.executable, '-m', f'rodyn_ros.nodes.{node}', '--help'], capture_output=True,
+                             text=True, env=env, timeout=120)
+        assert run.returncode == 0 and 'usage:' in run.stdout, (node, run.stdout, run.stderr)
+        if node == 'predictor':
+            assert 'inference_process (default True)' in run.stdout and 'ready:' not in run.stdout + run.stderr
+    run = subprocess.run([sys.executable, '-m', 'rodyn_ros.nodes.predictor', '--bogus'], capture_output=True,
+                         text=True, env=env, timeout=120)
+    assert run.returncode == 2 and 'unrecognized arguments: --bogus' in run.stderr, run.stderr

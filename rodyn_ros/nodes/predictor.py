@@ -9,8 +9,10 @@ plan when it starts (a request may have waited a whole rollout); the rollout its
 """
 from __future__ import annotations
 
+import argparse
 import json
 import math
+import sys
 import threading
 import time
 from collections import Counter
@@ -27,6 +29,7 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, JointState
 from std_msgs.msg import Float32MultiArray, Header, String
 
@@ -52,7 +55,7 @@ from ..serving.history import ContextHistory, Observation
 from ..serving.inference_process import InferenceProcessError, ProcessRunner, RunnerSpec
 from ..serving.limits import InputLimits, OutOfRange, check_gripper, check_plan, check_pose, clean_depth, too_far_ahead
 from ..serving.masks import make_mask_source
-from ..serving.params import ParamError, PredictorParams, output_topics
+from ..serving.params import ParamError, PredictorParams, output_topics, specs
 from ..serving.plan import plan_from_array, plan_from_pose_array
 from ..serving.predictor_core import PredictorCore
 from ..serving.stats import EventWindow, Latency, RateMeter
@@ -532,8 +535,23 @@ class PredictorNode(Node):
         self.core.close()
 
 
+def build_parser() -> argparse.ArgumentParser:
+    """The node takes no arguments of its own: settings are ROS parameters. The parser gives `--help` (the
+    parameters, their defaults and meaning) and refuses a stray argument instead of ignoring it."""
+    rows = [f'  {s.name} (default {s.default!r}): {s.description}' for s in specs(PredictorParams)]
+    return argparse.ArgumentParser(
+        prog='predictor', description=__doc__.split('\n\n')[0].replace('\n', ' '),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog='Settings are ROS parameters (defaults and comments: config/predictor.yaml; docs/node.md):\n'
+               '  ros2 run rodyn_ros predictor --ros-args -p name:=value [--params-file FILE]\n\n'
+               'parameters:\n' + '\n'.join(rows).replace('%', '%%'))
+
+
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
+    """args: the whole command line, program name first (default sys.argv), as for rclpy.init."""
+    argv = sys.argv if args is None else args
+    build_parser().parse_args(remove_ros_args(argv)[1:])   # --help / a stray argument: exits here
+    rclpy.init(args=argv)
     node = None
     try:
         node = PredictorNode()
