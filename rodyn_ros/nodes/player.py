@@ -154,10 +154,12 @@ class Player(Node):
     def _flush(self, timeout_s: float = 2.0) -> None:
         """Before exiting: wait (bounded) until every reliable subscriber acknowledged the last messages, so the
         tail of a recording is not lost when the process ends right after publishing it."""
+        deadline = time.monotonic() + timeout_s   # in all, however many topics
         for pub in [*self.pubs.values(), self.plan_pub]:
-            if self.stopped.is_set() or not self.context.ok():
+            left = deadline - time.monotonic()
+            if left <= 0 or self.stopped.is_set() or not self.context.ok():
                 return
-            pub.wait_for_all_acked(Duration(seconds=timeout_s))
+            pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
 
     def stop(self) -> None:
         self.stopped.set()
