@@ -134,15 +134,17 @@ class Player(Node):
 
     def _run(self) -> None:
         try:
+            completed = False
             while not self.stopped.is_set():
                 if self.p.episode >= 0 or self.source.suffix == '.zarr':
-                    self.play_episode(self.source, max(self.p.episode, 0))
+                    completed = self.play_episode(self.source, max(self.p.episode, 0))
                 else:
-                    self.play_bag(self.source)
-                if not self.p.loop or not rclpy.ok():
+                    completed = self.play_bag(self.source)
+                if not completed or not self.p.loop or not rclpy.ok():
                     break
-            self._flush()
-            if self.context.ok():   # after Ctrl-C the context is shut down: rosout would fail
+            # after Ctrl-C the context is (being) shut down: nothing more to flush, and rosout would fail
+            if completed and self.context.ok():
+                self._flush()
                 self.get_logger().info(f'done: {self.published} messages published')
         except Exception as exc:  # noqa: BLE001 - reported by main, which then exits non-zero
             if not self.stopped.is_set():
@@ -202,7 +204,8 @@ class Player(Node):
         self.plays += 1
         return True
 
-    def play_bag(self, path: Path) -> None:
+    def play_bag(self, path: Path) -> bool:
+        """Play a bag once; False when stopped (Ctrl-C) before its end."""
         a = self.p
         with BagSource(path) as src:
             if not src.topics:
@@ -217,7 +220,7 @@ class Player(Node):
             images = [t for t in topics if src.topics[t] in ('sensor_msgs/msg/Image',
                                                               'sensor_msgs/msg/CompressedImage')]
             if not self.wait_for_subscribers(images, track is not None):   # let subscribers discover us
-                return
+                return False
             first_recv, wall0 = None, time.monotonic()
             shift = 0
             next_plan = None
@@ -226,7 +229,7 @@ class Player(Node):
                     first_recv = raw.recv_ns
                     shift = time.time_ns() - raw.recv_ns if a.restamp else 0
                 if not self.wait(wall0 + (raw.recv_ns - first_recv) / NS / a.rate):
-                    return
+                    return False
                 data = bytes(raw.raw)
                 if a.restamp and raw.msgtype in HEADER_FIRST:
                     data = restamp(data, shift)
@@ -237,8 +240,10 @@ class Player(Node):
                     future = stamp + (np.arange(1, a.plan_horizon + 1) * a.plan_dt_s * NS).astype(np.int64)
                     self.plan_pub.publish(plan_message(track.at(future)))
                     next_plan = stamp + int(a.plan_dt_s * NS)
+        return True
 
-    def play_episode(self, store_path: Path, episode: int) -> None:
+    def play_episode(self, store_path: Path, episode: int) -> bool:
+        """Play one clip-store episode; False when stopped (Ctrl-C) before its end."""
         from builtin_interfaces.msg import Time
         from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion
         from sensor_msgs.msg import CameraInfo, Image, JointState
@@ -258,12 +263,12 @@ class Player(Node):
             ('pose', a.ee_pose_topic, 'geometry_msgs/msg/PoseStamped'),
             ('joints', a.joint_state_topic, 'sensor_msgs/msg/JointState'))}
         if not self.wait_for_subscribers([a.color_topic, a.depth_topic], a.plan_horizon > 0):
-            return
+            return False
         wall0, base = time.monotonic(), time.time_ns()
         w, h = store.resolution
         for t in range(len(ep['rgb'])):
             if not self.wait(wall0 + t * dt / a.rate):
-                return
+                return False
             stamp = base + int(t * dt * NS) if a.restamp else int(ep['timestamp'][t])
             hdr = make_header(Header, Time, stamp, 'camera_color_optical_frame')
             depth_mm = np.clip(np.nan_to_num(ep['depth'][t] * 1000.0), 0, 65535).round().astype(np.uint16)
@@ -281,6 +286,7 @@ class Player(Node):
                 future = ep['action'][t:t + a.plan_horizon]
                 self.plan_pub.publish(plan_message(future))
             self.published += 5
+        return True
 
 
 # The former flags, kept as shorthands: flag -> (parameter, value type); given flags override --ros-args -p.
