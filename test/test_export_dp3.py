@@ -114,8 +114,31 @@ def test_export_is_deterministic_and_the_crop_configurable(export, tmp_path):
     assert np.all(pc[..., :3] >= np.float32([-0.2, 0.5, 0.0])) and np.all(pc[..., :3] <= np.float32([0.2, 0.8, 0.3]))
     with pytest.raises(ClipStoreError, match='already exists'):
         export_dp3(SAMPLE_DATASET, small, progress=False)
+    export_dp3(SAMPLE_DATASET, small, split='val', n_points=32, overwrite=True, progress=False)   # replaces it
+    assert zarr.open(str(small), 'r')['data/point_cloud'].shape[1:] == (32, 6)
     assert run(build_parser().parse_args(['--data', str(SAMPLE_DATASET), '--out', str(small),
                                           '--workspace', '1', '2', '3'])) == 2
+
+
+def test_overwrite_replaces_only_an_earlier_export(tmp_path):
+    """--overwrite never deletes a folder that is not an export (a user's files, a clip store), nor the input."""
+    import shutil
+
+    victim = tmp_path / 'victim'
+    victim.mkdir()
+    (victim / 'notes.txt').write_text('precious\n')
+    with pytest.raises(ClipStoreError, match='not a DP3 store'):
+        export_dp3(SAMPLE_DATASET, victim, split='val', overwrite=True, progress=False)
+    assert (victim / 'notes.txt').read_text() == 'precious\n'
+    store = tmp_path / 'copy.zarr'
+    shutil.copytree(SAMPLE_DATASET, store)
+    with pytest.raises(ClipStoreError, match='source store'):
+        export_dp3(store, store, split='val', overwrite=True, progress=False)
+    other = tmp_path / 'other.zarr'
+    shutil.copytree(SAMPLE_DATASET, other)
+    with pytest.raises(ClipStoreError, match='not a DP3 store'):    # another clip store is not an export either
+        export_dp3(store, other, split='val', overwrite=True, progress=False)
+    assert sorted(p.name for p in other.iterdir()) == sorted(p.name for p in SAMPLE_DATASET.iterdir())
 
 
 def test_farthest_point_sampling():

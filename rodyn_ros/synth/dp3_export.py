@@ -18,6 +18,7 @@ box, farthest-point sampled to N (rodyn_ros.data.point_cloud); frame t of episod
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import shutil
@@ -89,6 +90,17 @@ def _new_array(group: zarr.Group, name: str, frame_shape: tuple, dtype: str) -> 
                        compressor=COMPRESSOR)
 
 
+def is_dp3_export(path: Path) -> bool:
+    """True for a folder `export_dp3` wrote (a zarr group whose attributes carry its format tag)."""
+    attrs = path / '.zattrs'
+    if not (path.is_dir() and (path / '.zgroup').is_file() and attrs.is_file()):
+        return False
+    try:
+        return json.loads(attrs.read_text()).get('format') == FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def export_dp3(data: str | Path, out: str | Path, n_points: int = 512, workspace: Workspace | None = None,
                origin: str = 'all', split: str = 'all', val_fraction: float = 0.1, action_key: str = 'auto',
                camera_pose: np.ndarray | None = None, seed: int = 0, overwrite: bool = False,
@@ -119,8 +131,14 @@ def export_dp3(data: str | Path, out: str | Path, n_points: int = 512, workspace
     if not chosen:
         raise ClipStoreError(f'{data}: no {origin} episode in split {split!r} to export')
     out = Path(out)
+    sources = [Path(p).resolve() for p in getattr(store, 'paths', [store.path])]
+    if out.resolve() in sources:
+        raise ClipStoreError(f'{out} is the source store: the export would replace its own input')
     if out.exists() and not overwrite:
         raise ClipStoreError(f'{out} already exists (pass --overwrite to replace it)')
+    if out.exists() and not is_dp3_export(out):   # --overwrite replaces an earlier export, nothing else
+        raise ClipStoreError(f'{out} exists and is not a DP3 store this command wrote: not replaced, even with '
+                             '--overwrite (remove it yourself or choose another --out)')
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f'.{out.name}.exporting-{os.getpid()}-{uuid.uuid4().hex[:8]}'
     w, h = store.resolution
