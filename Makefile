@@ -75,8 +75,8 @@ default-checkpoint: setup
 	# then the many-task fine-tune (46 tasks, object-weighted tokenizer loss) from those fp32 run folders: the
 	# shipped default since session 6 (docs/model.md "Many tasks")
 	$(MAKE) many-task MT=out/runs/many_task MT_TOK_INIT=out/runs/tok_rd/tokenizer MT_AR_INIT=out/runs/ar_par/world_model
-	$(R) export out/runs/many_task/ar/world_model models/default/world_model --half
-	$(R) export out/runs/mask/mask_net models/default/mask_net
+	$(R) export out/runs/many_task/ar/world_model models/default/world_model --half --force
+	$(R) export out/runs/mask/mask_net models/default/mask_net --force
 	$(R) evaluate --checkpoint models/default/world_model --data $(DATA) --split val --samples 4 \
 	  --max-windows 40 --passes 1 --out out/eval_default
 
@@ -120,7 +120,7 @@ many-task: setup
 	  --set train.val_every=200 --set train.ckpt_every=100 --set loss.object_weight=10
 	$(R) train-ar --data out/data/train46.zarr --tokenizer $(MT)/tok/tokenizer --init $(MT_AR_INIT) --out $(MT)/ar \
 	  --steps 600 --set train.lr=4.0e-4 --set train.ckpt_every=100 --set train.val_every=200
-	$(R) export $(MT)/ar/world_model $(MT)/world_model --half
+	$(R) export $(MT)/ar/world_model $(MT)/world_model --half --force
 	$(R) evaluate --checkpoint $(MT)/world_model --data out/data/heldout.zarr --split all --samples 4 \
 	  --max-windows 40 --no-rewards --out $(MT)/eval_heldout
 	$(R) evaluate --checkpoint $(MT)/world_model --data $(DATA) --split val --samples 4 --max-windows 40 \

@@ -12,7 +12,15 @@ from pathlib import Path
 from .model import checkpoint as ckpt
 
 
-def export(src: str | Path, dst: str | Path, half: bool = False) -> Path:
+def export(src: str | Path, dst: str | Path, half: bool = False, force: bool = False) -> Path:
+    """Copy checkpoint `src` to `dst` (prefixes). An existing `dst` is replaced only with `force`, never by
+    its own source."""
+    src_files, dst_files = ckpt.paths(src), ckpt.paths(dst)
+    if any(Path(a).resolve() == Path(b).resolve() for a, b in zip(src_files, dst_files)):
+        raise ckpt.CheckpointError(f'{dst} is the checkpoint being exported: choose another destination')
+    existing = [str(f) for f in dst_files if f.exists()]
+    if existing and not force:
+        raise ckpt.CheckpointError(f'{", ".join(existing)} already exist(s): pass --force to replace')
     meta, tensors = ckpt.load(src)
     keep = {k: v for k, v in tensors.items() if not k.startswith(('optim.', 'disc_optim.', 'disc.'))}
     if half:
@@ -28,11 +36,12 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('checkpoint', help='checkpoint prefix to export')
     p.add_argument('out', help='destination prefix (e.g. models/default/world_model)')
     p.add_argument('--half', action='store_true', help='store float tensors as float16')
+    p.add_argument('--force', action='store_true', help='replace an existing checkpoint at OUT')
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    path = export(args.checkpoint, args.out, args.half)
+    path = export(args.checkpoint, args.out, args.half, args.force)
     print(f'{path}: {path.stat().st_size / 1e6:.1f} MB')
     return 0
 

@@ -3,6 +3,7 @@ conditioning, overfitting, train-ar / evaluate end to end on the shipped sample.
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -367,6 +368,17 @@ def test_export_half_round_trip(tmp_path):
     a, b = load_world_model(wm_path), load_world_model(tmp_path / 'half')
     for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
         assert y.dtype == x.dtype and torch.allclose(x.float(), y.float(), atol=1e-2, rtol=1e-2), k
+    umask = os.umask(0o022)
+    try:                                    # an existing checkpoint is replaced only with force, never by itself
+        with pytest.raises(ckpt.CheckpointError, match='already exist'):
+            export(wm_path, tmp_path / 'half')
+        with pytest.raises(ckpt.CheckpointError, match='being exported'):
+            export(tmp_path / 'half', tmp_path / 'half', force=True)
+        path = export(wm_path, tmp_path / 'half', force=True)
+    finally:
+        os.umask(umask)
+    assert ckpt.read_meta(tmp_path / 'half', 'world_model')['extra']['dtype'] == 'as trained'
+    assert (path.stat().st_mode & 0o777) == 0o644          # not safetensors' 0600
 
 
 def test_samples_of_a_context_share_one_prefill():

@@ -61,6 +61,10 @@ def save(prefix: str | Path, kind: str, config: dict[str, Any], tensors: dict[st
     meta = {'format': FORMAT, 'format_version': FORMAT_VERSION, 'kind': kind, 'config': config,
             'sha256': _sha256(tmp_t), 'extra': extra or {}}
     tmp_j.write_text(json.dumps(meta, indent=2, sort_keys=True))
+    umask = os.umask(0)   # the files get the user's usual mode (safetensors writes 0600)
+    os.umask(umask)
+    for f in (tmp_t, tmp_j):
+        os.chmod(f, 0o666 & ~umask)
     os.replace(tmp_t, tpath)
     os.replace(tmp_j, jpath)
     return tpath
