@@ -75,6 +75,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (BagError, ClipStoreError, ConfigError, CheckpointError) as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2
+    except OSError as exc:   # an output path in a missing / read-only place, a file where a folder must be, ...
+        print(f'error: {exc.strerror or exc}' + (f': {exc.filename}' if exc.filename else ''), file=sys.stderr)
+        return 2
 
 
 if __name__ == '__main__':

@@ -86,10 +86,18 @@ def _coerce(hint: Any, value: Any, where: str) -> Any:
 
 def load_yaml(path: str | Path) -> dict[str, Any]:
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f'config file {path} is a directory')
     if not path.is_file():
         raise ConfigError(f'config file {path} does not exist')
-    with path.open() as f:
-        data = yaml.safe_load(f)
+    try:
+        with path.open() as f:
+            data = yaml.safe_load(f)
+    except (yaml.YAMLError, UnicodeDecodeError, OSError) as exc:
+        raise ConfigError(f'config file {path} is not readable YAML: {exc}') from exc
+    if data is not None and not isinstance(data, dict):
+        raise ConfigError(f'config file {path}: expected a mapping of settings at the top, got '
+                          f'{type(data).__name__}')
     return data or {}
 
 
@@ -99,8 +107,10 @@ def load_config(cls: type[T], path: str | Path | None = None, overrides: dict[st
     for key, value in (overrides or {}).items():
         node = data
         *parents, leaf = key.split('.')
-        for p in parents:
+        for i, p in enumerate(parents):
             node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f'{key}: {".".join(parents[:i + 1])} is a setting, not a section')
         node[leaf] = value
     return from_dict(cls, data, where=str(path) if path else cls.__name__)
 

@@ -369,3 +369,30 @@ def test_object_weight_raises_the_cost_of_errors_on_object_pixels_only():
     assert l1(on_object, weighted, objects) > 3 * l1(on_object, plain, objects)
     assert l1(elsewhere, weighted, objects) < l1(elsewhere, plain, objects)
     assert l1(on_object, weighted, None) == l1(on_object, plain, objects) == l1(on_object, plain, None)
+
+
+def test_bad_config_files_and_output_paths_are_one_line_errors(tmp_path, capsys):
+    """Malformed YAML, a YAML list, a directory as --config, `--set a.b.c` through a setting, and an output
+    path that is a file: `error: ...` and exit status 2 from `rodyn`, never a traceback."""
+    from rodyn_ros import cli
+    from rodyn_ros.config import ConfigError, load_config
+    from rodyn_ros.train.reconstruction import TokenizerRunConfig
+
+    (tmp_path / 'broken.yaml').write_text('train: [1,\n')
+    (tmp_path / 'list.yaml').write_text('- 1\n- 2\n')
+    for path, match in ((tmp_path / 'broken.yaml', 'not readable YAML'), (tmp_path / 'list.yaml', 'a mapping'),
+                        (tmp_path, 'is a directory')):
+        with pytest.raises(ConfigError, match=match):
+            load_config(TokenizerRunConfig, path)
+    (tmp_path / 'lr.yaml').write_text('train:\n  lr: 0.001\n')
+    with pytest.raises(ConfigError, match='train.lr is a setting, not a section'):
+        load_config(TokenizerRunConfig, tmp_path / 'lr.yaml', {'train.lr.x': 1})
+    with pytest.raises(ConfigError, match='train.lr: expected a number'):
+        load_config(TokenizerRunConfig, None, {'train.lr.x': 1})
+    (tmp_path / 'a_file').write_text('x\n')
+    base = ['train-tokenizer', '--data', str(SAMPLE_DATASET), '--steps', '1']
+    for extra in (['--out', str(tmp_path / 'run'), '--config', str(tmp_path / 'broken.yaml')],
+                  ['--out', str(tmp_path / 'a_file')]):
+        assert cli.main(base + extra) == 2
+        err = capsys.readouterr().err
+        assert err.startswith('error: ') and 'Traceback' not in err, err
