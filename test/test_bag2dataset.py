@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sample_paths import SAMPLE_BAG
 
 from rodyn_ros.config import load_config
 from rodyn_ros.data.bag2dataset import Bag2DatasetConfig, convert, convert_bag, main
@@ -371,3 +372,15 @@ def test_absurd_finite_values_are_rejected_and_counted(bag_factory, tmp_path):
         for stat in ('mean', 'std', 'min', 'max'):
             assert np.isfinite(store.stats[key][stat]).all(), (key, stat)
     assert 'rejected' in r.summary()
+
+
+@pytest.mark.parametrize('flags', [['--rate', '1e9'], ['--rate', 'nan'], ['--rate', 'inf'], ['--rate', '0'],
+                                   ['--resolution', '100000', '100000']])
+def test_impossible_rates_and_resolutions_are_refused_before_any_store_exists(tmp_path, capsys, flags):
+    """A frame grid at 1e9 Hz never ends (it hung), NaN passed a `<= 0` check and was stored as 'nan Hz': the
+    config refuses them, and the resolution past 4096 px, with exit 2 and no store left behind."""
+    from rodyn_ros import cli
+
+    out = tmp_path / 'never.zarr'
+    assert cli.main(['bag2dataset', str(SAMPLE_BAG), '-o', str(out), '--workers', '1', *flags]) == 2
+    assert 'must be' in capsys.readouterr().err and not out.exists()

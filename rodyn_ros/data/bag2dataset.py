@@ -68,6 +68,10 @@ ROLE_TYPES = {
 
 
 # -- configuration ---------------------------------------------------------------------------------------
+MAX_RATE_HZ = 1000.0        # above any camera's frame rate: the model's frame grid, not the sensor's
+MAX_RESOLUTION = 4096       # pixels per side of the stored frames
+
+
 @dataclass
 class TopicMap:
     color: str = C.COLOR_TOPIC
@@ -125,10 +129,11 @@ class Bag2DatasetConfig:
     lock_timeout_s: float = DEFAULT_LOCK_TIMEOUT_S   # how long to wait for another writer's commit
 
     def __post_init__(self) -> None:
-        if len(self.resolution) != 2 or min(self.resolution) < 8:
-            raise ValueError(f'resolution must be [width, height] with both >= 8, got {self.resolution}')
-        if self.rate_hz <= 0:
-            raise ValueError(f'rate_hz must be > 0, got {self.rate_hz}')
+        if len(self.resolution) != 2 or min(self.resolution) < 8 or max(self.resolution) > MAX_RESOLUTION:
+            raise ValueError(f'resolution must be [width, height] with both in 8..{MAX_RESOLUTION}, got '
+                             f'{self.resolution}')
+        if not 0 < self.rate_hz <= MAX_RATE_HZ:   # also false for NaN; a huge rate makes a grid that never ends
+            raise ValueError(f'rate_hz must be in (0, {MAX_RATE_HZ:g}] Hz, got {self.rate_hz}')
         if self.min_episode_frames < 1 or self.workers < 1 or self.chunk_frames < 1:
             raise ValueError('min_episode_frames, workers and chunk_frames must be >= 1')
         if not 0.0 < self.depth_min_valid_fraction <= 1.0:
