@@ -34,11 +34,29 @@ class Dist:
         return self.world > 1 or dist.is_initialized()
 
 
+def check_device(device: str | torch.device) -> torch.device:
+    """`device` as a torch.device ('auto': CUDA if present, else CPU); ConfigError when it is not a device
+    name or not on this machine (instead of torch's RuntimeError mid-run)."""
+    from .config import ConfigError
+
+    if device == 'auto':
+        return torch.device('cuda' if torch.cuda.is_available() else 'cpu')
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ConfigError(f'device {device!r} is not a device (cpu, cuda, cuda:N)') from exc
+    if dev.type == 'cuda' and not torch.cuda.is_available():
+        raise ConfigError(f'device {str(device)!r} requested but CUDA is not available on this machine')
+    if dev.type == 'cuda' and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ConfigError(f'device {str(device)!r}: this machine has {torch.cuda.device_count()} CUDA device(s)')
+    if dev.type not in ('cpu', 'cuda'):
+        raise ConfigError(f'device {str(device)!r}: only cpu and cuda are supported')
+    return dev
+
+
 def setup_distributed(device: str = 'auto') -> Dist:
     """Initialise DDP when launched by torchrun; pick the device (`auto`: CUDA if present)."""
-    want_cuda = torch.cuda.is_available() if device == 'auto' else device.startswith('cuda')
-    if want_cuda and not torch.cuda.is_available():
-        raise RuntimeError(f'device {device!r} requested but CUDA is not available')
+    want_cuda = check_device(device).type == 'cuda'
     if 'RANK' in os.environ and 'WORLD_SIZE' in os.environ:
         rank, world = int(os.environ['RANK']), int(os.environ['WORLD_SIZE'])
         local = int(os.environ.get('LOCAL_RANK', 0))

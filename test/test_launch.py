@@ -179,3 +179,36 @@ def test_every_command_line_has_a_help_page(capsys):
     run = subprocess.run([sys.executable, '-m', 'rodyn_ros.nodes.predictor', '--bogus'], capture_output=True,
                          text=True, env=env, timeout=120)
     assert run.returncode == 2 and 'unrecognized arguments: --bogus' in run.stderr, run.stderr
+
+
+def test_impossible_numbers_and_devices_are_refused_before_any_work(tmp_path, capsys):
+    """Numeric options are checked by argparse (exit 2, the option named); a horizon past the checkpoint's
+    max_future_frames and a device this machine does not have are one-line errors before any rollout, and
+    --out is created (or refused) before the work, not after it."""
+    from rodyn_ros import cli
+
+    wm = str(paths.model_path('default/world_model'))
+    data = str(REPO / 'samples' / 'metaworld_64.zarr')
+    ev = ['evaluate', '--checkpoint', wm, '--data', data, '--out', str(tmp_path / 'ev')]
+    for bad in (['--samples', '0'], ['--temperature', 'nan'], ['--top-k', '-5'], ['--max-windows', '0'],
+                ['--horizon', '0'], ['--horizon', 'x']):
+        with pytest.raises(SystemExit) as done:
+            cli.main(ev + bad)
+        assert done.value.code == 2 and f'argument {bad[0]}' in capsys.readouterr().err, bad
+    for cmd in (['eval-tokenizer', '--checkpoint', wm, '--data', data, '--max-batches', '0'],
+                ['eval-rewards', '--checkpoint', wm, '--data', data, '--samples', '0']):
+        with pytest.raises(SystemExit) as done:
+            cli.main(cmd)
+        assert done.value.code == 2
+    capsys.readouterr()
+    (tmp_path / 'a_file').write_text('x\n')
+    for cmd, expect in ((ev + ['--horizon', '9'], 'exceeds RoDyn max_future_frames (8)'),
+                        (['eval-rewards', '--checkpoint', wm, '--data', data, '--horizon', '99'],
+                         "exceeds the checkpoint's max_future_frames (8)"),
+                        (ev[:-1] + [str(tmp_path / 'a_file'), '--max-windows', '1'], 'File exists'),
+                        (ev + ['--device', 'tpu'], "device 'tpu' is not a device"),
+                        (['train-tokenizer', '--data', data, '--out', str(tmp_path / 'run'), '--steps', '1',
+                          '--device', 'cuda:7'], 'device')):
+        assert cli.main(cmd) == 2, cmd
+        err = capsys.readouterr().err
+        assert expect in err and 'Traceback' not in err, (cmd, err)

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..cli_types import positive_int
 from ..data.clip_dataset import ClipDataset
 from ..model.checkpoint import CheckpointError
 from ..viz import frame_tile, grid, save_png
@@ -136,10 +137,10 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--checkpoint', required=True, help='tokenizer checkpoint prefix (e.g. runs/tok/tokenizer)')
     p.add_argument('--data', required=True, help='clip store (.zarr)')
     p.add_argument('--split', default='val', choices=['train', 'val', 'all'])
-    p.add_argument('--context-frames', type=int, default=2)
-    p.add_argument('--future-frames', type=int, default=2)
-    p.add_argument('--batch-size', type=int, default=16)
-    p.add_argument('--max-batches', type=int, help='evaluate at most this many batches')
+    p.add_argument('--context-frames', type=positive_int, default=2)
+    p.add_argument('--future-frames', type=positive_int, default=2)
+    p.add_argument('--batch-size', type=positive_int, default=16)
+    p.add_argument('--max-batches', type=positive_int, help='evaluate at most this many batches')
     p.add_argument('--lpips-vgg', help='torchvision vgg16 weights (.pth / .safetensors) for LPIPS')
     p.add_argument('--lpips-lin', help="LPIPS linear-layer weights (the lpips package's weights/v0.1/vgg.pth)")
     p.add_argument('--device', default='auto')

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..cli_types import nonneg_float, nonneg_int, positive_int
 from ..data.clip_dataset import ClipDataset, DataSpec
 from ..model.checkpoint import CheckpointError
 from ..model.world_model import WorldModel
@@ -133,11 +134,11 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--checkpoint', required=True, help='world-model checkpoint prefix')
     p.add_argument('--data', required=True, help='clip store(s) with rewards')
     p.add_argument('--split', default='val', choices=['train', 'val', 'all'])
-    p.add_argument('--horizon', type=int, default=8, help='future frames per window (<= max_future_frames)')
-    p.add_argument('--max-windows', type=int)
-    p.add_argument('--samples', type=int, default=1, help='imagined rollouts per window (rewards averaged)')
-    p.add_argument('--temperature', type=float, default=1.0)
-    p.add_argument('--top-k', type=int, default=100)
+    p.add_argument('--horizon', type=positive_int, default=8, help='future frames per window (<= max_future_frames)')
+    p.add_argument('--max-windows', type=positive_int)
+    p.add_argument('--samples', type=positive_int, default=1, help='imagined rollouts per window (rewards averaged)')
+    p.add_argument('--temperature', type=nonneg_float, default=1.0)
+    p.add_argument('--top-k', type=nonneg_int, default=100)
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--no-imagined', action='store_true', help='teacher-forced reading only (no rollouts)')
     p.add_argument('--device', default='cpu')
@@ -153,13 +154,19 @@ def run(args: argparse.Namespace) -> int:
     except CheckpointError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2
+    limit = model.transformer.cfg.max_future_frames
+    if args.horizon > limit:   # would be cut to the limit without a word
+        print(f'error: --horizon {args.horizon} exceeds the checkpoint\'s max_future_frames ({limit})',
+              file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)   # before the work: a bad --out fails now
     report = evaluate_rewards(model, args.data, args.split, args.horizon, args.max_windows, not args.no_imagined,
                               args.samples, args.temperature, args.top_k, args.seed)
     table = markdown(report)
     print(table)
-    if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
+    if out is not None:
         (out / 'rewards.json').write_text(json.dumps({**report, 'checkpoint': args.checkpoint}, indent=2))
         (out / 'rewards.md').write_text(table + '\n')
     return 0

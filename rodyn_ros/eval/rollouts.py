@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..cli_types import nonneg_float, nonneg_int, positive_int
 from ..data.clip_dataset import ClipDataset
 from ..model.checkpoint import CheckpointError
 from ..viz import frame_tile, grid, save_png
@@ -313,12 +314,12 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
                         'trained with model.parallel_decoding)')
     p.add_argument('--data', required=True)
     p.add_argument('--split', default='val', choices=['train', 'val', 'all'])
-    p.add_argument('--horizon', type=int, default=8)
-    p.add_argument('--samples', type=int, default=4, help='stochastic rollouts per window (N)')
-    p.add_argument('--temperature', type=float, default=1.0)
-    p.add_argument('--top-k', type=int, default=100)
+    p.add_argument('--horizon', type=positive_int, default=8)
+    p.add_argument('--samples', type=positive_int, default=4, help='stochastic rollouts per window (N)')
+    p.add_argument('--temperature', type=nonneg_float, default=1.0)
+    p.add_argument('--top-k', type=nonneg_int, default=100)
     p.add_argument('--seed', type=int, default=0)
-    p.add_argument('--max-windows', type=int, help='evaluate at most this many windows (evenly spread)')
+    p.add_argument('--max-windows', type=positive_int, help='evaluate at most this many windows (evenly spread)')
     p.add_argument('--lpips-vgg')
     p.add_argument('--lpips-lin')
     p.add_argument('--i3d-weights', help='I3D weights (.safetensors) for FVD; without them FVD is not computed')
@@ -350,6 +351,13 @@ def run(args: argparse.Namespace) -> int:
     except (CheckpointError, ValueError) as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2
+    for name, model in models.items():
+        limit = model.transformer.cfg.max_future_frames
+        if args.horizon > limit:
+            print(f'error: --horizon {args.horizon} exceeds {name} max_future_frames ({limit})', file=sys.stderr)
+            return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)   # before the rollouts: a bad --out fails now, not after them
     i3d = None
     if args.i3d_weights:
         from .fvd import load_i3d
@@ -365,8 +373,6 @@ def run(args: argparse.Namespace) -> int:
     report = evaluate(models, args.data, args.split, args.horizon, args.samples, args.temperature, args.top_k,
                       args.seed, args.max_windows, lpips_fn=lpips_fn, progress=not args.no_progress,
                       action_following=not args.no_action_following, i3d=i3d)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     png, gif = save_visuals(report, out)
     table = markdown(report)
     payload = {k: v for k, v in report.items() if k != 'examples'}

@@ -46,7 +46,7 @@ def load_tokenizer(prefix: str | Path, device: torch.device | str = 'cpu') -> To
     _, tensors = ckpt.load(prefix, TOKENIZER)
     model = Tokenizer(cfg)
     ckpt.load_into(model, tensors, prefix='model.')
-    return model.to(device).eval()
+    return model.to(_device(device)).eval()
 
 
 # -- world model --------------------------------------------------------------------------------------------
@@ -82,9 +82,14 @@ def load_world_model(prefix: str | Path, device: torch.device | str = 'cpu') -> 
         wm = WorldModel(tok, tr)
     except ValueError as exc:
         raise ckpt.CheckpointError(f'{prefix}: {exc}') from exc
-    wm = wm.to(device).eval()
+    wm = wm.to(_device(device)).eval()
     wm.data_info = dict(data_info)   # rate_hz, resolution, action space of the training data
     return wm
+
+
+def _device(device: torch.device | str) -> torch.device:
+    from ..runtime import check_device  # a bad --device is a ConfigError, not torch's RuntimeError
+    return check_device(device)
 
 
 # -- mask net -----------------------------------------------------------------------------------------------
@@ -98,4 +103,4 @@ def load_mask_net(prefix: str | Path, device: torch.device | str = 'cpu') -> Mas
     _, tensors = ckpt.load(prefix, MASK_NET)
     net = MaskNet(cfg)
     ckpt.load_into(net, tensors, 'model.')
-    return net.to(device).eval()
+    return net.to(_device(device)).eval()
