@@ -47,6 +47,19 @@ def model_path(name: str) -> Path:
                             + ', '.join(str(p) for p in tried))
 
 
+def checkpoint_path(prefix: str | Path) -> Path:
+    """A checkpoint prefix from a config: as given when it exists there (relative to the working directory),
+    else, for 'models/<name>', the bundled one (so a config's 'models/default/world_model' works from any
+    directory and from an installed package); otherwise as given, for the loader to report."""
+    p = Path(prefix)
+    if p.with_name(p.name + '.json').is_file() or p.is_absolute() or p.parts[:1] != ('models',):
+        return p
+    try:
+        return model_path(str(Path(*p.parts[1:])))
+    except FileNotFoundError:
+        return p
+
+
 DEFAULT_BAG = 'metaworld_push_bag'
 
 

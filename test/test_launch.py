@@ -212,3 +212,27 @@ def test_impossible_numbers_and_devices_are_refused_before_any_work(tmp_path, ca
         assert cli.main(cmd) == 2, cmd
         err = capsys.readouterr().err
         assert expect in err and 'Traceback' not in err, (cmd, err)
+
+
+def test_config_checkpoints_resolve_from_any_directory_and_tasks_are_checked_first(tmp_path, monkeypatch):
+    """A config's 'models/default/world_model' (mbrl, eval-ranking) is the bundled checkpoint when the working
+    directory has none; a path that exists, or is not under models/, is kept as given. An unknown task is
+    refused before any checkpoint is read."""
+    from rodyn_ros.config import ConfigError
+    from rodyn_ros.eval.ranking import RankingConfig, evaluate_ranking
+    from rodyn_ros.paths import checkpoint_path, model_path
+    from rodyn_ros.rl.mbrl import MBRLConfig, run_mbrl
+
+    monkeypatch.chdir(tmp_path)
+    assert checkpoint_path('models/default/world_model') == model_path('default/world_model')
+    assert checkpoint_path('runs/x/world_model') == Path('runs/x/world_model')
+    mine = tmp_path / 'models' / 'default'
+    mine.mkdir(parents=True)
+    (mine / 'world_model.json').write_text('{}')
+    assert checkpoint_path('models/default/world_model') == Path('models/default/world_model')   # the user's own
+    with pytest.raises(ConfigError, match="unknown task"):
+        evaluate_ranking(RankingConfig(checkpoint='/nonexistent/world_model', tasks=['nope']), progress=False)
+    with pytest.raises(ConfigError, match="unknown task 'nope'"):
+        run_mbrl(MBRLConfig(checkpoint='/nonexistent/world_model', task='nope', out=str(tmp_path / 'mb')),
+                 progress=False)
+    assert not (tmp_path / 'mb').exists()

@@ -198,10 +198,14 @@ def evaluate_ranking(cfg: RankingConfig, model=None, progress: bool = True) -> d
     """The whole check: real episodes, imagined replays, Spearman rho per task; returns the report."""
     from ..envs.world_model_env import frame_stride
     from ..model.checkpoint_kinds import load_world_model
+    from ..paths import checkpoint_path
     from ..sim.gym_env import MetaWorldPixelEnv
-    from ..sim.scene import make_policy
+    from ..sim.scene import canonical_task, make_policy, scripted_tasks
 
-    model = model if model is not None else load_world_model(cfg.checkpoint, cfg.device)
+    unknown = [t for t in cfg.tasks if canonical_task(t) not in scripted_tasks()]
+    if unknown:   # before the model loads and any episode runs
+        raise ConfigError(f'unknown task(s) {unknown}; tasks with a scripted policy: {", ".join(scripted_tasks())}')
+    model = model if model is not None else load_world_model(checkpoint_path(cfg.checkpoint), cfg.device)
     if model.transformer.reward is None:
         raise CheckpointError(f'{cfg.checkpoint} has no reward head: imagined returns need one')
     t0 = model.context_frames

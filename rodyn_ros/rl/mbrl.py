@@ -372,13 +372,17 @@ def run_mbrl(cfg: MBRLConfig, progress: bool = True) -> dict[str, Any]:
     summary.json under cfg.out and returns the summary."""
     from ..envs.world_model_env import frame_stride
     from ..model.checkpoint_kinds import load_world_model
+    from ..paths import checkpoint_path
+    from ..sim.scene import canonical_task, scripted_tasks
 
+    if canonical_task(cfg.task) not in scripted_tasks():   # before any output, model or episode
+        raise ConfigError(f'unknown task {cfg.task!r}; tasks with a scripted policy: {", ".join(scripted_tasks())}')
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     needs_model = cfg.imagination.enabled or cfg.finetune.enabled
-    model = load_world_model(cfg.checkpoint, cfg.device) if needs_model else None
+    model = load_world_model(checkpoint_path(cfg.checkpoint), cfg.device) if needs_model else None
     if model is not None:
         stride = frame_stride(model.data_info.get('rate_hz'))
         if stride != cfg.action_repeat:
