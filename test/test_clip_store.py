@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import zarr
 from child_process import restore_sigint
+from sample_paths import SAMPLE_DATASET
 
 from rodyn_ros.data.actions import ACTION_DEFINITION, ACTION_NAMES
 from rodyn_ros.data.clip_dataset import ClipDataset, episode_splits
@@ -164,3 +165,23 @@ def test_ctrl_c_during_conversion_then_rerun_completes(bag_factory, tmp_path):
     assert final.n_episodes == 5 and final.n_frames == 5 * 60
     assert sorted(e['source'] for e in final.episodes) == sorted(str(Path(b).resolve()) for b in bags)
     assert done.stdout.count('already in the store') == partial.n_episodes
+
+
+def test_a_damaged_store_is_a_clip_store_error_naming_it(tmp_path):
+    """Garbage in every rgb chunk, or no meta/episode_ends: ClipStoreError naming the store (and the frames),
+    which `rodyn` prints as one line, instead of blosc's RuntimeError or a KeyError."""
+    import shutil
+
+    bad = tmp_path / 'bad_chunks.zarr'
+    shutil.copytree(SAMPLE_DATASET, bad)
+    for chunk in (bad / 'data' / 'rgb').iterdir():
+        if not chunk.name.startswith('.'):
+            chunk.write_bytes(b'\x00garbage' * 8)
+    ds = ClipDataset(bad, 2, 2, split='all', keys=['rgb'])
+    with pytest.raises(ClipStoreError, match=r'bad_chunks.zarr: frames 0\.\.3 cannot be read .* damaged'):
+        ds[0]
+    no_ends = tmp_path / 'no_ends.zarr'
+    shutil.copytree(SAMPLE_DATASET, no_ends)
+    shutil.rmtree(no_ends / 'meta' / 'episode_ends')
+    with pytest.raises(ClipStoreError, match='episode_ends is missing'):
+        ClipStore(no_ends, mode='r')

@@ -267,7 +267,12 @@ class ClipStore(EpisodeRows):
         self.episodes: list[dict[str, Any]] = list(meta_attrs.get('episodes', []))
         self.stats: dict[str, Any] = dict(meta_attrs.get('stats', {}))
         n = len(self.episodes)
-        ends = np.asarray(self.meta['episode_ends'][:], dtype=np.int64)
+        try:
+            ends = np.asarray(self.meta['episode_ends'][:], dtype=np.int64)
+        except KeyError:
+            raise ClipStoreError(f'{self.path}: meta/episode_ends is missing (not a clip store, or damaged)') from None
+        except (RuntimeError, ValueError) as exc:   # a chunk that does not decompress
+            raise ClipStoreError(f'{self.path}: meta/episode_ends cannot be read: {exc}') from exc
         if ends.size < n:
             raise ClipStoreError(f'{self.path}: {n} committed episodes but only {ends.size} episode_ends')
         ends = ends[:n]
