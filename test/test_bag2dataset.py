@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sample_paths import SAMPLE_BAG
+from sample_paths import SAMPLE_BAG, SAMPLE_DATASET
 
 from rodyn_ros.config import load_config
 from rodyn_ros.data.bag2dataset import Bag2DatasetConfig, convert, convert_bag, main
@@ -384,3 +384,22 @@ def test_impossible_rates_and_resolutions_are_refused_before_any_store_exists(tm
     out = tmp_path / 'never.zarr'
     assert cli.main(['bag2dataset', str(SAMPLE_BAG), '-o', str(out), '--workers', '1', *flags]) == 2
     assert 'must be' in capsys.readouterr().err and not out.exists()
+
+
+def test_a_run_where_every_bag_fails_leaves_no_new_store(tmp_path, capsys):
+    """The store is created before the bags are read; when none gives an episode, the run removes the store it
+    created (exit 1, 'not written'), so the next command does not trip over an empty store. An existing store
+    is never removed."""
+    from rodyn_ros import cli
+
+    junk = tmp_path / 'notes.txt'
+    junk.write_text('not a bag\n')
+    out = tmp_path / 'new.zarr'
+    assert cli.main(['bag2dataset', str(junk), '-o', str(out), '--workers', '1', '--no-progress']) == 1
+    assert not out.exists() and 'not written' in capsys.readouterr().out
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith('.new.zarr')]
+    kept = tmp_path / 'kept.zarr'
+    shutil.copytree(SAMPLE_DATASET, kept)
+    before = ClipStore(kept, mode='r').n_episodes
+    cli.main(['bag2dataset', str(junk), '-o', str(kept), '--workers', '1', '--no-progress'])
+    assert ClipStore(kept, mode='r').n_episodes == before > 0

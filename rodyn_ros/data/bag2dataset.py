@@ -624,6 +624,7 @@ def convert(bags: Sequence[str | Path], out: str | Path, cfg: Bag2DatasetConfig,
     for b in bags:
         if not b.exists():
             raise BagError(f'{b}: no such bag')
+    created = not Path(out).exists()
     store = ClipStore.open_or_create(out, resolution=cfg.size, rate_hz=cfg.rate_hz, action_names=ACTION_NAMES,
                                      action_definition=ACTION_DEFINITION, chunk_frames=cfg.chunk_frames,
                                      attrs={'converter': 'bag2dataset'}, lock_timeout_s=cfg.lock_timeout_s)
@@ -654,6 +655,8 @@ def convert(bags: Sequence[str | Path], out: str | Path, cfg: Bag2DatasetConfig,
                 pool.shutdown(wait=True, cancel_futures=True)
     finally:
         bar.close()
+        if created and store.n_episodes == 0:   # this run made it and no bag gave an episode: leave nothing
+            store.discard_if_empty()
     return reports
 
 
@@ -743,9 +746,12 @@ def run(args: argparse.Namespace) -> int:
     for r in reports:
         print(r.summary())
     failed = [r for r in reports if r.error]
-    store = ClipStore(args.out, mode='r')
-    print(f'{args.out}: {store.n_episodes} episode(s), {store.n_frames} frame(s) at '
-          f'{store.resolution[0]}x{store.resolution[1]}, {store.attrs["rate_hz"]:g} Hz')
+    if Path(args.out).exists():
+        store = ClipStore(args.out, mode='r')
+        print(f'{args.out}: {store.n_episodes} episode(s), {store.n_frames} frame(s) at '
+              f'{store.resolution[0]}x{store.resolution[1]}, {store.attrs["rate_hz"]:g} Hz')
+    else:
+        print(f'{args.out}: not written (no episode from any bag)')
     if args.report_json:
         Path(args.report_json).write_text(json.dumps([asdict(r) for r in reports], indent=2))
     if failed:

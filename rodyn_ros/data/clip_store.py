@@ -328,6 +328,18 @@ class ClipStore(EpisodeRows):
             if self._lock_depth == 0:
                 self._lock.release()
 
+    def discard_if_empty(self) -> bool:
+        """Remove this store if it holds no committed episode (a conversion created it, then every input
+        failed), so no empty store is left behind for the next command. Under the write lock: a store another
+        writer has committed to meanwhile is kept. True when removed."""
+        with self.writing():
+            if self.n_episodes:
+                return False
+            trash = self.path.parent / f'.{self.path.name}.discarded-{os.getpid()}-{uuid.uuid4().hex[:8]}'
+            os.rename(self.path, trash)
+        shutil.rmtree(trash, ignore_errors=True)
+        return True
+
     def repair(self) -> int:
         """Drop rows and episode_ends left behind by an interrupted append; returns rows dropped.
 
