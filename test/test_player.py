@@ -119,3 +119,10 @@ def test_player_waits_for_subscribers_before_the_first_message(tmp_path):
     assert proc.returncode == 0, out
     assert 'waiting for 1 subscriber(s) on /rodyn/action_plan' in out, out
     assert 'playing' not in out and 'done:' not in out, out
+
+
+def test_player_exits_2_on_an_episode_the_store_does_not_have():
+    from sample_paths import SAMPLE_DATASET
+
+    code, out = play(SAMPLE_DATASET, '-p', 'episode:=999')
+    assert code == 2 and 'episode 999 does not exist' in out and 'Traceback' not in out, out[-3000:]

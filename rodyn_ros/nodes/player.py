@@ -254,7 +254,10 @@ class Player(Node):
         from ..data.clip_store import ClipStore
 
         a = self.p
-        store = ClipStore(store_path)
+        store = ClipStore(store_path, mode='r')
+        if not 0 <= episode < store.n_episodes:
+            raise ClipStoreError(f'{store_path} has episodes 0..{store.n_episodes - 1}; episode {episode} does not '
+                                 'exist')
         ep = store.episode(episode)
         dt = 1.0 / store.attrs['rate_hz']
         pub = {n: self.publisher(t, ty) for n, t, ty in (
