@@ -314,3 +314,14 @@ def test_list_tasks(sim, capsys):
     assert all(f'  {t} ' in out for t in ('push', 'door-lock', 'stick-pull'))
     assert 'heldout' in out and 'train' in out
     assert run(build_parser().parse_args(['--tasks', 'push'])) == 2    # --out is needed to record
+
+
+@pytest.mark.parametrize('override, match', [
+    ({'rate_hz': 0.0}, 'must divide'), ({'rate_hz': float('nan')}, 'must divide'), ({'seed': -1}, 'seed must be'),
+    ({'resolution': 100000}, '8..2048'), ({'val_episodes': -1}, 'must be >= 0')])
+def test_impossible_sim_settings_are_refused_up_front(override, match):
+    """rate 0 divided by zero, seed -1 and a 100000 px frame failed only after the store was created."""
+    from rodyn_ros.sim.record import SimConfig
+
+    with pytest.raises(ValueError, match=match):
+        SimConfig(**override)

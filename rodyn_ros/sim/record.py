@@ -52,20 +52,23 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         for name, rate in (('rate_hz', self.rate_hz), ('bag.camera_rate_hz', self.bag.camera_rate_hz)):
-            stride = 1 / (rate * SIM_DT_S)
-            if rate <= 0 or abs(stride - round(stride)) > 1e-6:
+            if not 0 < rate <= 1 / SIM_DT_S or abs(1 / (rate * SIM_DT_S) - round(1 / (rate * SIM_DT_S))) > 1e-6:
                 raise ValueError(f'{name}={rate} must divide the 80 Hz control rate (80, 40, 20, 16, 10, 8, ...)')
+        if not 0 <= self.seed < 2 ** 31:
+            raise ValueError(f'seed must be in [0, 2**31), got {self.seed}')
         if not 1 <= self.max_steps <= 500:
             raise ValueError(f'max_steps must be in [1, 500] (Meta-World max_path_length), got {self.max_steps}')
-        if self.episodes < 0 or self.val_episodes < 0 or self.episodes + self.val_episodes == 0:
+        if self.episodes < 0 or self.val_episodes < 0:
+            raise ValueError(f'episodes and val_episodes must be >= 0, got {self.episodes} and {self.val_episodes}')
+        if self.episodes + self.val_episodes == 0:
             raise ValueError('need at least one episode')
         if self.episodes >= 100_000 or self.val_episodes >= 100_000:
             raise ValueError('at most 99999 episodes per task and split')
         for name, sels in self.families.items():
             if not isinstance(sels, list) or not all(isinstance(x, str) for x in sels):
                 raise ValueError(f'families.{name} must be a list of task selectors, got {sels!r}')
-        if self.resolution < 8:
-            raise ValueError(f'resolution must be >= 8, got {self.resolution}')
+        if not 8 <= self.resolution <= 2048:   # MuJoCo's offscreen buffer; beyond it rendering fails obscurely
+            raise ValueError(f'resolution must be in 8..2048, got {self.resolution}')
 
     @property
     def stride(self) -> int:
