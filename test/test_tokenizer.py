@@ -392,7 +392,9 @@ def test_bad_config_files_and_output_paths_are_one_line_errors(tmp_path, capsys)
     (tmp_path / 'a_file').write_text('x\n')
     base = ['train-tokenizer', '--data', str(SAMPLE_DATASET), '--steps', '1']
     for extra in (['--out', str(tmp_path / 'run'), '--config', str(tmp_path / 'broken.yaml')],
-                  ['--out', str(tmp_path / 'a_file')]):
+                  ['--out', str(tmp_path / 'a_file')],
+                  ['--out', str(tmp_path / 'res'), '--set', 'model.resolution=128']):   # a 64x64 store
         assert cli.main(base + extra) == 2
         err = capsys.readouterr().err
         assert err.startswith('error: ') and 'Traceback' not in err, err
+    assert 'does not match the data' in err and not (tmp_path / 'res').exists()

@@ -148,6 +148,10 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
         if stats and 'depth' in cfg.model.modalities:
             cfg = dataclasses.replace(cfg, model=dataclasses.replace(
                 cfg.model, depth_mean=float(stats['mean'][0]), depth_std=max(float(stats['std'][0]), 1e-3)))
+    w, h = train_ds.store.resolution
+    if (w, h) != (cfg.model.resolution, cfg.model.resolution):   # before any output, not at the first batch
+        raise ConfigError(f'model.resolution {cfg.model.resolution} does not match the data\'s {w}x{h} frames '
+                          '(the tokenizer takes square frames of its resolution: convert or simulate at it)')
     if d.main:
         out.mkdir(parents=True, exist_ok=True)
     model = Tokenizer(cfg.model).to(d.device)
