@@ -20,8 +20,8 @@ sync:
   state_tolerance_s: 0.03     # max |colour stamp - pose/gripper stamp|
   mask_tolerance_s: 0.02      # max |colour stamp - mask stamp|; unmatched frames get mask_valid = false
   clock_jump_s: 1.0           # a colour stamp this much earlier than its predecessor starts a new episode
-rate_hz: 10.0                 # frames are resampled to this rate (nearest colour frame to each grid time)
-resolution: [64, 64]          # [width, height] after centre crop to that aspect and resize ([256, 256] for GPUs)
+rate_hz: 10.0                 # frames are resampled to this rate (nearest colour frame to each grid time); (0, 1000]
+resolution: [64, 64]          # [width, height] after centre crop to that aspect and resize ([256, 256] for GPUs); 8..4096
 depth_min_valid_fraction: 0.5 # a downsampled depth pixel is NaN unless this fraction of its source is valid
 split_gap_s: 1.0              # kept frames further apart than this start a new episode; null: never split
 min_episode_frames: 10        # shorter episodes are dropped (counted in the report)

@@ -14,7 +14,7 @@ keep_unsolved: true   # keep episodes the scripted policy does not solve (false 
 episodes: 10          # training episodes per task (even seeds)
 val_episodes: 2       # validation episodes per task (odd seeds: never the same layout as a training episode)
 seed: 0               # base seed; the same seed gives bit-identical episodes
-resolution: 64        # square frame size of the dataset (256 for GPU training)
+resolution: 64        # square frame size of the dataset (256 for GPU training); 8..2048
 rate_hz: 20.0         # dataset frame rate; the policy acts at the 80 Hz control rate, which this must divide
 max_steps: 200        # control steps per episode at most (Meta-World allows 500)
 tail_steps: 40        # keep recording this many control steps after the task is first solved
