@@ -52,6 +52,20 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def _umask() -> int:
+    """The process umask, read without changing it where Linux says it (os.umask sets it to read it, which
+    another thread creating a file at that moment would see)."""
+    try:
+        for line in Path('/proc/self/status').read_text().splitlines():
+            if line.startswith('Umask:'):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def save(prefix: str | Path, kind: str, config: dict[str, Any], tensors: dict[str, torch.Tensor],
          extra: dict[str, Any] | None = None) -> Path:
     tpath, jpath = paths(prefix)
@@ -61,8 +75,7 @@ def save(prefix: str | Path, kind: str, config: dict[str, Any], tensors: dict[st
     meta = {'format': FORMAT, 'format_version': FORMAT_VERSION, 'kind': kind, 'config': config,
             'sha256': _sha256(tmp_t), 'extra': extra or {}}
     tmp_j.write_text(json.dumps(meta, indent=2, sort_keys=True))
-    umask = os.umask(0)   # the files get the user's usual mode (safetensors writes 0600)
-    os.umask(umask)
+    umask = _umask()   # the files get the user's usual mode (safetensors writes 0600)
     for f in (tmp_t, tmp_j):
         os.chmod(f, 0o666 & ~umask)
     os.replace(tmp_t, tpath)
