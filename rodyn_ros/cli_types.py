@@ -6,32 +6,23 @@ import argparse
 import math
 
 
-def int_at_least(lo: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f'expected an integer, got {text!r}') from None
-        if value < lo:
-            raise argparse.ArgumentTypeError(f'must be >= {lo}, got {value}')
-        return value
-    parse.__name__ = f'integer >= {lo}'
-    return parse
+def at_least(kind: type, lo: float):
+    """A `type=` for an int or float option that must be finite and >= lo."""
+    noun = 'an integer' if kind is int else 'a number'
 
-
-def float_at_least(lo: float):
-    def parse(text: str) -> float:
+    def parse(text: str):
         try:
-            value = float(text)
+            value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f'expected a number, got {text!r}') from None
+            raise argparse.ArgumentTypeError(f'expected {noun}, got {text!r}') from None
         if not math.isfinite(value) or value < lo:
-            raise argparse.ArgumentTypeError(f'must be a finite number >= {lo:g}, got {text}')
+            raise argparse.ArgumentTypeError(f'must be {"a finite number " if kind is float else ""}>= {lo:g}, '
+                                             f'got {text}')
         return value
-    parse.__name__ = f'number >= {lo:g}'
+    parse.__name__ = f'{noun} >= {lo:g}'
     return parse
 
 
-positive_int = int_at_least(1)
-nonneg_int = int_at_least(0)
-nonneg_float = float_at_least(0.0)
+positive_int = at_least(int, 1)
+nonneg_int = at_least(int, 0)
+nonneg_float = at_least(float, 0.0)

@@ -10,16 +10,13 @@ import ast
 import importlib.util
 import os
 import re
-import signal
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import pytest
 import yaml
-from child_process import restore_sigint
+from child_process import interrupt_after, restore_sigint
 
 from rodyn_ros import paths
 from rodyn_ros.serving.params import PredictorParams, specs
@@ -130,24 +127,7 @@ def test_player_without_argument_plays_and_stops_cleanly_on_ctrl_c():
     proc = subprocess.Popen([sys.executable, '-m', 'rodyn_ros.nodes.player', '--ros-args', '-p', 'loop:=true',
                              '-p', 'start_delay_s:=0.0'], env=env, cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=restore_sigint)
-    lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, '')), daemon=True)
-    reader.start()
-    try:
-        end = time.time() + 90   # imports + opening the bag (slow on a loaded machine), then it logs 'playing'
-        while time.time() < end and not any('playing' in ln for ln in lines):
-            assert proc.poll() is None, ''.join(lines)
-            time.sleep(0.1)
-        time.sleep(1.0)          # some playback
-        assert proc.poll() is None, ''.join(lines)
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        reader.join(timeout=5)
-    out = ''.join(lines)
+    out = interrupt_after(proc, 'playing', 1.0)   # imports + opening the bag, then some playback
     assert 'playing' in out, out
     assert proc.returncode == 0, out
     assert 'Failed to publish log message' not in out and 'context is invalid' not in out, out

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from child_process import restore_sigint
+from child_process import interrupt_after, restore_sigint
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
@@ -87,10 +87,6 @@ def test_player_exits_2_without_traceback_on_paths_that_are_not_bags(tmp_path):
 def test_player_waits_for_subscribers_before_the_first_message(tmp_path):
     """wait_for_subscribers:=1 and nobody listening: the wait is logged with the topic it waits on, nothing is
     played (no 'playing', no 'done') however long it waits, and Ctrl-C still ends it with status 0."""
-    import signal
-    import threading
-    import time
-
     bag = write_bag(tmp_path / 'ok')
     _domain[0] += 1
     env = {**os.environ, 'ROS_DOMAIN_ID': str(_domain[0]), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
@@ -98,24 +94,7 @@ def test_player_waits_for_subscribers_before_the_first_message(tmp_path):
     proc = subprocess.Popen([sys.executable, '-m', 'rodyn_ros.nodes.player', str(bag), '--ros-args', '-p',
                              'start_delay_s:=0.0', '-p', 'rate:=20.0', '-p', 'wait_for_subscribers:=1'], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=restore_sigint)
-    lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, '')), daemon=True)
-    reader.start()
-    try:
-        end = time.time() + 90                       # start-up (rclpy, torch) on a loaded machine
-        while time.time() < end and not any('waiting for 1 subscriber(s)' in ln for ln in lines):
-            assert proc.poll() is None, ''.join(lines)
-            time.sleep(0.1)
-        time.sleep(3.0)                              # still waiting, still nothing played
-        assert proc.poll() is None, ''.join(lines)
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        reader.join(timeout=5)
-    out = ''.join(lines)
+    out = interrupt_after(proc, 'waiting for 1 subscriber(s)', 3.0)   # then still waiting, nothing played
     assert proc.returncode == 0, out
     assert 'waiting for 1 subscriber(s) on /rodyn/action_plan' in out, out
     assert 'playing' not in out and 'done:' not in out, out

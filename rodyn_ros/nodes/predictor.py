@@ -558,15 +558,13 @@ def main(args: list[str] | None = None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ParamError, IncompatibleCheckpoint, FileNotFoundError, CheckpointError, ValueError,
-            InferenceProcessError) as exc:
-        if node is not None and not rclpy.ok():   # raised by a callback as Ctrl-C closed the context
+    except Exception as exc:
+        if node is not None and not rclpy.ok():   # raised by a callback as Ctrl-C closed the context: shutdown
             return 0
-        print(f'rodyn predictor: cannot start: {exc}', flush=True)
-        return 2
-    except Exception:
-        if node is not None and not rclpy.ok():   # a timer publishing as Ctrl-C closed the context: shutdown
-            return 0
+        if isinstance(exc, (ParamError, IncompatibleCheckpoint, FileNotFoundError, CheckpointError, ValueError,
+                            InferenceProcessError)):
+            print(f'rodyn predictor: cannot start: {exc}', flush=True)
+            return 2
         raise
     finally:
         if node is not None:
