@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import test_nodes as T
+from numerics import assert_same_frames, torch_threads
 
 
 @pytest.fixture(scope='module')
@@ -189,13 +190,12 @@ def test_inference_process_serves_restarts_after_it_dies_and_reports_start_failu
            'ee_pose': np.tile(np.array([0.4, 0, 0.3, 0, 0, 0, 1], np.float32), (2, 1)),
            'gripper': np.zeros(2, np.float32)}
     plan = np.tile(np.array([0.4, 0, 0.3, 0, 0, 0, 1, 0], np.float32), (3, 1))
-    local = LocalRunner(load_world_model(wm), samples=2, top_k=10)
-    want = local.run(ctx, plan, seed=4)
-    runner = ProcessRunner(RunnerSpec(wm, samples=2, top_k=10))
+    spec = RunnerSpec(wm, samples=2, top_k=10)
+    with torch_threads(spec.torch_threads):        # the child's thread count: the same GEMM blocking as there
+        want = LocalRunner(load_world_model(wm), samples=2, top_k=10).run(ctx, plan, seed=4)
+    runner = ProcessRunner(spec)
     try:
-        got = runner.run(ctx, plan, seed=4)
-        for a, b in zip(want, got):
-            assert (a is None and b is None) or np.array_equal(a, b, equal_nan=True)
+        assert_same_frames(want, runner.run(ctx, plan, seed=4))   # tokens exactly, floats to numerics' tolerance
         steps = []
         streamed = runner.run(ctx, plan, seed=4, on_step=lambda j, *frames: steps.append((j, frames)))
         assert [j for j, _ in steps] == [0, 1, 2]

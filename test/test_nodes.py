@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from numerics import FLOAT_ATOL, FLOAT_RTOL, torch_threads
 from sample_paths import SAMPLE_BAG, SAMPLE_DATASET
 from tiny_models import write_tiny_checkpoints
 
@@ -300,7 +301,6 @@ def test_published_values_equal_an_in_process_prediction(tiny, stream):
     """Known inputs (a fixed 64x64 image, 900 mm everywhere in 16UC1, a still arm): what the predictor publishes
     (rgb8, depth in metres, mask 0/255, camera_info) equals PredictorCore run here on the same inputs with the
     seed the rollout reports; so a scale on the way in (the context must hold 0.9 m) or out shows."""
-    import torch
     from builtin_interfaces.msg import Time
     from geometry_msgs.msg import PoseStamped
     from sensor_msgs.msg import CameraInfo, Image, JointState
@@ -366,16 +366,12 @@ def test_published_values_equal_an_in_process_prediction(tiny, stream):
 
     # the same prediction in this process: context of T0 identical frames holding 0.9 m, the held plan
     depth_m = np.full((64, 64), 900, np.float32) * np.float32(0.001)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)                       # as the node (torch_threads: 1)
-    try:
+    with torch_threads(1):                         # as the node (torch_threads: 1)
         model = load_world_model(wm)
         core = PredictorCore(model, make_mask_source('learned', mask_ckpt), horizon=4, samples=2, temperature=1.0,
                              top_k=100, seed=info['seed'])
         context = [Observation(j, rgb, depth_m, pose7, grip) for j in range(core.context_frames)]
         want = core.predict(context, hold_plan(pose7, grip, 4), on_step=(lambda _: None) if stream else None)
-    finally:
-        torch.set_num_threads(threads)
     n, hzn = 2, 4
     assert info['streamed'] is stream   # streamed frames come step-major (computed stepwise: the same tokens)
     img, depth, mask = (np.stack(frames(t)).reshape(hzn, n, 64, 64, *s).swapaxes(0, 1) if stream else
@@ -383,7 +379,7 @@ def test_published_values_equal_an_in_process_prediction(tiny, stream):
         ('/rodyn/future_image', (3,)), ('/rodyn/future_depth', ()), ('/rodyn/future_mask', ())))
     assert np.array_equal(img, want.rgb)
     assert depth.dtype == np.float32
-    np.testing.assert_allclose(depth, want.depth, rtol=1e-6, atol=1e-6, equal_nan=True)   # metres, as computed
+    np.testing.assert_allclose(depth, want.depth, rtol=FLOAT_RTOL, atol=FLOAT_ATOL, equal_nan=True)   # metres
     assert 0.05 < float(np.nanmedian(depth)) < 20.0, 'depth in metres'
     assert set(np.unique(mask)) <= {0, 255} and np.array_equal(mask, want.mask * 255)
     infos = [m for m in col.msgs['/rodyn/camera_info'] if stamp(m) in info['stamps_ns']][:hzn]
