@@ -398,3 +398,93 @@ def test_bad_config_files_and_output_paths_are_one_line_errors(tmp_path, capsys)
         err = capsys.readouterr().err
         assert err.startswith('error: ') and 'Traceback' not in err, err
     assert 'does not match the data' in err and not (tmp_path / 'res').exists()
+
+
+def test_motion_path_starts_as_the_plain_blend_and_moves_every_modality_together():
+    """model.motion: with its heads at their zero start the warp is the identity, so a fine-tune that adds the
+    motion path to a checkpoint begins from that checkpoint's exact outputs; a displacement field moves rgb,
+    depth and mask by the same pixels (backward: output p shows the reference at p + flow)."""
+    from rodyn_ros.model.tokenizer import warp_reference
+    from rodyn_ros.train.reconstruction import load_init
+
+    torch.manual_seed(0)
+    plain = Tokenizer(TokenizerConfig(**{**TINY, 'reference': True})).eval()
+    moving = Tokenizer(TokenizerConfig(**{**TINY, 'reference': True, 'motion': True})).eval()
+    load_init(moving, {f'model.{k}': v for k, v in plain.state_dict().items()})
+    batch = sample_batch()
+    with torch.no_grad():
+        a, b = plain(plain.prepare(batch), 2), moving(moving.prepare(batch), 2)
+    for m in plain.cfg.modalities:
+        assert torch.equal(a['dynamics'][m], b['dynamics'][m]), m
+    assert b['dynamics_flow'].abs().max() == 0
+
+    ref = {'rgb': torch.zeros(1, 3, 16, 16), 'depth': torch.zeros(1, 2, 16, 16), 'mask': torch.zeros(1, 1, 16, 16)}
+    for v in ref.values():
+        v[0, :, 5, 9] = 1.0
+    flow = torch.zeros(1, 2, 16, 16)
+    flow[:, 0], flow[:, 1] = 3 * 2 / 16, -2 * 2 / 16          # pull from 3 px right and 2 px up
+    for m, v in warp_reference(ref, flow).items():
+        assert torch.nonzero(v[0, 0] > 0.5).tolist() == [[7, 6]], m
+    with pytest.raises(ValueError, match='needs reference: true'):
+        TokenizerConfig(**{**TINY, 'motion': True})
+    with pytest.raises(ckpt.CheckpointError, match='missing'):   # only the motion heads may be absent
+        load_init(moving, {f'model.{k}': v for k, v in plain.state_dict().items() if 'gate_heads' not in k})
+
+
+def test_object_flow_loss_is_zero_at_the_masks_centroid_shift_and_trains_the_flow():
+    """loss.flow_object: on a square that moved 4 px right, the flow that pulls its pixels from 4 px left costs
+    nothing, a zero flow costs 4 px; frames whose mask vanished or whose reference has none do not count. Through
+    the tokenizer, the term reaches the motion heads."""
+    from rodyn_ros.model.losses import object_flow_loss
+
+    ref, fut = torch.zeros(3, 1, 32, 32), torch.zeros(3, 1, 32, 32)
+    ref[:, :, 10:16, 8:14] = 1
+    fut[:, :, 10:16, 12:18] = 1
+    fut[1] = 0                                   # vanished: not counted
+    ref[2] = 0                                   # no reference mask: not counted
+    right = torch.zeros(3, 2, 32, 32)
+    right[:, 0] = -4 * 2 / 32
+    assert float(object_flow_loss(right, fut, ref)) == pytest.approx(0.0, abs=1e-5)
+    assert float(object_flow_loss(torch.zeros(3, 2, 32, 32), fut, ref)) == pytest.approx(4.0, rel=1e-4)
+    assert float(object_flow_loss(right, torch.zeros_like(fut), ref)) == 0.0
+
+    torch.manual_seed(0)
+    cfg = TokenizerRunConfig(model=TokenizerConfig(**{**TINY, 'reference': True, 'motion': True}),
+                             loss=LossConfig(warp=0.5, flow_object=1.0),
+                             train=TrainConfig(context_frames=2, future_frames=2))
+    model = Tokenizer(cfg.model)
+    batch = sample_batch()
+    batch['object_mask'] = torch.zeros_like(batch['robot_mask'])
+    batch['object_mask'][:, :2, 20:26, 20:26] = 1      # an object that moves 3 px down after the context
+    batch['object_mask'][:, 2:, 23:29, 20:26] = 1
+    batch['object_mask_valid'] = torch.ones_like(batch['robot_mask_valid'])
+    inputs = model.prepare(batch)
+    loss, logs = compute_loss(model, model(inputs, 2), inputs, batch, cfg)
+    assert logs['dynamics/flow_object'] == pytest.approx(3.0, rel=1e-3) and logs['dynamics/warp'] > 0
+    loss.backward()
+    assert float(model.dynamics_decoder.flow_coarse.bias.grad.abs().sum()) > 0
+
+
+def test_freeze_context_trains_the_dynamics_pair_only(tmp_path):
+    """train.freeze_context: the context pair's weights and codebook are exactly those of the start checkpoint
+    (no context loss, no code restarts), while the dynamics pair learns."""
+    from rodyn_ros.config import load_config, to_dict
+    from rodyn_ros.train.reconstruction import train
+
+    run = TokenizerRunConfig(model=TokenizerConfig(**{**TINY, 'reference': True}))
+    torch.manual_seed(0)
+    start = Tokenizer(run.model)
+    ckpt.save(tmp_path / 'tok', 'tokenizer', to_dict(run), {f'model.{k}': v for k, v in start.state_dict().items()})
+    overrides = {'train.steps': 3, 'train.batch_size': 2, 'train.val_every': 100, 'train.ckpt_every': 100,
+                 'train.log_every': 1, 'train.warmup_steps': 1, 'train.device': 'cpu', 'train.lr': 1e-2,
+                 'train.init': str(tmp_path / 'tok'), 'train.freeze_context': True, 'model.reference': True,
+                 'model.motion': True,
+                 'loss.warp': 0.5}
+    train(load_config(TokenizerRunConfig, overrides=overrides), SAMPLE_DATASET, tmp_path / 'ft', progress=False)
+    got, want = load_tokenizer(tmp_path / 'ft' / 'tokenizer'), start.state_dict()
+    assert got.cfg.motion
+    for k, v in got.state_dict().items():
+        if k.startswith('context_'):
+            assert torch.equal(v, want[k]), k
+    assert not torch.equal(got.state_dict()['dynamics_decoder.flow_coarse.weight'],
+                           torch.zeros_like(got.state_dict()['dynamics_decoder.flow_coarse.weight']))

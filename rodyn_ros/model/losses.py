@@ -30,6 +30,10 @@ class LossConfig:
     adversarial: float = 0.0        # PatchGAN hinge loss on RGB; off by default at 64x64
     adversarial_start: int = 2000   # step at which the discriminator starts
     content: float = 0.0            # the reconstruction terms again on the reference blend's new content alone
+    warp: float = 0.0               # the same terms on the moved reference alone (model.motion; keeps the flow
+                                    #   learning where the gate hands a pixel to the new content)
+    flow_object: float = 0.0        # L1 (pixels) between the flow on a moved object's pixels and its mask's
+                                    #   centroid shift (stores with object_mask; model.motion)
 
     def __post_init__(self) -> None:
         if self.perceptual > 0 and not self.perceptual_weights:
@@ -110,3 +114,33 @@ def hinge_d_loss(real: torch.Tensor, fake: torch.Tensor) -> torch.Tensor:
 
 def hinge_g_loss(fake: torch.Tensor) -> torch.Tensor:
     return -fake.mean()
+
+
+def object_flow_loss(flow: torch.Tensor, future: torch.Tensor, reference: torch.Tensor,
+                     min_pixels: float = 3.0) -> torch.Tensor:
+    """Supervise the motion path where the data says how things moved: in every future frame, the pixels of the
+    movable-object mask should take their content from where the mask's centroid was in the reference frame
+    (a rigid translation; the photometric loss alone finds only motions of about a pixel on small, flat objects).
+
+    flow (N, 2, H, W) in grid_sample units (2 = the frame side); future / reference (N, 1, H, W) 0/1 object
+    masks of the future frame and of its reference frame. Frames where either mask has fewer than `min_pixels`
+    pixels, or the area changes by more than 2x (occluded by the arm, out of view), do not count. In pixels."""
+    n, _, h, w = flow.shape
+    ys = (torch.arange(h, device=flow.device, dtype=flow.dtype) + 0.5) / h * 2 - 1
+    xs = (torch.arange(w, device=flow.device, dtype=flow.dtype) + 0.5) / w * 2 - 1
+    grid = torch.stack(torch.meshgrid(xs, ys, indexing='xy'), dim=0)[None]      # (1, 2, H, W): x, y
+
+    def centroid(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        area = m.flatten(1).sum(1)
+        return (grid * m).flatten(2).sum(2) / area.clamp(min=1)[:, None], area
+
+    c_fut, a_fut = centroid(future.to(flow.dtype))
+    c_ref, a_ref = centroid(reference.to(flow.dtype))
+    ok = (a_fut >= min_pixels) & (a_ref >= min_pixels) & (a_fut <= 2 * a_ref) & (a_ref <= 2 * a_fut)
+    if not bool(ok.any()):
+        return flow.new_zeros(())
+    target = (c_ref - c_fut)[:, :, None, None]                                  # pull from where it was
+    scale = flow.new_tensor([w / 2, h / 2])[None, :, None, None]                # grid units -> pixels
+    err = ((flow - target) * scale).abs().sum(1, keepdim=True) * future
+    per = err.flatten(1).sum(1) / a_fut.clamp(min=1)
+    return per[ok].mean()

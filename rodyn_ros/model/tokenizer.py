@@ -57,6 +57,12 @@ class TokenizerConfig:
     # dataclass default stays False so that checkpoints saved before it existed load unchanged; the YAML
     # configs turn it on.
     reference: bool = False
+    # A motion path for that blend (needs reference): the tokens also decode a displacement field, and the
+    # reference is drawn *moved* (backward-warped, `warp_reference`) before the gate, so a pushed object can be
+    # carried to where it went instead of either staying put or being redrawn from 16 tokens. Off by default for
+    # the same reason as reference; a fine-tune from a checkpoint without it adds it (train-tokenizer --init).
+    motion: bool = False
+    max_flow: float = 0.25         # largest displacement, as a fraction of the frame side (tanh-bounded)
     depth_mean: float = 1.0        # metres; set from the dataset statistics when training starts
     depth_std: float = 0.5
 
@@ -82,6 +88,9 @@ class TokenizerConfig:
         L.check_float('commit_beta', self.commit_beta, 0.0, L.MAX_ABS_VALUE)
         L.check_int('restart_every', self.restart_every, 0, 10 ** 9)
         L.check_int('refine_channels', self.refine_channels, 0, L.MAX_CHANNELS)
+        L.check_float('max_flow', self.max_flow, 0.0, 2.0, lo_open=True)
+        if self.motion and not self.reference:
+            raise ValueError('motion: true moves the reference frame and needs reference: true')
         L.check_float('depth_mean', self.depth_mean, -L.MAX_ABS_VALUE, L.MAX_ABS_VALUE)
         L.check_float('depth_std', self.depth_std, 0.0, L.MAX_ABS_VALUE, lo_open=True)
         bad = [m for m in self.modalities if m not in MODALITIES]
@@ -256,17 +265,39 @@ class Decoder(nn.Module):
                 nn.init.constant_(self.gate_heads[m].bias, 2.0)
                 nn.init.zeros_(self.gate_refine[m][-1].weight)
                 nn.init.zeros_(self.gate_refine[m][-1].bias)
+        self.motion = self.blend and cfg.motion
+        if self.motion:
+            # One displacement field for the scene (rgb, depth and mask move together): a coarse vector per token
+            # (bilinearly upsampled; its gradient pools a whole patch, so it can find motions of several pixels)
+            # plus a per-pixel correction (edges). Zero at the start: the warp is the identity, and a fine-tune
+            # from a checkpoint without motion begins exactly where that checkpoint was.
+            self.flow_coarse = nn.Linear(cfg.width, 2)
+            self.flow_fine = nn.Linear(cfg.width, 2 * p2)
+            for head in (self.flow_coarse, self.flow_fine):
+                nn.init.zeros_(head.weight)
+                nn.init.zeros_(head.bias)
 
     def _unpatchify(self, x: torch.Tensor, ch: int) -> torch.Tensor:
         b, g, p = x.shape[0], self.cfg.context_grid, self.cfg.patch
         x = x.view(b, g, g, ch, p, p).permute(0, 3, 1, 4, 2, 5)
         return x.reshape(b, ch, g * p, g * p)
 
+    def flow(self, x: torch.Tensor) -> torch.Tensor:
+        """Trunk features (B, N, C) -> displacement (B, 2, H, W) in grid_sample units (x, y; 2 = the frame
+        side), bounded by cfg.max_flow: where each output pixel takes its reference content from."""
+        g = self.cfg.context_grid
+        coarse = self.flow_coarse(x).transpose(1, 2).reshape(x.shape[0], 2, g, g)
+        size = g * self.cfg.patch
+        coarse = nn.functional.interpolate(coarse, size=(size, size), mode='bilinear', align_corners=False)
+        raw = coarse + self._unpatchify(self.flow_fine(x), 2)
+        return 2.0 * self.cfg.max_flow * torch.tanh(raw)
+
     def forward(self, z_q: torch.Tensor, memory: torch.Tensor | None = None,
                 reference: dict[str, torch.Tensor] | None = None, return_content: bool = False):
         """reference: per modality (B, OUT_CHANNELS, H, W) in decoder-output space (see `reference_outputs`),
         required when this decoder blends (a dynamics decoder with cfg.reference). With return_content, also
-        the new content before the blend (for the training loss that keeps that path learning)."""
+        the new content before the blend (for the training loss that keeps that path learning) and, with
+        cfg.motion, the moved reference ('warped', per modality) and the displacement field ('flow')."""
         cfg = self.cfg
         if self.blend and reference is None:
             raise ValueError('this dynamics decoder blends with the newest context frame and needs its reference')
@@ -286,6 +317,10 @@ class Decoder(nn.Module):
         else:
             chunks = {m: x for m in cfg.modalities}
         out, content = {}, {}
+        if self.motion:   # fused: one grid; per modality otherwise, the rgb stream's motion moves every modality
+            flow = self.flow(chunks['rgb'])
+            reference = warp_reference(reference, flow)
+            content['warped'], content['flow'] = reference, flow
         for m, xm in chunks.items():
             img = self._unpatchify(self.heads[m](xm), OUT_CHANNELS[m])
             img = img + self.refine[m](img) if self.refine is not None else img
@@ -311,6 +346,25 @@ def reference_outputs(inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor
         m = inputs['mask']
         out['mask'] = ((2 * m[:, 0] - 1) * REFERENCE_LOGIT * m[:, 1])[:, None]
     return out
+
+
+def warp_reference(reference: dict[str, torch.Tensor], flow: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Backward warp: output pixel p takes the reference at p + flow(p) (bilinear; border pixels repeat past
+    the edge). Every modality moves by the same field, so depth and mask stay registered with the colour.
+
+    Occlusion: each output pixel pulls from exactly one place, so two sources never collide in one pixel (the
+    problem forward splatting solves with depth order). What a backward warp cannot draw is content that was
+    hidden in the reference (the table behind a pushed object): the gate hands those pixels to the new content.
+    Depth and mask logits are resampled as values; at an object's edge a bilinear mix of near and far depth
+    lies between the two, which the gate and the loss on depth correct where it matters."""
+    any_ref = next(iter(reference.values()))
+    b, _, h, w = any_ref.shape
+    ys = (torch.arange(h, device=flow.device, dtype=flow.dtype) + 0.5) / h * 2 - 1
+    xs = (torch.arange(w, device=flow.device, dtype=flow.dtype) + 0.5) / w * 2 - 1
+    base = torch.stack(torch.meshgrid(xs, ys, indexing='xy'), dim=-1)          # (H, W, 2): x, y
+    grid = base[None] + flow.permute(0, 2, 3, 1)
+    return {m: nn.functional.grid_sample(v.to(flow.dtype), grid, mode='bilinear', padding_mode='border',
+                                         align_corners=False) for m, v in reference.items()}
 
 
 @dataclass
@@ -422,9 +476,14 @@ class Tokenizer(nn.Module):
         b, k = z_q.shape[:2]
         out, content = self.dynamics_decoder(self._streams(z_q), self._expand_memory(memory, k),
                                              self._expand_reference(memory, k), return_content=True)
-        out = {m: v.view(b, k, *v.shape[1:]) for m, v in out.items()}
+        per_frame = lambda d: {m: v.view(b, k, *v.shape[1:]) for m, v in d.items()}  # noqa: E731
+        out = per_frame(out)
         if return_content:
-            return out, {m: v.view(b, k, *v.shape[1:]) for m, v in content.items()}
+            warped = content.pop('warped', None)
+            content = per_frame(content)
+            if warped is not None:
+                content['warped'] = per_frame(warped)
+            return out, content
         return out
 
     # -- token ids (what the world model predicts) -----------------------------------------------------
@@ -449,18 +508,26 @@ class Tokenizer(nn.Module):
         s = self.cfg.streams
         return z_q.reshape(b * t * s, sn // s, d)
 
-    def forward(self, inputs: dict[str, torch.Tensor], context_frames: int) -> dict[str, object]:
-        """Reconstruct context frames [:T0] with (E_c, D_c) and the rest with (E_p, D_p)."""
+    def forward(self, inputs: dict[str, torch.Tensor], context_frames: int,
+                train_context: bool = True) -> dict[str, object]:
+        """Reconstruct context frames [:T0] with (E_c, D_c) and the rest with (E_p, D_p). train_context=False
+        (a frozen context pair): the context is only encoded, without gradients, for the dynamics pair."""
         ctx = {m: x[:, :context_frames] for m, x in inputs.items()}
         fut = {m: x[:, context_frames:] for m, x in inputs.items()}
-        enc_c, memory = self.encode_context(ctx)
-        rec_c = self.decode_context(enc_c.z_q)
-        out = {'context': rec_c, 'context_enc': enc_c}
+        if train_context:
+            enc_c, memory = self.encode_context(ctx)
+            out = {'context': self.decode_context(enc_c.z_q), 'context_enc': enc_c}
+        else:
+            with torch.no_grad():
+                _, memory = self.encode_context(ctx)
+            out = {}
         if next(iter(fut.values())).shape[1] > 0:
             enc_d = self.encode_dynamics(fut, memory)
             out['dynamics'], content = self.decode_dynamics(enc_d.z_q, memory, return_content=True)
             out['dynamics_enc'] = enc_d
             if self.cfg.reference:
+                if self.cfg.motion:
+                    out['dynamics_warped'], out['dynamics_flow'] = content.pop('warped'), content.pop('flow')
                 out['dynamics_content'] = content
         return out
 

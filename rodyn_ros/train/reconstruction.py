@@ -29,6 +29,7 @@ from ..model.losses import (
     PerceptualLoss,
     hinge_d_loss,
     hinge_g_loss,
+    object_flow_loss,
     reconstruction_losses,
 )
 from ..model.tokenizer import Tokenizer, TokenizerConfig, count_parameters
@@ -56,6 +57,8 @@ class TrainConfig:
     device: str = 'auto'
     disc_lr: float = 1e-4
     init: str = ''                  # tokenizer or world-model checkpoint a new run starts from (--init)
+    freeze_context: bool = False    # train the dynamics pair only: context tokens stay those of the start
+                                    #   checkpoint (and cost no backward pass)
 
 
 @dataclass
@@ -96,6 +99,15 @@ def compute_loss(model: Tokenizer, out: dict, inputs: dict[str, torch.Tensor], b
             content = {m: v.flatten(0, 1).float() for m, v in out[f'{part}_content'].items()}
             c_terms = reconstruction_losses(content, target, robot[:, sl].flatten(0, 1), lc, obj)
             terms['content'] = sum(getattr(lc, name) * value for name, value in c_terms.items())
+        if lc.warp > 0 and f'{part}_warped' in out:
+            warped = {m: v.flatten(0, 1).float() for m, v in out[f'{part}_warped'].items()}
+            w_terms = reconstruction_losses(warped, target, robot[:, sl].flatten(0, 1), lc, obj)
+            terms['warp'] = sum(getattr(lc, name) * value for name, value in w_terms.items())
+        if lc.flow_object > 0 and f'{part}_flow' in out and 'object_mask' in batch:
+            every = _present_mask(batch, 'object_mask')
+            ref = every[:, t0 - 1:t0].expand(-1, every.shape[1] - t0, -1, -1, -1).flatten(0, 1)
+            terms['flow_object'] = object_flow_loss(out[f'{part}_flow'].flatten(0, 1).float(),
+                                                    every[:, sl].flatten(0, 1), ref)
         enc = out[f'{part}_enc']
         terms['vq'] = enc.vq_loss
         if perceptual is not None:
@@ -119,7 +131,7 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
     out = Path(out)
     torch.manual_seed(tc.seed + d.rank)
     # the object masks are read for training only when their loss weight needs them
-    train_keys = keys_for(data) if cfg.loss.object_weight else KEYS
+    train_keys = keys_for(data) if cfg.loss.object_weight or cfg.loss.flow_object else KEYS
     train_ds = ClipDataset(data, tc.context_frames, tc.future_frames, 'train', tc.val_fraction, tc.seed,
                            keys=train_keys)
     val_ds = ClipDataset(data, tc.context_frames, tc.future_frames, 'val', tc.val_fraction, tc.seed,
@@ -142,6 +154,8 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
         lineage = meta['extra'].get('init')
     elif tc.init:
         model_cfg, init_tensors, lineage = init_from(tc.init)
+        if cfg.model.motion and not model_cfg.motion:   # what a fine-tune may add: the motion path (zero at start)
+            model_cfg = dataclasses.replace(model_cfg, motion=True, max_flow=cfg.model.max_flow)
         cfg = dataclasses.replace(cfg, model=model_cfg)
     else:
         stats = train_ds.stats.get('depth')
@@ -160,13 +174,17 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
     disc = PatchDiscriminator().to(d.device) if cfg.loss.adversarial > 0 else None
     disc_opt = torch.optim.AdamW(disc.parameters(), lr=tc.disc_lr, betas=(0.5, 0.9)) if disc is not None else None
     if init_tensors is not None:
-        ckpt.load_into(model, init_tensors, 'model.')
+        load_init(model, init_tensors)
     if resume:
         ckpt.load_into(model, tensors, 'model.')
         ckpt.load_optimizer(opt, tensors, meta['extra']['optim'], 'optim.')
         if disc is not None and 'disc_optim' in meta['extra']:
             ckpt.load_into(disc, tensors, 'disc.')
             ckpt.load_optimizer(disc_opt, tensors, meta['extra']['disc_optim'], 'disc_optim.')
+    context_modules = (model.context_encoder, model.context_decoder, model.context_vq)
+    if tc.freeze_context:
+        for p in (p for mod in context_modules for p in mod.parameters()):
+            p.requires_grad_(False)
     ddp = DDP(model) if d.enabled else model     # under torchrun, even with one process
     ddp_disc = DDP(disc) if disc is not None and d.enabled else disc
     train_dl = loader(train_ds, tc.batch_size, d, tc.seed, tc.num_workers)
@@ -184,10 +202,13 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
         epoch, batch = next(batches)
         batch = to_device(batch, d.device)
         model.train()
+        if tc.freeze_context:     # eval mode: the frozen quantizer neither counts usage nor restarts codes
+            for mod in context_modules:
+                mod.eval()
         adversarial_on = disc is not None and step >= cfg.loss.adversarial_start
         with autocast(d.device):
             inputs = model.prepare(batch)
-            out_m = ddp(inputs, tc.context_frames)
+            out_m = ddp(inputs, tc.context_frames, train_context=not tc.freeze_context)
             loss, logs = compute_loss(model, out_m, inputs, batch, cfg, perceptual, ddp_disc, adversarial_on)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -255,6 +276,14 @@ def init_from(init: str) -> tuple[TokenizerConfig, dict[str, torch.Tensor], dict
     if not weights:
         raise ckpt.CheckpointError(f'--init {init}: no tokenizer weights ({prefix}*) in it')
     return model_cfg, weights, {'from': str(init), 'kind': kind, 'tokenizer_sha256': sha}
+
+
+def load_init(model: Tokenizer, tensors: dict[str, torch.Tensor]) -> None:
+    """Load `init_from`'s weights; only the motion path's heads (which a fine-tune may add) may be missing, and
+    they keep their zero initialization, so the first step starts from the checkpoint's exact outputs."""
+    own = {'model.' + k: v for k, v in model.state_dict().items()}
+    added = {k: v for k, v in own.items() if k not in tensors and '.flow_' in k}
+    ckpt.load_into(model, {**tensors, **added}, 'model.')
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
