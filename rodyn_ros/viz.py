@@ -1,4 +1,5 @@
-"""Picture grids of 2.5D frames (RGB | depth colormap | mask), for previews, reconstructions and rollouts."""
+"""Picture grids of 2.5D frames (RGB | depth colormap | mask), for previews, reconstructions and rollouts, and
+line charts of figures (drawn with OpenCV: matplotlib is not a dependency)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -87,3 +88,49 @@ def save_png(path: str | Path, rgb: np.ndarray, scale: int = 1) -> Path:
     if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
         raise OSError(f'could not write {path}')
     return path
+
+
+LINE_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75)]
+
+
+def line_chart(series: dict[str, list[tuple[float, float]]], title: str = '', xlabel: str = '',
+               y_range: tuple[float, float] | None = None, size: tuple[int, int] = (640, 400)) -> np.ndarray:
+    """(H, W, 3) uint8 RGB: one line per named series of (x, y) points, axes with ticks, a legend. y_range
+    None: the data's range with a margin. NaN points are left out."""
+    w, h = size
+    left, right, top, bottom = 60, 20, 40, 50
+    img = np.full((h, w, 3), 255, np.uint8)
+    pts_all = [(x, y) for pts in series.values() for x, y in pts if np.isfinite(y)]
+    xmin = min([x for x, _ in pts_all] + [0.0])
+    xmax = max([x for x, _ in pts_all] + [xmin + 1.0])
+    if y_range is None:
+        ys = [y for _, y in pts_all] or [0.0, 1.0]
+        pad = max(1e-6, 0.08 * (max(ys) - min(ys)))
+        y_range = (min(ys) - pad, max(ys) + pad)
+    y0, y1 = y_range
+
+    def px(x: float, y: float) -> tuple[int, int]:
+        fx = (x - xmin) / max(xmax - xmin, 1e-9)
+        fy = (y - y0) / max(y1 - y0, 1e-9)
+        return int(left + (w - left - right) * fx), int(h - bottom - (h - top - bottom) * fy)
+
+    font, grey = cv2.FONT_HERSHEY_SIMPLEX, (60, 60, 60)
+    for k in range(6):
+        y = y0 + (y1 - y0) * k / 5
+        cv2.line(img, px(xmin, y), px(xmax, y), (225, 225, 225), 1)
+        cv2.putText(img, f'{y:.3g}', (4, px(xmin, y)[1] + 4), font, 0.4, grey, 1)
+    for k in range(5):
+        x = xmin + (xmax - xmin) * k / 4
+        cv2.putText(img, f'{x:.4g}', (px(x, y0)[0] - 10, h - bottom + 18), font, 0.4, grey, 1)
+    cv2.rectangle(img, px(xmin, y1), px(xmax, y0), (0, 0, 0), 1)
+    cv2.putText(img, xlabel, (w // 2 - 40, h - 12), font, 0.45, (0, 0, 0), 1)
+    cv2.putText(img, title, (left, 25), font, 0.5, (0, 0, 0), 1)
+    for i, (name, pts) in enumerate(series.items()):
+        c = LINE_COLORS[i % len(LINE_COLORS)]
+        xy = [px(x, y) for x, y in pts if np.isfinite(y)]
+        for a, b in zip(xy, xy[1:]):
+            cv2.line(img, a, b, c, 2, cv2.LINE_AA)
+        for p in xy:
+            cv2.circle(img, p, 3, c, -1)
+        cv2.putText(img, name, (w - right - 170, top + 20 + 18 * i), font, 0.45, c, 1)
+    return img

@@ -319,6 +319,40 @@ def test_evaluate_reports_models_and_baselines(trained, tmp_path):
     assert (tmp_path / 'grid.png').is_file() and (tmp_path / 'rollout.gif').is_file()
 
 
+def test_evaluate_past_max_future_frames_slides_and_draws_the_horizon_curve(trained, tmp_path):
+    """--horizon 10 on a model of max_future_frames 4: the rollouts step a sliding session, the curve has the
+    buckets 1-8 and 9-10 with copy-last-frame beside the model (recomputed here in numpy, with the stricter
+    pooled changed-object-pixel PSNR), no tokenizer row (past the offsets the dynamics pair encodes), and
+    horizon.png is written."""
+    from rodyn_ros.cli import main
+    from rodyn_ros.data.clip_dataset import ClipDataset
+
+    root, _ = trained
+    code = main(['evaluate', '--checkpoint', str(root / 'ar' / 'world_model'), '--data', str(SAMPLE_DATASET),
+                 '--horizon', '10', '--samples', '1', '--max-windows', '1', '--out', str(tmp_path), '--no-progress',
+                 '--no-action-following', '--no-rewards'])
+    assert code == 0
+    res = json.loads((tmp_path / 'results.json').read_text())
+    assert set(res['results']) == {'RoDyn', 'copy-last-frame'}
+    hc = res['horizon_curve']
+    assert hc['buckets'] == [[1, 8], [9, 10]] and set(hc['rows']) == {'RoDyn', 'copy-last-frame'}
+    assert set(hc['rows']['RoDyn']) == {'8', '10'} and np.isfinite(hc['rows']['RoDyn']['10']['psnr'])
+    w = ClipDataset(SAMPLE_DATASET, 2, 10, split='val', stride=12)[0]
+    real, last = w['rgb'][2:].astype(np.float64) / 255, w['rgb'][1].astype(np.float64) / 255
+    err = ((real - last) ** 2).mean(-1)
+    for (lo, hi), key in (((1, 8), '8'), ((9, 10), '10')):
+        want = np.mean([10 * np.log10(1 / max(e.mean(), 1e-10)) for e in err[lo - 1:hi]])
+        assert abs(hc['rows']['copy-last-frame'][key]['psnr'] - want) < 1e-3
+    obj = w['object_mask'][2:] > 0
+    changed = (np.abs(real - last).max(-1) > 8 / 255) & obj
+    changed &= (changed.reshape(10, -1).sum(1) >= 3)[:, None, None]
+    assert changed.any()                                # the window's last frame: the object starts to move
+    want = 10 * np.log10(1 / err[changed].mean())
+    assert abs(res['results']['copy-last-frame']['mean']['psnr_object_changed'] - want) < 1e-3
+    assert 'Quality by horizon' in (tmp_path / 'table.md').read_text()
+    assert (tmp_path / 'horizon.png').is_file()
+
+
 def test_evaluate_computes_fvd_with_i3d_weights_given_by_path(trained, tmp_path):
     from safetensors.torch import save_file
 

@@ -42,6 +42,32 @@ def object_moved(real: torch.Tensor, last: torch.Tensor, mask: torch.Tensor) -> 
     return (diff & mask.bool()).flatten(1).any(1)
 
 
+CHANGED_THRESHOLD = 8 / 255    # a pixel changed: some channel differs from the newest context frame by more
+CHANGED_MIN_PIXELS = 3         # a frame counts when at least this many object pixels changed
+
+
+def changed_object_pixels(real: torch.Tensor, last: torch.Tensor, mask: torch.Tensor,
+                          threshold: float = CHANGED_THRESHOLD, min_pixels: int = CHANGED_MIN_PIXELS) -> torch.Tensor:
+    """(N, H, W) bool: object pixels (`mask`) whose colour changed by more than `threshold` in some channel
+    against the newest context frame `last`, in frames with at least `min_pixels` of them (the stricter split
+    than `object_moved`: a one-level flicker of a still object is not motion; docs/model.md "Objects that
+    move")."""
+    changed = ((_to_float01(real) - _to_float01(last)).abs().amax(1) > threshold) & mask.bool()
+    enough = changed.flatten(1).sum(1) >= min_pixels
+    return changed & enough[:, None, None]
+
+
+def pooled_psnr(pred: torch.Tensor, target: torch.Tensor, sel: torch.Tensor) -> float:
+    """PSNR of the squared error pooled over every selected pixel (`sel` (N, H, W)) of all N frames, so a frame
+    with 3 changed pixels weighs 3 and one with 300 weighs 300; NaN when nothing is selected."""
+    n = int(sel.sum())
+    if n == 0:
+        return float('nan')
+    err = (_to_float01(pred) - _to_float01(target)).pow(2).mean(1)
+    mse = float((err * sel.double()).sum()) / n
+    return min(100.0, 10 * float(torch.log10(torch.tensor(1.0 / max(mse, 1e-10)))))
+
+
 def _gaussian(size: int = 11, sigma: float = 1.5) -> torch.Tensor:
     x = torch.arange(size, dtype=torch.float64) - (size - 1) / 2
     g = torch.exp(-x ** 2 / (2 * sigma ** 2))

@@ -73,6 +73,10 @@ def frame_metrics(phys: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
             moved = metrics.object_moved(real_rgb, last, obj)
             for key, sel in (('psnr_object_moved', moved), ('psnr_object_still', ~moved)):
                 vals[key] = [v for v in per[has & sel].tolist() if np.isfinite(v)]
+            changed = metrics.changed_object_pixels(real_rgb, last, obj & has[:, None, None])
+            pooled = [metrics.pooled_psnr(f, r, c) for f, r, c in zip(
+                fake_rgb.split(k), real_rgb.split(k), changed.split(k))]     # one value per window, as evaluate
+            vals['psnr_object_changed'] = [v for v in pooled if np.isfinite(v)]
     if lpips_fn is not None:
         vals['lpips'] = lpips_fn(fake_rgb, real_rgb).tolist()
     return vals

@@ -13,7 +13,12 @@ LPIPS and FVD only with weight files given by path (`--lpips-*`, `--i3d-weights`
 computed, never estimated.
 Decoding rows: `--passes P` (repeatable) adds a row of the same checkpoint decoded in P parallel passes per frame
 (a model trained with parallel_decoding, issue 13), to compare with its token-by-token row in one table.
-Writes results.json, table.md, grid.png and rollout.gif into --out.
+Long horizons: `--horizon` past the checkpoint's max_future_frames steps a rollout session, which slides its
+context window over its own imagined frames (model/rollout.py), as `rodyn synthesize` does for whole episodes.
+Every horizon past 8 frames also gets a curve: the metrics of the frames in each bucket (1-8, 9-16, 17-32,
+33-64, ...), copy-last-frame beside the models, as a table and horizon.png. The tokenizer's reconstruction row
+exists only within max_future_frames (the dynamics pair never encodes farther offsets).
+Writes results.json, table.md, grid.png and rollout.gif (and horizon.png) into --out.
 """
 from __future__ import annotations
 
@@ -37,7 +42,8 @@ from .reconstruction import keys_for
 
 KEYS = ['rgb', 'depth', 'robot_mask', 'robot_mask_valid', 'ee_pose', 'gripper', 'action']
 HIGHER_IS_BETTER = {'psnr': True, 'ssim': True, 'psnr_robot': True, 'psnr_object': True, 'mask_iou': True,
-                    'psnr_object_moved': True, 'psnr_object_still': True, 'depth_absrel': False, 'lpips': False}
+                    'psnr_object_moved': True, 'psnr_object_still': True, 'psnr_object_changed': True,
+                    'depth_absrel': False, 'lpips': False}
 PLANS = ('recorded', 'hold', 'mirrored')   # the action-following check (module docstring)
 
 
@@ -73,6 +79,9 @@ def frame_scores(pred: dict[str, torch.Tensor], real: dict[str, torch.Tensor], l
                 for key, sel in (('psnr_object_moved', moved), ('psnr_object_still', still)):
                     if sel.any():
                         out[key] = float(np.nanmean(per[sel].numpy()))
+                changed = metrics.changed_object_pixels(real['rgb'], last_rgb, obj)
+                if changed.any():
+                    out['psnr_object_changed'] = metrics.pooled_psnr(pred['rgb'], real['rgb'], changed)
     if pred.get('depth') is not None:
         out['depth_absrel'] = float(np.nanmean(metrics.depth_errors(pred['depth'], real['depth'])['absrel'].numpy()))
     if pred.get('mask') is not None and bool(real['robot_mask_valid'].all()):
@@ -109,6 +118,32 @@ class PassesDecoding:
     def rollout(self, *args, **kwargs):
         return self.model.rollout(*args, passes=self.passes, **kwargs)
 
+    def start(self, *args, **kwargs):
+        return self.model.start(*args, passes=self.passes, **kwargs)
+
+
+HORIZON_EDGES = (8, 16, 32, 64, 128, 256, 512)
+
+
+def horizon_buckets(horizon: int) -> list[tuple[int, int]]:
+    """(first, last) frame numbers (1-based, inclusive) of each curve bucket: 1-8, 9-16, 17-32, ... up to
+    `horizon` (the last bucket ends there)."""
+    edges = [e for e in HORIZON_EDGES if e < horizon] + [horizon]
+    return [(1 if i == 0 else edges[i - 1] + 1, e) for i, e in enumerate(edges)]
+
+
+def frames_of(clip: dict[str, Any], sl: slice) -> dict[str, Any]:
+    """The frames `sl` of a clip (per-frame tensors (K, ...); None entries stay None)."""
+    return {k: v[sl] if torch.is_tensor(v) and v.dim() > 0 else v for k, v in clip.items()}
+
+
+def imagine(model, ctx: dict[str, torch.Tensor], plan: torch.Tensor, **kwargs):
+    """model.rollout within max_future_frames; past it, a session stepped through the whole plan (it slides
+    its context window over its own imagined frames)."""
+    if plan.shape[1] <= model.transformer.cfg.max_future_frames:
+        return model.rollout(ctx, plan, **kwargs)
+    return model.start(ctx, **kwargs).step(plan)
+
     def __getattr__(self, name: str):
         return getattr(self.model, name)
 
@@ -133,6 +168,9 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
     idx = list(range(len(ds)))
     if max_windows is not None and len(idx) > max_windows:
         idx = [idx[round(i * (len(idx) - 1) / max(1, max_windows - 1))] for i in range(max_windows)]
+    buckets = horizon_buckets(horizon)
+    curve: dict[str, dict[int, list[list[dict[str, float]]]]] = defaultdict(lambda: defaultdict(list))
+    with_ceiling = horizon <= min(m.transformer.cfg.max_future_frames for m in models.values())
     scores: dict[str, list[list[dict[str, float]]]] = defaultdict(list)
     by_task: dict[str, dict[str, list[list[dict[str, float]]]]] = defaultdict(lambda: defaultdict(list))
     follow: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
@@ -150,33 +188,45 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
                 'depth': batch['depth'][0, t0 - 1].expand_as(real['depth']),
                 'mask': batch['robot_mask'][0, t0 - 1].float().expand_as(real['depth'])}
         window_scores = {'copy-last-frame': [frame_scores(last, real, lpips_fn, last['rgb'])]}
+        window_clips = {'copy-last-frame': [last]}
         shown = {'real': real}
         state = torch.cat([batch['ee_pose'][:, t0 - 1].float(), batch['gripper'][:, t0 - 1, None].float()], -1)
         plans = counterfactual_plans(plan.float(), state)
         for name, model in models.items():
             t = time.perf_counter()
-            r = model.rollout(ctx, plan, n_samples=samples, temperature=temperature, top_k=top_k, seed=seed + n)
+            r = imagine(model, ctx, plan, n_samples=samples, temperature=temperature, top_k=top_k, seed=seed + n)
             latency[name].append(time.perf_counter() - t)
-            per = []
+            per, preds = [], []
             for s in range(samples):
                 pred = {'rgb': r.rgb[0, s].cpu(), 'depth': None if r.depth is None else r.depth[0, s].cpu(),
                         'mask': None if r.mask is None else r.mask[0, s].cpu()}
                 per.append(frame_scores(pred, real, lpips_fn, last['rgb']))
+                preds.append(pred)
                 if s == 0:
                     shown[name] = pred
             window_scores[name] = per
+            window_clips[name] = preds
             if action_following and r.mask is not None and bool(real['robot_mask_valid'].all()):
                 for kind in PLANS:
-                    rr = r if kind == 'recorded' else model.rollout(
-                        ctx, plans[kind], n_samples=samples, temperature=temperature, top_k=top_k, seed=seed + n)
+                    rr = r if kind == 'recorded' else imagine(
+                        model, ctx, plans[kind], n_samples=samples, temperature=temperature, top_k=top_k,
+                        seed=seed + n)
                     iou = metrics.mask_iou(rr.mask[0].flatten(0, 1).cpu(),
                                            real['robot_mask'].repeat(samples, 1, 1)).mean()
                     follow[name][kind].append(float(iou))
-        rec = reconstruct_future(first, batch, t0)
-        window_scores['tokenizer reconstruction'] = [frame_scores(rec, real, lpips_fn, last['rgb'])]
+        rec = reconstruct_future(first, batch, t0) if with_ceiling else None
+        if rec is not None:
+            window_scores['tokenizer reconstruction'] = [frame_scores(rec, real, lpips_fn, last['rgb'])]
+        if len(buckets) > 1:
+            for name, preds in window_clips.items():
+                for lo, hi in buckets:
+                    sl = slice(lo - 1, hi)
+                    curve[name][hi].append([frame_scores(frames_of(p, sl), frames_of(real, sl), None,
+                                                         last['rgb'][sl]) for p in preds])
         if i3d is not None:
-            for name, clip in (('real', real['rgb']), ('copy-last-frame', last['rgb']),
-                               ('tokenizer reconstruction', rec['rgb']), *((k, shown[k]['rgb']) for k in models)):
+            rows = [('real', real['rgb']), ('copy-last-frame', last['rgb'])]
+            rows += [('tokenizer reconstruction', rec['rgb'])] if rec is not None else []
+            for name, clip in (*rows, *((k, shown[k]['rgb']) for k in models)):
                 clips[name].append(clip.contiguous())
         for name, sc in window_scores.items():
             scores[name].append(sc)
@@ -192,9 +242,12 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
         f['recorded_minus_mirrored'] = f['recorded'] - f['mirrored']
         f['windows'] = len(kinds['recorded'])
         following[name] = f
+    horizon_curve = {'buckets': buckets, 'rows': {
+        name: {str(hi): aggregate(per_bucket[hi])['mean'] for hi in per_bucket} for name, per_bucket in curve.items()}
+    } if curve else None
     return {'windows': len(idx), 'context_frames': t0, 'horizon': horizon, 'samples': samples,
             'temperature': temperature, 'top_k': top_k, 'results': table, 'tasks': tasks,
-            'action_following': following,
+            'action_following': following, 'horizon_curve': horizon_curve,
             'rollout_seconds': {k: {'mean': float(np.mean(v)), 'p95': float(np.percentile(v, 95))}
                                 for k, v in latency.items()},
             'examples': examples, 'fvd': fvd_table(i3d, clips, i3d_size) if i3d is not None else
@@ -226,7 +279,8 @@ def reconstruct_future(model, batch: dict[str, torch.Tensor], t0: int) -> dict[s
 
 HEAD = {'psnr': 'PSNR ↑', 'ssim': 'SSIM ↑', 'depth_absrel': 'depth AbsRel ↓', 'mask_iou': 'mask IoU ↑',
         'psnr_robot': 'PSNR in robot mask ↑', 'psnr_object': 'PSNR in object mask ↑',
-        'psnr_object_moved': 'object PSNR, moved ↑', 'psnr_object_still': 'object PSNR, still ↑', 'lpips': 'LPIPS ↓'}
+        'psnr_object_moved': 'object PSNR, moved ↑', 'psnr_object_still': 'object PSNR, still ↑',
+        'psnr_object_changed': 'changed object pixels, pooled PSNR ↑', 'lpips': 'LPIPS ↓'}
 
 
 def _rows(results: dict[str, Any], samples: int, cols: list[str], prefix: str = '', best: bool = True
@@ -269,10 +323,46 @@ def markdown(report: dict[str, Any]) -> str:
     if isinstance(fvd, dict):
         lines += ['', f'FVD (I3D features, one clip per window, {report["windows"]} clips; lower is better):', '',
                   '| model | FVD ↓ |', '| --- | --- |'] + [f'| {k} | {v:.1f} |' for k, v in fvd.items()]
+    if report.get('horizon_curve'):
+        lines += ['', horizon_markdown(report)]
     lines += ['', '| model | rollout time (mean) | p95 |', '| --- | --- | --- |']
     for name, lat in report.get('rollout_seconds', {}).items():
         lines.append(f'| {name} | {lat["mean"] * 1000:.0f} ms | {lat["p95"] * 1000:.0f} ms |')
     return '\n'.join(lines)
+
+
+CURVE_METRICS = ('psnr', 'ssim', 'depth_absrel', 'mask_iou', 'psnr_object_moved', 'psnr_object_changed')
+
+
+def horizon_markdown(report: dict[str, Any]) -> str:
+    """The long-horizon curve: one row per model and bucket of imagined frames (mean of N samples)."""
+    hc = report['horizon_curve']
+    cols = [c for c in CURVE_METRICS if any(c in b for r in hc['rows'].values() for b in r.values())]
+    lines = [f'Quality by horizon (the frames of each bucket, mean of {report["samples"]} samples; past '
+             'max_future_frames the session slides its context over its own imagined frames):', '',
+             '| model | frames | ' + ' | '.join(HEAD[c] for c in cols) + ' |', '|' + ' --- |' * (len(cols) + 2)]
+    for name, per in hc['rows'].items():
+        for lo, hi in hc['buckets']:
+            vals = per.get(str(hi), {})
+            lines.append(f'| {name} | {lo}-{hi} | ' + ' | '.join(
+                f'{vals[c]:.4f}' if c in vals else '-' for c in cols) + ' |')
+    return '\n'.join(lines)
+
+
+def save_horizon_plot(report: dict[str, Any], path: Path) -> Path:
+    """horizon.png: one panel per metric, x = the last frame of each bucket, a line per model."""
+    from ..viz import line_chart
+
+    hc = report['horizon_curve']
+    panels = []
+    for c in CURVE_METRICS:
+        series = {name: [(hi, per.get(str(hi), {}).get(c, float('nan'))) for _, hi in hc['buckets']]
+                  for name, per in hc['rows'].items()}
+        if any(np.isfinite(y) for pts in series.values() for _, y in pts):
+            panels.append(line_chart(series, HEAD[c], 'imagined frames (bucket end)', size=(480, 300)))
+    pairs = [np.concatenate(panels[i:i + 2], axis=1) if i + 1 < len(panels) else panels[i]
+             for i in range(0, len(panels), 2)]
+    return save_png(path, grid(pairs))
 
 
 def save_visuals(report: dict[str, Any], out: Path) -> tuple[Path, Path | None]:
@@ -314,7 +404,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
                         'trained with model.parallel_decoding)')
     p.add_argument('--data', required=True)
     p.add_argument('--split', default='val', choices=['train', 'val', 'all'])
-    p.add_argument('--horizon', type=positive_int, default=8)
+    p.add_argument('--horizon', type=positive_int, default=8,
+                   help='imagined frames per window; past max_future_frames the session slides its context, and '
+                        'past 8 a per-horizon curve is added (horizon.png)')
     p.add_argument('--samples', type=positive_int, default=4, help='stochastic rollouts per window (N)')
     p.add_argument('--temperature', type=nonneg_float, default=1.0)
     p.add_argument('--top-k', type=nonneg_int, default=100)
@@ -351,11 +443,6 @@ def run(args: argparse.Namespace) -> int:
     except (CheckpointError, ValueError) as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2
-    for name, model in models.items():
-        limit = model.transformer.cfg.max_future_frames
-        if args.horizon > limit:
-            print(f'error: --horizon {args.horizon} exceeds {name} max_future_frames ({limit})', file=sys.stderr)
-            return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)   # before the rollouts: a bad --out fails now, not after them
     i3d = None
@@ -374,11 +461,14 @@ def run(args: argparse.Namespace) -> int:
                       args.seed, args.max_windows, lpips_fn=lpips_fn, progress=not args.no_progress,
                       action_following=not args.no_action_following, i3d=i3d)
     png, gif = save_visuals(report, out)
+    if report.get('horizon_curve'):
+        save_horizon_plot(report, out / 'horizon.png')
     table = markdown(report)
     payload = {k: v for k, v in report.items() if k != 'examples'}
     if not args.no_rewards:
         from . import rewards
-        payload['reward'] = rewards.evaluate_rewards(models['RoDyn'], args.data, args.split, args.horizon,
+        within = min(args.horizon, models['RoDyn'].transformer.cfg.max_future_frames)   # the head's horizon
+        payload['reward'] = rewards.evaluate_rewards(models['RoDyn'], args.data, args.split, within,
                                                      args.max_windows, seed=args.seed, top_k=args.top_k,
                                                      temperature=args.temperature)
         table += '\n\n' + rewards.markdown(payload['reward'])

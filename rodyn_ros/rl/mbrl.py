@@ -331,40 +331,12 @@ def replay_reward_mean(replay: EpisodeReplay) -> float | None:
 
 # -- learning curve -----------------------------------------------------------------------------------------------
 def plot_curves(rows: list[dict[str, Any]], path: str | Path, title: str = '') -> Path:
-    """A PNG of success rate vs real frames, one line per run (drawn with OpenCV: matplotlib is not a
-    dependency)."""
-    import cv2
+    """A PNG of success rate vs real frames, one line per run."""
+    from ..viz import line_chart, save_png
 
-    from ..viz import save_png
-    w, h, left, right, top, bottom = 640, 400, 60, 20, 40, 50
-    img = np.full((h, w, 3), 255, np.uint8)
     runs = list(dict.fromkeys(r['run'] for r in rows))
-    xmax = max([r['frames'] for r in rows] + [1])
-
-    def px(frames: float, rate: float) -> tuple[int, int]:
-        return (int(left + (w - left - right) * frames / xmax), int(h - bottom - (h - top - bottom) * rate))
-
-    for k in range(6):
-        y = k / 5
-        cv2.line(img, px(0, y), px(xmax, y), (225, 225, 225), 1)
-        cv2.putText(img, f'{y:.1f}', (8, px(0, y)[1] + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (60, 60, 60), 1)
-    for k in range(5):
-        x = xmax * k / 4
-        cv2.putText(img, f'{int(x)}', (px(x, 0)[0] - 10, h - bottom + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                    (60, 60, 60), 1)
-    cv2.rectangle(img, px(0, 1), px(xmax, 0), (0, 0, 0), 1)
-    cv2.putText(img, 'real frames', (w // 2 - 40, h - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-    cv2.putText(img, title or 'eval success rate', (left, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-    colors = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40)]
-    for i, run in enumerate(runs):
-        pts = [px(r['frames'], r['success_rate']) for r in rows if r['run'] == run]
-        c = colors[i % len(colors)]
-        for a, b in zip(pts, pts[1:]):
-            cv2.line(img, a, b, c, 2, cv2.LINE_AA)
-        for p in pts:
-            cv2.circle(img, p, 3, c, -1)
-        cv2.putText(img, run, (w - right - 110, top + 20 + 18 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, c, 1)
-    return save_png(path, img)
+    series = {run: [(r['frames'], r['success_rate']) for r in rows if r['run'] == run] for run in runs}
+    return save_png(path, line_chart(series, title or 'eval success rate', 'real frames', y_range=(0.0, 1.0)))
 
 
 def run_mbrl(cfg: MBRLConfig, progress: bool = True) -> dict[str, Any]:
