@@ -15,6 +15,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .data import bag2dataset
     from .data.bag_source import BagError
     from .data.clip_store import ClipStoreError
+    from .eval import clouds as eval_clouds
     from .eval import ranking as eval_ranking
     from .eval import reconstruction as eval_tokenizer
     from .eval import rewards as eval_rewards
@@ -50,6 +51,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                      'imagined vs real futures on held-out windows, with baselines and ablations'),
         'eval-rewards': (eval_rewards.build_parser, eval_rewards.run,
                          'the reward head: predicted vs real step reward on held-out windows'),
+        'eval-clouds': (eval_clouds.build_parser, eval_clouds.run,
+                        'imagined whole episodes as point clouds: real object / robot points kept within 2 cm'),
         'eval-ranking': (eval_ranking.build_parser, eval_ranking.run,
                          'imagined vs real returns of noisy scripted episodes on held-out layouts (Spearman per task)'),
         'mbrl': (mbrl.build_parser, mbrl.run,

@@ -29,6 +29,7 @@ import numpy as np
 import zarr
 
 from ..config import ConfigError, load_config, to_dict
+from ..eval.clouds import cloud_fidelity
 from ..paths import config_path
 
 log = logging.getLogger(__name__)
@@ -132,69 +133,6 @@ def first_samples(dp3: str | Path) -> list[int]:
     """Episode numbers of an imagined DP3 store that are sample 0 of their source demo."""
     eps = zarr.open_group(str(dp3), mode='r').attrs.get('episodes', [])
     return [i for i, e in enumerate(eps) if sample_index(str(e.get('uid', ''))) == 0]
-
-
-# -- what the imagined clouds lose --------------------------------------------------------------------------
-def cloud_fidelity(real_dp3: str | Path, imagined_dp3: str | Path, real_store: str | Path, max_frames: int = 200,
-                   near_m: float = 0.02, seed: int = 0) -> dict[str, Any]:
-    """Imagined vs real point clouds of the same (demo, frame) pairs, imagined frames only: mean
-    nearest-neighbour distance each way (m), and the share of the real *object* points (the clip store's
-    object mask, back-projected and cropped as the export does) and robot points with an imagined point
-    within `near_m`: the objects an imagined cloud keeps or loses."""
-    from scipy.spatial import cKDTree
-
-    from ..data.clip_store import ClipStore
-    from ..data.point_cloud import backproject_cloud, camera_pose_from_row, crop_workspace
-
-    real = zarr.open_group(str(real_dp3), mode='r')
-    imag = zarr.open_group(str(imagined_dp3), mode='r')
-    store = ClipStore(real_store)
-    r_eps, i_eps = real.attrs['episodes'], imag.attrs['episodes']
-    r_ends, i_ends = np.asarray(real['meta/episode_ends'][:]), np.asarray(imag['meta/episode_ends'][:])
-    ws = real.attrs['workspace']
-    by_uid = {e['uid']: k for k, e in enumerate(r_eps)}
-    store_by_uid = {e.get('uid'): k for k, e in enumerate(store.episodes)}
-    pairs = []
-    for k, e in enumerate(i_eps):
-        src = re.sub(r'^imagined:', '', str(e.get('uid', ''))).split(':seed')[0]
-        if src not in by_uid or src not in store_by_uid:
-            continue
-        r0 = int(r_ends[by_uid[src] - 1]) if by_uid[src] else 0
-        i0 = int(i_ends[k - 1]) if k else 0
-        flags = np.asarray(imag['data/imagined'][i0:int(i_ends[k])])
-        pairs += [(src, t, r0 + t, i0 + t) for t in np.nonzero(flags)[0]]
-    if not pairs:
-        return {'frames': 0}
-    rng = np.random.default_rng(seed)
-    pairs = [pairs[j] for j in sorted(rng.permutation(len(pairs))[:max_frames])]
-    to_imag, to_real = [], []
-    kept: dict[str, list[float]] = {k: [] for k in ('object', 'robot', 'object_real', 'robot_real')}
-    episodes: dict[str, dict[str, np.ndarray]] = {}
-    for src, t, ri, ii in pairs:
-        rc, ic = real['data/point_cloud'][ri][:, :3], imag['data/point_cloud'][ii][:, :3]
-        ti, tr = cKDTree(ic), cKDTree(rc)
-        to_imag.append(float(ti.query(rc)[0].mean()))
-        to_real.append(float(tr.query(ic)[0].mean()))
-        if src not in episodes:
-            episodes[src] = store.episode(store_by_uid[src], ['rgb', 'depth', 'intrinsics', 'camera_pose',
-                                                              'object_mask', 'robot_mask'])
-        ep = episodes[src]
-        pos, rot = camera_pose_from_row(ep['camera_pose'][t])
-        for part in ('object', 'robot'):
-            depth = np.where(ep[f'{part}_mask'][t] > 0, ep['depth'][t], np.nan)
-            pts = crop_workspace(backproject_cloud(depth, ep['rgb'][t], ep['intrinsics'][t], pos, rot),
-                                 ws['box_min'], ws['box_max'])[:, :3]
-            if len(pts):   # the imagined cloud's coverage, and the real (sampled) cloud's as the ceiling
-                kept[part].append(float((ti.query(pts)[0] < near_m).mean()))
-                kept[f'{part}_real'].append(float((tr.query(pts)[0] < near_m).mean()))
-
-    def mean(v: list[float]) -> float | None:
-        return float(np.mean(v)) if v else None
-
-    return {'frames': len(pairs), 'real_to_imagined_m': mean(to_imag), 'imagined_to_real_m': mean(to_real),
-            'object_points_kept': mean(kept['object']), 'robot_points_kept': mean(kept['robot']),
-            'object_points_kept_by_real_cloud': mean(kept['object_real']),
-            'robot_points_kept_by_real_cloud': mean(kept['robot_real']), 'near_m': near_m}
 
 
 # -- the experiment -----------------------------------------------------------------------------------------
