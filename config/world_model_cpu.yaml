@@ -35,3 +35,4 @@ train:
   val_fraction: 0.1
   device: auto
   encode_batch: 32             # windows per tokenizer batch while building the token cache
+  window_stride: 1               # frames between two cached training windows' starts (2 halves the cache's cost)

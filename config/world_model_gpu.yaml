@@ -34,3 +34,4 @@ train:
   val_fraction: 0.1
   device: auto
   encode_batch: 128
+  window_stride: 1               # frames between two cached training windows' starts (2 halves the cache's cost)

@@ -273,6 +273,25 @@ def test_train_ar_writes_a_self_contained_checkpoint_that_learned(trained):
     assert meta['extra']['step'] == 60
 
 
+def test_window_stride_caches_every_other_window(trained, tmp_path):
+    """train.window_stride 2: the token cache holds the windows starting at every other frame of each episode
+    (about half of the stride-1 cache the fixture built), keyed so that a stride-1 cache is never reused."""
+    from rodyn_ros.data.clip_dataset import ClipDataset
+
+    root, _ = trained
+    cfg = load_config(ARRunConfig, overrides={
+        'model.width': 32, 'model.depth': 2, 'model.heads': 2, 'model.max_future_frames': 4,
+        'train.tokenizer': str(root / 'tok' / 'tokenizer'), 'train.future_frames': 4, 'train.steps': 1,
+        'train.batch_size': 4, 'train.val_every': 10, 'train.ckpt_every': 10, 'train.device': 'cpu',
+        'train.window_stride': 2})
+    train(cfg, SAMPLE_DATASET, tmp_path, progress=False)
+    with np.load(root / 'ar' / 'tokens_train.npz') as every, np.load(tmp_path / 'tokens_train.npz') as half:
+        n1, n2 = len(every['ctx']), len(half['ctx'])
+        assert str(every['key']) != str(half['key'])
+    assert n1 == len(ClipDataset(SAMPLE_DATASET, 2, 4, 'train'))
+    assert n2 == len(ClipDataset(SAMPLE_DATASET, 2, 4, 'train', stride=2)) and n1 // 2 <= n2 < n1
+
+
 def test_evaluate_reports_models_and_baselines(trained, tmp_path):
     from rodyn_ros.cli import main
 

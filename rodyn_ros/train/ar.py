@@ -54,6 +54,12 @@ class ARTrainConfig:
     val_fraction: float = 0.1
     device: str = 'auto'
     encode_batch: int = 32           # windows per tokenizer batch when building the token cache
+    window_stride: int = 1           # frames between the starts of two cached training windows (1: every
+                                     #   window; 2 halves the cache's encoding cost, e.g. for a CPU fine-tune)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.window_stride, bool) or not isinstance(self.window_stride, int) or self.window_stride < 1:
+            raise ConfigError(f'train.window_stride must be an integer >= 1, got {self.window_stride!r}')
 
 
 @dataclass
@@ -70,16 +76,17 @@ def token_cache(tok: Tokenizer, tok_sha: str, data: str | Path, split: str, tc: 
     """Load the cached tokens of a split, or build and save them."""
     key = {'version': CACHE_VERSION, 'tokenizer': tok_sha, 'data': str(Path(data).resolve()), 'split': split,
            't0': tc.context_frames, 'k': tc.future_frames, 'val_fraction': tc.val_fraction, 'seed': tc.seed,
-           'mask_size': mask_size}
+           'mask_size': mask_size, **({'stride': tc.window_stride} if tc.window_stride != 1 else {})}
     path = out / f'tokens_{split}.npz'
     if path.is_file():
         with np.load(path, allow_pickle=False) as z:
             if str(z['key']) == repr(key):
                 return {k: z[k] for k in z.files if k != 'key'}
-    ds = ClipDataset(data, tc.context_frames, tc.future_frames, split, tc.val_fraction, tc.seed, keys=WINDOW_KEYS)
+    ds = ClipDataset(data, tc.context_frames, tc.future_frames, split, tc.val_fraction, tc.seed, keys=WINDOW_KEYS,
+                     stride=tc.window_stride)
     if 'reward' in ds.store.keys:
         ds = ClipDataset(data, tc.context_frames, tc.future_frames, split, tc.val_fraction, tc.seed,
-                         keys=[*WINDOW_KEYS, 'reward'])
+                         keys=[*WINDOW_KEYS, 'reward'], stride=tc.window_stride)
     arrays = encode_windows(tok, ds, mask_size, tc.encode_batch, device, progress and main, f'tokens ({split})')
     if main:
         tmp = path.with_name(path.stem + '.tmp.npz')
