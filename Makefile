@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat setup.py | sha1sum | cut -c1-12)
 DEMO_OUT ?= out/demo
 
-.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation many-task clean
+.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation many-task motion clean
 
 # Offscreen OpenGL for MuJoCo (rodyn sim): EGL on Mesa, OSMesa as the alternative backend.
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
@@ -125,6 +125,45 @@ many-task: setup
 	  --max-windows 40 --no-rewards --out $(MT)/eval_heldout
 	$(R) evaluate --checkpoint $(MT)/world_model --data $(DATA) --split val --samples 4 --max-windows 40 \
 	  --no-rewards --out $(MT)/eval_val
+
+# Objects that move (docs/model.md "Objects that move"): the shipped default's dynamics pair fine-tuned with the
+# motion path (model.motion: a displacement field moves the reference frame before the gate), and beside it the
+# same fine-tune without it, at one identical budget; then each one's world model, and one table of both on
+# held-out layouts (the four default tasks and the held-out family), the long-horizon curve and the clouds.
+# The context pair stays frozen (its tokens are the default's). Every step resumes.
+MO := out/motion
+MO_TOK_STEPS ?= 160
+MO_AR_STEPS ?= 300
+MO_TOK := --data $(DATA),out/data/train46.zarr --init models/default/world_model --steps $(MO_TOK_STEPS) \
+  --batch-size 8 --set train.future_frames=8 --set train.lr=2.0e-4 --set train.warmup_steps=20 \
+  --set train.val_every=100 --set train.ckpt_every=25 --set train.freeze_context=true --set loss.object_weight=10
+MO_AR := --data out/data/train46.zarr --init models/default/world_model --steps $(MO_AR_STEPS) --set train.lr=4.0e-4 \
+  --set train.warmup_steps=20 --set train.ckpt_every=50 --set train.val_every=100 --set train.window_stride=2
+MO_EVAL := --split all --samples 4 --max-windows 40 --no-rewards
+motion: setup
+	$(R) sim --episodes 50 --val-episodes 5 --seed 1 --out $(DATA)
+	$(R) sim --tasks family:train --episodes 6 --val-episodes 1 --seed 11 --out out/data/train46.zarr
+	$(R) sim --tasks family:heldout --episodes 0 --val-episodes 10 --seed 7 --out out/data/heldout.zarr
+	$(R) sim --config config/sim_long.yaml --episodes 0 --val-episodes 5 --seed 1 --out out/data/long.zarr
+	$(R) sim --config config/sim_long.yaml --tasks family:heldout --episodes 0 --val-episodes 5 --seed 7 \
+	  --out out/data/long_heldout.zarr
+	$(R) train-tokenizer $(MO_TOK) --out $(MO)/tok_motion --set model.motion=true --set loss.warp=0.5 \
+	  --set loss.flow_object=0.1
+	$(R) train-tokenizer $(MO_TOK) --out $(MO)/tok_blend
+	$(R) train-ar $(MO_AR) --tokenizer $(MO)/tok_motion/tokenizer --out $(MO)/ar_motion
+	$(R) train-ar $(MO_AR) --tokenizer $(MO)/tok_blend/tokenizer --out $(MO)/ar_blend
+	$(R) export $(MO)/ar_motion/world_model $(MO)/motion --half --force
+	$(R) export $(MO)/ar_blend/world_model $(MO)/blend --half --force
+	$(R) evaluate --checkpoint $(MO)/motion --ablation "blend (control)=$(MO)/blend" \
+	  --ablation "shipped default=models/default/world_model" --data $(DATA) $(MO_EVAL) --split val --out $(MO)/eval_val
+	$(R) evaluate --checkpoint $(MO)/motion --ablation "blend (control)=$(MO)/blend" \
+	  --ablation "shipped default=models/default/world_model" --data out/data/heldout.zarr $(MO_EVAL) \
+	  --out $(MO)/eval_heldout
+	$(R) evaluate --checkpoint $(MO)/motion --data out/data/long.zarr --horizon 64 --no-action-following \
+	  $(MO_EVAL) --out $(MO)/eval_long
+	$(R) evaluate --checkpoint $(MO)/motion --data out/data/long_heldout.zarr --horizon 64 --no-action-following \
+	  $(MO_EVAL) --out $(MO)/eval_long_heldout
+	$(R) eval-clouds --checkpoint $(MO)/motion --data $(DATA) --split val --out $(MO)/clouds
 
 # Regenerates the small sample data shipped in samples/ (see samples/README.md).
 samples: setup

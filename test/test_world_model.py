@@ -372,6 +372,27 @@ def test_evaluate_past_max_future_frames_slides_and_draws_the_horizon_curve(trai
     assert (tmp_path / 'horizon.png').is_file()
 
 
+def test_evaluate_gives_each_distinct_tokenizer_its_own_ceiling_row(trained, tmp_path):
+    """Two world models on different tokenizers: each gets its tokenizer's reconstruction row (a design
+    comparison needs both ceilings); a second copy of the same model does not."""
+    from tiny_models import write_tiny_checkpoints
+
+    from rodyn_ros.eval.rollouts import evaluate, markdown
+
+    root, _ = trained
+    first = root / 'ar' / 'world_model'
+    other = write_tiny_checkpoints(tmp_path, max_future=4)[0]
+    report = evaluate({'RoDyn': load_world_model(first), 'same': load_world_model(first),
+                       'other': load_world_model(other)}, SAMPLE_DATASET, horizon=4, samples=1, max_windows=1,
+                      progress=False, action_following=False)
+    assert set(report['results']) == {'RoDyn', 'same', 'other', 'copy-last-frame', 'tokenizer reconstruction',
+                                      'tokenizer reconstruction (other)'}
+    a, b = (report['results'][k]['mean']['psnr'] for k in ('tokenizer reconstruction',
+                                                           'tokenizer reconstruction (other)'))
+    assert a != b
+    assert '| tokenizer reconstruction (other) |' in markdown(report)
+
+
 def test_evaluate_computes_fvd_with_i3d_weights_given_by_path(trained, tmp_path):
     from safetensors.torch import save_file
 

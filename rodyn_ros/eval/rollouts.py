@@ -5,7 +5,8 @@ Reported per model: the mean over the N samples, and the best of N (for each win
 sample: max PSNR / SSIM / IoU, min AbsRel / LPIPS), for PSNR, SSIM, depth AbsRel, mask IoU, PSNR inside the
 real robot mask (where the dynamics are) and inside the movable-object mask (where the store has one: what a
 scene-erasing model loses). Baselines in the same run: copy-last-frame, the tokenizer's own reconstruction of
-the real future (the ceiling the world model can reach), and any ablation checkpoints. The same table per
+the real future (the ceiling the world model can reach; one row per distinct tokenizer among the models), and
+any ablation checkpoints. The same table per
 task when the episodes name their task (evaluate a store of tasks never trained on to get held-out rows).
 Action following: each window is also rolled out with the current pose held and with the recorded motion
 mirrored about it; the predicted robot mask is scored against the real future mask for all three plans.
@@ -132,6 +133,12 @@ def horizon_buckets(horizon: int) -> list[tuple[int, int]]:
     return [(1 if i == 0 else edges[i - 1] + 1, e) for i, e in enumerate(edges)]
 
 
+def tokenizer_sha(model) -> str | None:
+    """The SHA-256 of the tokenizer a world model was trained on (None when its checkpoint does not say):
+    rows of models on another tokenizer get their own ceiling row."""
+    return getattr(getattr(model, 'model', model), 'tokenizer_sha256', None)
+
+
 def frames_of(clip: dict[str, Any], sl: slice) -> dict[str, Any]:
     """The frames `sl` of a clip (per-frame tensors (K, ...); None entries stay None)."""
     return {k: v[sl] if torch.is_tensor(v) and v.dim() > 0 else v for k, v in clip.items()}
@@ -171,6 +178,7 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
     buckets = horizon_buckets(horizon)
     curve: dict[str, dict[int, list[list[dict[str, float]]]]] = defaultdict(lambda: defaultdict(list))
     with_ceiling = horizon <= min(m.transformer.cfg.max_future_frames for m in models.values())
+    ceiling_rows = [name for name, m in list(models.items())[1:] if tokenizer_sha(m) != tokenizer_sha(first)]
     scores: dict[str, list[list[dict[str, float]]]] = defaultdict(list)
     by_task: dict[str, dict[str, list[list[dict[str, float]]]]] = defaultdict(lambda: defaultdict(list))
     follow: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
@@ -217,6 +225,10 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
         rec = reconstruct_future(first, batch, t0) if with_ceiling else None
         if rec is not None:
             window_scores['tokenizer reconstruction'] = [frame_scores(rec, real, lpips_fn, last['rgb'])]
+            for name in ceiling_rows:    # the other models' own tokenizers (`ceiling_rows`)
+                other = reconstruct_future(models[name], batch, t0)
+                window_scores[f'tokenizer reconstruction ({name})'] = [
+                    frame_scores(other, real, lpips_fn, last['rgb'])]
         if len(buckets) > 1:
             for name, preds in window_clips.items():
                 for lo, hi in buckets:
@@ -287,7 +299,7 @@ def _rows(results: dict[str, Any], samples: int, cols: list[str], prefix: str = 
           ) -> list[str]:
     lines = []
     for name, r in results.items():
-        kinds = [('mean', r['mean'])] if name in ('copy-last-frame', 'tokenizer reconstruction') else [
+        kinds = [('mean', r['mean'])] if name == 'copy-last-frame' or name.startswith('tokenizer reconstruction') else [
             (f'mean of {samples}', r['mean'])] + ([(f'best of {samples}', r['best'])] if best else [])
         for label, vals in kinds:
             row = prefix + (name if label == 'mean' else f'{name} ({label})')

@@ -84,6 +84,7 @@ def load_world_model(prefix: str | Path, device: torch.device | str = 'cpu') -> 
         raise ckpt.CheckpointError(f'{prefix}: {exc}') from exc
     wm = wm.to(_device(device)).eval()
     wm.data_info = dict(data_info)   # rate_hz, resolution, action space of the training data
+    wm.tokenizer_sha256 = meta['config'].get('tokenizer_sha256')   # which tokenizer its tokens are of
     return wm
 
 
