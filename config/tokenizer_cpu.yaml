@@ -18,6 +18,10 @@ model:
   restart_every: 200               # dead-code restart period in steps (0: off)
   refine_channels: 32              # 3x3 conv refinement of the un-patchified outputs (0: off)
   reference: true                  # future frames = gated blend of the newest context frame and new content
+  motion: false                    # the blend's reference moved by a displacement field decoded from the tokens
+                                   #   (needs reference; a fine-tune from a checkpoint without it adds it at the
+                                   #   identity; docs/model.md "Objects that move")
+  max_flow: 0.25                   # largest displacement, as a fraction of the frame side
 loss:
   rgb_l1: 1.0
   depth_l1: 1.0                    # L1 on valid depth, normalized by the dataset's depth mean / std
@@ -30,6 +34,9 @@ loss:
   perceptual: 0.0                  # > 0 needs perceptual_weights (torchvision vgg16 .pth / .safetensors)
   perceptual_weights: null
   content: 0.5                     # the same terms on the blend's new content alone (reference: true; keeps it learning)
+  warp: 0.0                        # the same terms on the moved reference alone (motion: true; keeps the flow learning)
+  flow_object: 0.0                 # L1 (px) of the flow on moved-object pixels vs their mask's centroid shift
+                                   #   (motion: true, stores with object_mask)
   adversarial: 0.0                 # PatchGAN hinge loss; off at 64x64
   adversarial_start: 2000
 train:
@@ -53,3 +60,4 @@ train:
   init: ''                         # tokenizer or world-model checkpoint prefix a new run starts from (or --init):
                                    #   its architecture, depth normalization and weights replace model:; the run
                                    #   records it, so train-ar --init accepts world models of that tokenizer
+  freeze_context: false            # train the dynamics pair only (context tokens stay the init's; no context backward)

@@ -19,6 +19,10 @@ model:
   restart_every: 500
   refine_channels: 64
   reference: true                  # future frames = gated blend of the newest context frame and new content
+  motion: false                    # the blend's reference moved by a displacement field decoded from the tokens
+                                   #   (needs reference; a fine-tune from a checkpoint without it adds it at the
+                                   #   identity; docs/model.md "Objects that move")
+  max_flow: 0.25                   # largest displacement, as a fraction of the frame side
 loss:
   rgb_l1: 1.0
   depth_l1: 1.0
@@ -31,6 +35,9 @@ loss:
   perceptual: 0.0                  # set 0.1 with perceptual_weights: /path/to/vgg16.pth
   perceptual_weights: null
   content: 0.5                     # the same terms on the blend's new content alone (reference: true; keeps it learning)
+  warp: 0.0                        # the same terms on the moved reference alone (motion: true; keeps the flow learning)
+  flow_object: 0.0                 # L1 (px) of the flow on moved-object pixels vs their mask's centroid shift
+                                   #   (motion: true, stores with object_mask)
   adversarial: 0.0
   adversarial_start: 20000
 train:
@@ -54,3 +61,4 @@ train:
   init: ''                         # tokenizer or world-model checkpoint prefix a new run starts from (or --init):
                                    #   its architecture, depth normalization and weights replace model:; the run
                                    #   records it, so train-ar --init accepts world models of that tokenizer
+  freeze_context: false            # train the dynamics pair only (context tokens stay the init's; no context backward)
