@@ -12,7 +12,7 @@ from .config import ConfigError
 
 def main(argv: Sequence[str] | None = None) -> int:
     from . import export
-    from .data import bag2dataset
+    from .data import bag2dataset, check_store
     from .data.bag_source import BagError
     from .data.clip_store import ClipStoreError
     from .eval import ranking as eval_ranking
@@ -36,6 +36,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     commands = {
         'bag2dataset': (bag2dataset.build_parser, bag2dataset.run,
                         'convert rosbag2 / mcap demos into a clip store'),
+        'check-store': (check_store.build_parser, check_store.run,
+                        "a clip store's health: metadata and every committed chunk, nothing changed"),
         'sim': (sim_cli.build_parser, sim_cli.run,
                 'scripted Meta-World demonstrations (any of the 50 scripted tasks; --list-tasks) into a clip store'),
         'train-tokenizer': (train_tokenizer.build_parser, train_tokenizer.run,

@@ -178,7 +178,7 @@ def test_a_damaged_store_is_a_clip_store_error_naming_it(tmp_path):
         if not chunk.name.startswith('.'):
             chunk.write_bytes(b'\x00garbage' * 8)
     ds = ClipDataset(bad, 2, 2, split='all', keys=['rgb'])
-    with pytest.raises(ClipStoreError, match=r'bad_chunks.zarr: frames 0\.\.3 cannot be read .* damaged'):
+    with pytest.raises(ClipStoreError, match=r'bad_chunks.zarr: frames 0\.\.3 of data/rgb cannot be read .* damaged'):
         ds[0]
     no_ends = tmp_path / 'no_ends.zarr'
     shutil.copytree(SAMPLE_DATASET, no_ends)

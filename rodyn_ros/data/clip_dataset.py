@@ -238,12 +238,8 @@ class ClipDataset:
         if not -len(self) <= i < len(self):
             raise IndexError(f'window {i} out of range [0, {len(self)})')
         w = self.windows[i]
-        try:
-            item = {k: a[w.start:w.start + self.window] for k, a in self._arrays.items()}
-        except (RuntimeError, ValueError) as exc:   # a damaged chunk: name the store and the frames, not blosc
-            where = getattr(self.store, 'path', None) or ', '.join(map(str, getattr(self.store, 'paths', [])))
-            raise ClipStoreError(f'{where}: frames {w.start}..{w.start + self.window - 1} cannot be '
-                                 f'read ({exc}); the store is damaged') from exc
+        # store.data reads check their chunks: a damaged one is a ClipStoreError naming the store and frames
+        item = {k: a[w.start:w.start + self.window] for k, a in self._arrays.items()}
         item['episode'] = np.int64(w.episode)
         item['start'] = np.int64(w.start - self.store.episode_slice(w.episode).start)
         return item

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import itertools
 import json
 import math
 import os
@@ -77,6 +78,20 @@ class EpisodeData:
 
 class ClipStoreError(RuntimeError):
     """The store is missing, inconsistent, or incompatible with what is being appended."""
+
+
+class DamagedStoreError(ClipStoreError):
+    """Committed rows that cannot be read: a chunk file is missing, truncated or does not decode."""
+
+    def __init__(self, store: Path, array: str, start: int, stop: int, why: str, episode: int | None = None):
+        self.store, self.array, self.start, self.stop, self.why = store, array, start, stop, why
+        self.episode = episode
+        super().__init__(str(self))
+
+    def __str__(self) -> str:
+        ep = f'episode {self.episode}, ' if self.episode is not None else ''
+        return (f'{self.store}: {ep}frames {self.start}..{self.stop - 1} of {self.array} cannot be read '
+                f'({self.why}); the store is damaged')
 
 
 class StoreBusyError(ClipStoreError):
@@ -144,6 +159,172 @@ class StoreLock:
             self._fd = None
 
 
+# Metadata limits of the validating reader: far above what the writer produces (a .zarray is ~400 bytes,
+# meta/.zattrs ~3 KB per episode, an image chunk 16 frames), they refuse damage before anything is allocated.
+MAX_ATTRS_BYTES = 1 << 20            # .zgroup, .zarray, /.zattrs
+MAX_META_ATTRS_BYTES = 256 << 20     # meta/.zattrs (episode list + statistics)
+MAX_CHUNK_BYTES = 256 << 20          # one decompressed chunk
+MAX_RESOLUTION = 4096
+
+
+def _read_json(store: Path, name: str, limit: int) -> dict[str, Any]:
+    """One metadata file of the store, parsed strictly: a mapping, or ClipStoreError naming the file."""
+    path = store / name
+    try:
+        size = path.stat().st_size
+        if not path.is_file():
+            raise ClipStoreError(f'{store}: {name} is not a regular file; the store is damaged')
+        if size > limit:
+            raise ClipStoreError(f'{store}: {name} is {size:,} bytes, more than the {limit:,} this reader '
+                                 'accepts; the store is damaged')
+        text = path.read_bytes().decode('utf-8')
+        value = json.loads(text)
+    except FileNotFoundError:
+        raise ClipStoreError(f'{store}: {name} is missing; the store is damaged') from None
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise ClipStoreError(f'{store}: {name} is not valid JSON ({type(exc).__name__}: {str(exc)[:120]}); '
+                             'the store is damaged') from None
+    except OSError as exc:
+        raise ClipStoreError(f'{store}: {name} cannot be read: {exc.strerror or exc}') from None
+    if not isinstance(value, dict):
+        raise ClipStoreError(f'{store}: {name} must hold a JSON object, got {type(value).__name__}; the store '
+                             'is damaged')
+    return value
+
+
+def _check_root_attrs(store: Path, attrs: dict[str, Any]) -> dict[str, Any]:
+    if attrs.get('format') != FORMAT:
+        raise ClipStoreError(f'{store}: format is {attrs.get("format")!r}, expected {FORMAT!r}')
+    if attrs.get('format_version') != FORMAT_VERSION:
+        raise ClipStoreError(f'{store}: format_version {attrs.get("format_version")}, this code reads '
+                             f'{FORMAT_VERSION}')
+    res = attrs.get('resolution')
+    if (not isinstance(res, list) or len(res) != 2 or not all(type(v) is int and 1 <= v <= MAX_RESOLUTION
+                                                               for v in res)):
+        raise ClipStoreError(f'{store}: .zattrs resolution must be [width, height], each in [1, '
+                             f'{MAX_RESOLUTION}], got {res!r}')
+    rate = attrs.get('rate_hz')
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not (math.isfinite(rate) and rate > 0):
+        raise ClipStoreError(f'{store}: .zattrs rate_hz must be a finite number > 0, got {rate!r}')
+    names = attrs.get('action_names')
+    if not isinstance(names, list) or not all(isinstance(v, str) for v in names):
+        raise ClipStoreError(f'{store}: .zattrs action_names must be a list of strings, got {names!r}')
+    return attrs
+
+
+def _check_zarray(store: Path, name: str, meta: dict[str, Any], expected: tuple[str, tuple] | None,
+                  resolution: tuple[int, int] | None) -> None:
+    """A `.zarray` that zarr can open and that fits the layout, before any chunk is allocated."""
+    def bad(why: str) -> ClipStoreError:
+        return ClipStoreError(f'{store}: {name}/.zarray {why}; the store is damaged')
+
+    shape, chunks = meta.get('shape'), meta.get('chunks')
+    if meta.get('zarr_format') != 2:
+        raise bad(f'has zarr_format {meta.get("zarr_format")!r}, expected 2')
+    for label, value, low in (('shape', shape, 0), ('chunks', chunks, 1)):
+        if (not isinstance(value, list) or not value or
+                not all(type(v) is int and low <= v < 2 ** 62 for v in value)):
+            raise bad(f'{label} must be a non-empty list of integers >= {low}, got {str(value)[:80]}')
+    if len(shape) != len(chunks):
+        raise bad(f'shape {shape} and chunks {chunks} differ in length')
+    try:
+        dtype = np.dtype(meta.get('dtype'))
+    except (TypeError, ValueError):
+        raise bad(f'dtype {meta.get("dtype")!r} is not a numpy dtype') from None
+    if dtype.hasobject or dtype.fields is not None or dtype.itemsize == 0:
+        raise bad(f'dtype {meta.get("dtype")!r} is not a plain numeric type')
+    comp = meta.get('compressor')
+    if comp is not None:
+        try:
+            numcodecs.get_codec(dict(comp))
+        except (TypeError, ValueError, KeyError) as exc:
+            raise bad(f'compressor {str(comp)[:80]} is not usable ({exc})') from None
+    if meta.get('filters') is not None:
+        raise bad(f'has filters {str(meta.get("filters"))[:80]}; clip stores have none')
+    if meta.get('order') not in ('C', 'F'):
+        raise bad(f'order {meta.get("order")!r} is not C or F')
+    chunk_bytes = math.prod(chunks) * dtype.itemsize
+    if chunk_bytes > MAX_CHUNK_BYTES:
+        raise bad(f'chunks {chunks} of {dtype} are {chunk_bytes:,} bytes each, more than the limit of '
+                  f'{MAX_CHUNK_BYTES:,}')
+    if expected is not None:
+        want_dtype, frame = expected
+        if dtype != np.dtype(want_dtype):
+            raise bad(f'dtype is {dtype}, expected {np.dtype(want_dtype)}')
+        if resolution is not None:
+            w, h = resolution
+            want = tuple(h if i == 0 and v is None else w if v is None else v for i, v in enumerate(frame))
+        else:
+            want = frame
+        if tuple(shape[1:]) != want:
+            raise bad(f'per-frame shape is {tuple(shape[1:])}, the store\'s resolution needs {want}')
+
+
+def _listed_arrays(store: Path) -> list[str]:
+    """The array folders under data/ (each must hold a .zarray)."""
+    try:
+        return sorted(p.name for p in (store / 'data').iterdir() if p.is_dir() and not p.name.startswith('.'))
+    except OSError as exc:
+        raise ClipStoreError(f'{store}: data/ cannot be listed: {exc.strerror or exc}') from None
+
+
+class CheckedArray:
+    """The committed rows of one array, read through zarr with the checks zarr does not make: every chunk a
+    read touches must exist (zarr silently returns its fill value, zeros, for a missing one), and a chunk
+    that does not decompress is a DamagedStoreError naming the store, the array and the frames."""
+
+    def __init__(self, store: Path, name: str, arr: Any, rows: int):
+        self.store, self.name, self.zarr = store, name, arr
+        self.shape = (int(rows), *arr.shape[1:])
+        self.dtype, self.chunks = arr.dtype, arr.chunks
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    def __getitem__(self, index: Any) -> np.ndarray:
+        rest: tuple = ()
+        if isinstance(index, tuple):
+            index, rest = (index[0], index[1:]) if index else (slice(None), ())
+        n = self.shape[0]
+        if isinstance(index, slice):
+            start, stop, step = index.indices(n)
+            if step != 1:
+                raise IndexError(f'{self.name}: only contiguous row slices are supported')
+            stop = max(start, stop)
+            rows: Any = slice(start, stop)
+        else:
+            start = int(index)
+            if start < 0:
+                start += n
+            if not 0 <= start < n:
+                raise IndexError(f'row {index} out of range [0, {n}) of {self.name}')
+            stop, rows = start + 1, start
+        self.require_chunks(start, stop)
+        try:
+            return self.zarr[(rows, *rest)]
+        except (RuntimeError, ValueError) as exc:   # blosc: 'error during blosc decompression', a short chunk
+            raise DamagedStoreError(self.store, self.name, start, stop, str(exc)) from exc
+
+    def require_chunks(self, start: int, stop: int) -> None:
+        """DamagedStoreError unless every chunk file holding rows [start, stop) exists."""
+        if stop <= start:
+            return
+        c0 = self.chunks[0]
+        grid = [range(start // c0, (stop - 1) // c0 + 1)]
+        grid += [range(-(-s // c)) for s, c in zip(self.shape[1:], self.chunks[1:])]
+        store = self.zarr.chunk_store
+        for idx in itertools.product(*grid):
+            key = self.zarr._chunk_key(idx)
+            if key not in store:
+                lo, hi = max(start, idx[0] * c0), min(stop, (idx[0] + 1) * c0)
+                raise DamagedStoreError(self.store, self.name, lo, hi,
+                                        f'chunk file {key} is missing; zarr would read it as zeros')
+
+
 def _is_image_key(shape: tuple) -> bool:
     return len(shape) >= 2
 
@@ -160,7 +341,11 @@ class EpisodeRows:
 
     def episode(self, i: int, keys: list[str] | None = None) -> dict[str, np.ndarray]:
         sl = self.episode_slice(i)
-        return {k: self.data[k][sl] for k in (keys or self.keys)}
+        try:
+            return {k: self.data[k][sl] for k in (keys or self.keys)}
+        except DamagedStoreError as exc:
+            exc.episode = i
+            raise
 
 
 class ClipStore(EpisodeRows):
@@ -173,7 +358,8 @@ class ClipStore(EpisodeRows):
         if not (self.path / '.zgroup').is_file():
             raise ClipStoreError(f'{self.path} is not a clip store (no zarr group there)')
         self.mode = mode
-        self.root = self.data = self.meta = None
+        self.root = self._zdata = self.meta = None
+        self.data: dict[str, CheckedArray] = {}
         self._lock = StoreLock(self.path, lock_timeout_s) if mode == 'a' else None
         self._lock_depth = 0
         self._open()
@@ -182,23 +368,25 @@ class ClipStore(EpisodeRows):
                 pass
 
     def _open(self) -> None:
-        """(Re)read the store from disk: another process may have committed since."""
-        if self.root is None:
-            self.root = zarr.open_group(str(self.path), mode='r' if self.mode == 'r' else 'r+')
-        else:
-            self.root.attrs.refresh()
-        attrs = dict(self.root.attrs)
-        if attrs.get('format') != FORMAT:
-            raise ClipStoreError(f'{self.path}: format is {attrs.get("format")!r}, expected {FORMAT!r}')
-        if attrs.get('format_version') != FORMAT_VERSION:
-            raise ClipStoreError(f'{self.path}: format_version {attrs.get("format_version")}, this code reads '
-                                 f'{FORMAT_VERSION}')
-        self.attrs = attrs
-        if self.meta is None:
-            self.data = self.root['data']
-            self.meta = self.root['meta']
-        else:
-            self.meta.attrs.refresh()
+        """(Re)read the store from disk: another process may have committed since.
+
+        Every metadata file is parsed and checked here (`_read_json`, `_check_zarray`) before zarr sees it, so
+        a damaged store is a ClipStoreError naming the file, never a decoder's traceback or a huge allocation."""
+        self.attrs = _check_root_attrs(self.path, _read_json(self.path, '.zattrs', MAX_ATTRS_BYTES))
+        for name in ('data', 'meta'):
+            if not (self.path / name / '.zgroup').is_file():
+                raise ClipStoreError(f'{self.path}: {name}/.zgroup is missing (not a clip store, or damaged)')
+            _read_json(self.path, f'{name}/.zgroup', MAX_ATTRS_BYTES)
+        try:
+            if self.root is None:
+                self.root = zarr.open_group(str(self.path), mode='r' if self.mode == 'r' else 'r+')
+                self._zdata = self.root['data']
+                self.meta = self.root['meta']
+            else:
+                self.root.attrs.refresh()
+                self.meta.attrs.refresh()
+        except (KeyError, ValueError, TypeError) as exc:
+            raise ClipStoreError(f'{self.path}: cannot be opened as a zarr group: {exc}') from exc
         self._load_meta()
 
     # -- creation ----------------------------------------------------------------------------------------
@@ -263,26 +451,57 @@ class ClipStore(EpisodeRows):
 
     # -- reading -----------------------------------------------------------------------------------------
     def _load_meta(self) -> None:
-        meta_attrs = dict(self.meta.attrs)
-        self.episodes: list[dict[str, Any]] = list(meta_attrs.get('episodes', []))
-        self.stats: dict[str, Any] = dict(meta_attrs.get('stats', {}))
+        if not (self.path / 'meta' / '.zattrs').is_file():
+            raise ClipStoreError(f'{self.path}: meta/.zattrs is missing (it lists the committed episodes); the '
+                                 'store is damaged')
+        meta_attrs = _read_json(self.path, 'meta/.zattrs', MAX_META_ATTRS_BYTES)
+        episodes, stats = meta_attrs.get('episodes', []), meta_attrs.get('stats', {})
+        if not isinstance(episodes, list) or not all(isinstance(e, dict) for e in episodes):
+            raise ClipStoreError(f'{self.path}: meta/.zattrs "episodes" must be a list of mappings')
+        if not isinstance(stats, dict):
+            raise ClipStoreError(f'{self.path}: meta/.zattrs "stats" must be a mapping, got {type(stats).__name__}')
+        self.episodes: list[dict[str, Any]] = list(episodes)
+        self.stats: dict[str, Any] = dict(stats)
         n = len(self.episodes)
+        if not (self.path / 'meta' / 'episode_ends' / '.zarray').is_file():
+            raise ClipStoreError(f'{self.path}: meta/episode_ends is missing (not a clip store, or damaged)')
+        _check_zarray(self.path, 'meta/episode_ends',
+                      _read_json(self.path, 'meta/episode_ends/.zarray', MAX_ATTRS_BYTES), ('int64', ()), None)
         try:
-            ends = np.asarray(self.meta['episode_ends'][:], dtype=np.int64)
-        except KeyError:
-            raise ClipStoreError(f'{self.path}: meta/episode_ends is missing (not a clip store, or damaged)') from None
-        except (RuntimeError, ValueError) as exc:   # a chunk that does not decompress
-            raise ClipStoreError(f'{self.path}: meta/episode_ends cannot be read: {exc}') from exc
-        if ends.size < n:
-            raise ClipStoreError(f'{self.path}: {n} committed episodes but only {ends.size} episode_ends')
-        ends = ends[:n]
+            ends_arr = self.meta['episode_ends']
+        except (KeyError, ValueError, TypeError) as exc:
+            raise ClipStoreError(f'{self.path}: meta/episode_ends cannot be opened: {exc}') from exc
+        if ends_arr.shape[0] < n:
+            raise ClipStoreError(f'{self.path}: {n} committed episodes but only {ends_arr.shape[0]} episode_ends')
+        ends = np.asarray(CheckedArray(self.path, 'meta/episode_ends', ends_arr, n)[:n], dtype=np.int64)
         if n and (ends[0] <= 0 or np.any(np.diff(ends) <= 0)):
             raise ClipStoreError(f'{self.path}: meta/episode_ends is not strictly increasing: {ends.tolist()}')
+        lengths = np.diff(ends, prepend=0)
+        for i, (info, length) in enumerate(zip(self.episodes, lengths.tolist())):
+            if 'n_frames' in info and info['n_frames'] != length:
+                raise ClipStoreError(f'{self.path}: meta/.zattrs says episode {i} has {info["n_frames"]!r} frames, '
+                                     f'meta/episode_ends gives it {length}; the store is damaged')
         self.episode_ends = ends
         rows = self.n_frames
-        for key, arr in self.data.arrays():
-            if arr.shape[0] < rows:
-                raise ClipStoreError(f'{self.path}: data/{key} has {arr.shape[0]} rows, episodes need {rows}')
+        self.data: dict[str, CheckedArray] = {}
+        for key in _listed_arrays(self.path):
+            where = f'data/{key}/.zarray'
+            if not (self.path / where).is_file():
+                raise ClipStoreError(f'{self.path}: {where} is missing; the store is damaged')
+            meta = _read_json(self.path, where, MAX_ATTRS_BYTES)
+            _check_zarray(self.path, f'data/{key}', meta, REQUIRED_KEYS.get(key), self.resolution)
+            if meta['shape'][0] < rows:
+                raise ClipStoreError(f'{self.path}: data/{key} has {meta["shape"][0]} rows, episodes need {rows}')
+            try:
+                arr = self._zdata[key]
+            except (KeyError, ValueError, TypeError) as exc:
+                raise ClipStoreError(f'{self.path}: data/{key} cannot be opened: {exc}') from exc
+            self.data[key] = CheckedArray(self.path, f'data/{key}', arr, rows)
+        if n:
+            missing = sorted(set(REQUIRED_KEYS) - set(self.data))
+            if missing:
+                raise ClipStoreError(f'{self.path}: {n} committed episode(s) but no array data/{missing[0]} '
+                                     f'(missing: {", ".join(missing)}); the store is damaged')
 
     @property
     def n_episodes(self) -> int:
@@ -294,7 +513,7 @@ class ClipStore(EpisodeRows):
 
     @property
     def keys(self) -> list[str]:
-        return sorted(k for k, _ in self.data.arrays())
+        return sorted(self.data)
 
     @property
     def resolution(self) -> tuple[int, int]:
@@ -351,16 +570,17 @@ class ClipStore(EpisodeRows):
         if self.n_episodes == 0:
             # Killed during the very first append: whatever arrays exist hold no committed row, and may lack
             # keys the next episode has. Remove them so the rerun starts from an empty store.
-            for key in [k for k, _ in self.data.arrays()]:
-                dropped = max(dropped, self.data[key].shape[0])
-                del self.data[key]
-        for _, arr in self.data.arrays():
+            for key in [k for k, _ in self._zdata.arrays()]:
+                dropped = max(dropped, self._zdata[key].shape[0])
+                del self._zdata[key]
+        for _, arr in self._zdata.arrays():
             if arr.shape[0] > rows:
                 dropped = max(dropped, arr.shape[0] - rows)
                 arr.resize((rows, *arr.shape[1:]))
         ends = self.meta['episode_ends']
         if ends.shape[0] > self.n_episodes:
             ends.resize((self.n_episodes,))
+        self._load_meta()
         return dropped
 
     def _check_episode(self, arrays: dict[str, np.ndarray]) -> int:
@@ -397,20 +617,30 @@ class ClipStore(EpisodeRows):
         with self.writing():
             return self._append(arrays, info)
 
+    def append_new_episode(self, arrays: dict[str, np.ndarray], info: dict[str, Any], key: str = 'uid') -> int | None:
+        """Append unless a committed episode has the same `info[key]`; returns its index, or None when skipped.
+
+        The check and the commit happen under one hold of the write lock (which re-reads the store), so two
+        writers doing the same work never both commit it. Writers that skip "already done" work use this."""
+        with self.writing():
+            if any(e.get(key) == info[key] for e in self.episodes):
+                return None
+            return self._append(arrays, info)
+
     def _append(self, arrays: dict[str, np.ndarray], info: dict[str, Any]) -> int:
         n = self._check_episode(arrays)
         chunk_frames = int(self.attrs.get('chunk_frames', 16))
         for key, value in arrays.items():
             value = np.asarray(value)
-            if key in self.data:
-                arr = self.data[key]
+            if key in self._zdata:
+                arr = self._zdata[key]
                 if value.shape[1:] != arr.shape[1:]:
                     raise ClipStoreError(f'{key}: per-frame shape {value.shape[1:]} vs stored {arr.shape[1:]}')
                 arr.append(value.astype(arr.dtype, copy=False))
             else:
                 dtype = REQUIRED_KEYS[key][0] if key in REQUIRED_KEYS else value.dtype
                 chunk_t = chunk_frames if _is_image_key(value.shape[1:]) else 4096
-                arr = self.data.zeros(key, shape=(0, *value.shape[1:]), chunks=(chunk_t, *value.shape[1:]),
+                arr = self._zdata.zeros(key, shape=(0, *value.shape[1:]), chunks=(chunk_t, *value.shape[1:]),
                                       dtype=dtype, compressor=_COMPRESSOR)
                 arr.append(value.astype(dtype, copy=False))
         ends = self.meta['episode_ends']
