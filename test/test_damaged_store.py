@@ -122,6 +122,22 @@ def test_every_reader_refuses_a_damaged_store(name, tmp_path):
             ClipDataset(src, 2, 2, split='all')
 
 
+def test_synthesize_from_a_damaged_store_names_it_and_leaves_no_output(tiny, tmp_path, capsys):
+    src = damaged(tmp_path, 'truncated_chunk')
+    out = tmp_path / 'imagined.zarr'
+    argv = ['synthesize', '--data', str(src), '--checkpoint', str(tiny), '--out', str(out), '--episodes', '1',
+            '--no-progress', '--threads', '1']
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert 'Traceback' not in err and f'{src}: episode 1, frames 27..54 of data/rgb cannot be read' in err, err
+    assert not out.exists()   # the empty output store it created is removed again
+    assert not list(tmp_path.glob('.imagined.zarr*'))
+    src = damaged(tmp_path, 'random_meta_attrs')
+    assert main([argv[0], '--data', str(src), *argv[3:]]) == 2
+    assert 'meta/.zattrs is not valid JSON' in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_train_tokenizer_names_the_damaged_file(tmp_path, capsys):
     src = damaged(tmp_path, 'random_meta_attrs')
     assert main(['train-tokenizer', '--data', str(src), '--out', str(tmp_path / 'run'), '--steps', '1',
@@ -150,3 +166,29 @@ def test_check_store_reports_health_without_changing_anything(tmp_path, capsys):
         assert _tree_digest(src) == digest   # nothing written, nothing repaired
     assert _tree_digest(good) == before
     assert main(['check-store', str(tmp_path / 'nothing.zarr')]) == 2
+
+
+def test_two_synthesize_runs_into_one_out_commit_each_episode_once(tiny, tmp_path):
+    """--episodes 0-3 and 2-5 at the same time into one --out: 6 episodes, each once. Both runs plan against
+    the same (empty) store; the check that an episode is not there yet is re-done under the write lock at
+    the commit, so whichever run commits episode 2 or 3 second skips it."""
+    out = tmp_path / 'imagined.zarr'
+    env = {**os.environ, 'OMP_NUM_THREADS': '1', 'PYTHONPATH': str(REPO)}
+    procs = [subprocess.Popen([sys.executable, '-m', 'rodyn_ros.cli', 'synthesize', '--data', str(SAMPLE_DATASET),
+                               '--checkpoint', str(tiny), '--out', str(out), '--episodes', eps, '--batch', '1',
+                               '--no-progress', '--threads', '1'],
+                              env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for eps in ('0-3', '2-5')]
+    try:
+        results = [p.communicate(timeout=600) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    for p, (_, err) in zip(procs, results):
+        assert p.returncode == 0, err
+    store = ClipStore(out)
+    sources = sorted(e['provenance']['source_episode'] for e in store.episodes)
+    assert sources == [0, 1, 2, 3, 4, 5], sources
+    uids = [e['uid'] for e in store.episodes]
+    assert len(set(uids)) == len(uids) == 6

@@ -132,7 +132,7 @@ def generate(cfg: SimConfig, out: str | Path, bag_dir: str | Path | None = None,
                     _write_dropped(store, dropped)
             else:
                 if info['uid'] not in have:
-                    store.append_episode(ep.arrays, info)
+                    store.append_new_episode(ep.arrays, info)   # another run may have committed it meanwhile
                 if any(d['uid'] == info['uid'] for d in dropped):   # dropped before, kept now
                     dropped = [d for d in dropped if d['uid'] != info['uid']]
                     _write_dropped(store, dropped)

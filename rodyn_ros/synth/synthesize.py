@@ -319,14 +319,14 @@ def synthesize(data: str | Path, checkpoint: str | Path | None, out: str | Path,
         log.warning('not imagined: %s', why)
     extra_keys = _low_dim_keys(src)
     has_reward_head = model.transformer.reward is not None
+    if cfg.decode_passes is not None and not model.transformer.cfg.parallel_decoding:
+        raise ConfigError(f'decode_passes={cfg.decode_passes}: {ckpt_path} was not trained with parallel_decoding')
     store = ClipStore.open_or_create(out, resolution=src.resolution, rate_hz=float(src.attrs['rate_hz']),
                                      action_names=tuple(src.attrs['action_names']),
                                      action_definition=src.attrs['action_definition'],
                                      chunk_frames=int(src.attrs.get('chunk_frames', 16)),
                                      attrs={'converter': 'rodyn synthesize', 'imagined': True})
     have = {e.get('uid') for e in store.episodes}
-    if cfg.decode_passes is not None and not model.transformer.cfg.parallel_decoding:
-        raise ConfigError(f'decode_passes={cfg.decode_passes}: {ckpt_path} was not trained with parallel_decoding')
     todo = [j for j in jobs if j.key(cfg.seed, sha, cfg.decode_passes) not in have]
     masks = _ContextMasks(cfg.context_masks, cfg.mask_net, dev)
     total = sum(j.length - t0 for j in todo)
@@ -334,9 +334,14 @@ def synthesize(data: str | Path, checkpoint: str | Path | None, out: str | Path,
     t_start = time.perf_counter()
     frames = written = 0
     chunk = model.transformer.cfg.max_future_frames
+    keys = {id(j): j.key(cfg.seed, sha, cfg.decode_passes) for j in todo}
     try:
         for b0 in range(0, len(todo), cfg.batch):
-            batch = todo[b0:b0 + cfg.batch]
+            with store.writing():   # re-read: another run into the same --out may have committed meanwhile
+                have = {e.get('uid') for e in store.episodes}
+            batch = [j for j in todo[b0:b0 + cfg.batch] if keys[id(j)] not in have]
+            if not batch:
+                continue
             episodes = {j.episode: src.episode(j.episode) for j in batch}
             ctx_np: dict[str, list[np.ndarray]] = {k: [] for k in CONTEXT_KEYS}
             mask_src = {}
@@ -372,13 +377,17 @@ def synthesize(data: str | Path, checkpoint: str | Path | None, out: str | Path,
                 arrays = _episode_arrays(ep, m, v, t0, pred, extra_keys)
                 info = _episode_info(src, j, cfg, ckpt_path, sha, t0, where, session.slides, has_reward_head,
                                      str(data))
-                store.append_episode(arrays, info)
-                written += 1
+                if store.append_new_episode(arrays, info) is not None:   # check + commit under the lock
+                    written += 1
                 bar.set_postfix(episodes=written)
+    except BaseException:
+        if written == 0:
+            store.discard_if_empty()   # e.g. a damaged source episode: no empty output store left behind
+        raise
     finally:
         bar.close()
     return {'store': str(store.path), 'episodes': store.n_episodes, 'new_episodes': written,
-            'skipped_rows': len(jobs) - len(todo), 'not_imagined': skipped, 'new_frames': frames,
+            'skipped_rows': len(jobs) - written, 'not_imagined': skipped, 'new_frames': frames,
             'seconds': time.perf_counter() - t_start, 'checkpoint_sha256': sha,
             'mask_net': masks.checkpoint if masks.used_net else None}
 
