@@ -100,6 +100,13 @@ BAD_VALUES = [
     ('world_model', ('config', 'model'), [1, 2, 3], 'mapping'),
     ('world_model', ('config', 'tokenizer'), 'tokenizer', 'mapping'),
     ('world_model', ('config', 'data'), [1, 2], 'data'),
+    # the training data's numbers the predictor / evaluation derive frame spacing and sizes from
+    ('world_model', ('config', 'data', 'rate_hz'), 1e-300, 'data.rate_hz must be a finite number in [0.01, 1000]'),
+    ('world_model', ('config', 'data', 'rate_hz'), 1e300, 'data.rate_hz'),
+    ('world_model', ('config', 'data', 'rate_hz'), -20, 'data.rate_hz'),
+    ('world_model', ('config', 'data', 'rate_hz'), '20', 'data.rate_hz must be a number'),
+    ('world_model', ('config', 'data', 'resolution'), [10 ** 9, 64], 'data.resolution[0]'),
+    ('world_model', ('config', 'data', 'action_names'), list(range(10 ** 4)), 'data.action_names'),
     ('tokenizer', ('config', 'model', 'width'), 65536, 'width'),
     ('tokenizer', ('config', 'model', 'heads'), 0, 'heads'),
     ('tokenizer', ('config', 'model', 'mlp_ratio'), 1e308, 'mlp_ratio'),

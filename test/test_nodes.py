@@ -258,6 +258,15 @@ def test_startup_checks_fail_clearly(tiny, tmp_path):
     assert 'horizon=1000 is out of range: expected 1 <= horizon <= 64' in out, out
 
 
+def test_a_checkpoint_with_an_absurd_data_rate_is_refused_at_start(tmp_path):
+    """data.rate_hz 1e-300 in the sidecar (the checksum covers only the tensors): exit 2 with the reason, not an
+    OverflowError from the context spacing (1 / rate_hz seconds)."""
+    wm, mask = write_tiny_checkpoints(tmp_path, rate_hz=1e-300)
+    code, out = stop_after(spawn(predictor_args(wm, mask), next_domain()))
+    assert code == 2 and 'Traceback' not in out, out
+    assert 'cannot start' in out and 'data.rate_hz must be a finite number in [0.01, 1000], got 1e-300' in out, out
+
+
 def stop_after(proc: subprocess.Popen, timeout: float = 60) -> tuple[int, str]:
     try:
         out, _ = proc.communicate(timeout=timeout)

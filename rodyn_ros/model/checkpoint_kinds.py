@@ -20,6 +20,7 @@ import torch
 
 from ..config import to_dict
 from . import checkpoint as ckpt
+from .limits import check_data_info
 from .mask_net import MaskNet, MaskNetConfig
 from .tokenizer import Tokenizer, TokenizerConfig
 from .transformer import TransformerConfig, WorldTransformer
@@ -69,9 +70,10 @@ def load_world_model(prefix: str | Path, device: torch.device | str = 'cpu') -> 
     meta = ckpt.read_meta(prefix, WORLD_MODEL)
     tok_cfg = ckpt.config_of(TokenizerConfig, meta, prefix, 'tokenizer')
     tr_cfg = ckpt.config_of(TransformerConfig, meta, prefix, 'model')
-    data_info = meta['config'].get('data', {})
-    if not isinstance(data_info, dict):
-        raise ckpt.CheckpointError(f'{prefix}: config "data" must be a mapping, got {type(data_info).__name__}')
+    try:   # every number the serving / evaluation code derives a rate or a size from, checked here once
+        data_info = check_data_info(meta['config'].get('data', {}))
+    except ValueError as exc:
+        raise ckpt.CheckpointError(f'{prefix}: {exc}') from exc
     ckpt.check_header(prefix, {'tokenizer.': lambda: Tokenizer(tok_cfg),
                                'transformer.': lambda: WorldTransformer(tr_cfg)})
     meta, tensors = ckpt.load(prefix, WORLD_MODEL)

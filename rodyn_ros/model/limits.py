@@ -23,6 +23,8 @@ MAX_SEQUENCE = 65536        # transformer max_len (context + future tokens and s
 MAX_ACTION_DIM = 256
 MAX_CHANNELS = 1024         # conv channels (refinement, mask net)
 MAX_ABS_VALUE = 1e6         # normalisation constants (depth mean / std, action mean / std, reward scale)
+MIN_DATA_RATE_HZ = 0.01     # a world model's frame rate (sidecar data.rate_hz): frames 100 s apart at most
+MAX_DATA_RATE_HZ = 1000.0   # as bag2dataset's MAX_RATE_HZ
 
 
 def check_int(name: str, value: object, lo: int, hi: int) -> None:
@@ -47,3 +49,27 @@ def check_floats(name: str, values: object, lo: float, hi: float, lo_open: bool 
         raise ValueError(f'{name} must be a list of numbers, got {values!r}')
     for i, v in enumerate(values):
         check_float(f'{name}[{i}]', v, lo, hi, lo_open)
+
+
+def check_data_info(info: object) -> dict:
+    """The `data` entry of a world-model sidecar (what the model was trained on), before anything derives a
+    rate, a frame spacing or a size from it: rate_hz a finite number in [MIN_DATA_RATE_HZ, MAX_DATA_RATE_HZ],
+    resolution [width, height] in [1, MAX_RESOLUTION], action_names at most MAX_ACTION_DIM strings. Every key is
+    optional (older checkpoints lack some); ValueError naming the key otherwise."""
+    if not isinstance(info, dict):
+        raise ValueError(f'config "data" must be a mapping, got {type(info).__name__}')
+    if info.get('rate_hz') is not None:
+        check_float('data.rate_hz', info['rate_hz'], MIN_DATA_RATE_HZ, MAX_DATA_RATE_HZ)
+    if info.get('resolution') is not None:
+        res = info['resolution']
+        if not isinstance(res, (list, tuple)) or len(res) != 2:
+            raise ValueError(f'data.resolution must be [width, height], got {res!r}')
+        for i, v in enumerate(res):
+            check_int(f'data.resolution[{i}]', v, 1, MAX_RESOLUTION)
+    if info.get('action_names') is not None:
+        names = info['action_names']
+        if (not isinstance(names, (list, tuple)) or len(names) > MAX_ACTION_DIM
+                or not all(isinstance(n, str) and len(n) <= 256 for n in names)):
+            raise ValueError(f'data.action_names must be a list of at most {MAX_ACTION_DIM} names, got '
+                             f'{str(names)[:80]}')
+    return info
