@@ -84,15 +84,57 @@ def _coerce(hint: Any, value: Any, where: str) -> Any:
     return value
 
 
+# Limits of `parse_yaml`: far above any config of this project (the largest is ~3 KB, 4 levels deep).
+MAX_YAML_BYTES = 1 << 20
+MAX_YAML_DEPTH = 64
+MAX_YAML_VALUES = 100_000   # scalars and collections once every alias is expanded
+
+
+def parse_yaml(text: str, where: str) -> Any:
+    """YAML text -> Python objects, with the size, nesting and alias-expansion limits checked on PyYAML's event
+    stream (an iterative parser: no recursion, no object built) before anything is constructed: an alias bomb
+    or 10^5 nested '[' is a one-line ConfigError naming `where`, not minutes of work or a RecursionError.
+    Text that is not YAML raises yaml.YAMLError, as yaml.safe_load does."""
+    if len(text) > MAX_YAML_BYTES:
+        raise ConfigError(f'{where}: {len(text):,} characters of YAML, more than the limit of {MAX_YAML_BYTES:,}')
+    sizes: dict[str, int] = {}   # anchor -> values it expands to
+    open_: list[tuple[str | None, int]] = []   # (anchor, running total at its start) per open collection
+    total = 0
+    for ev in yaml.parse(text, Loader=yaml.SafeLoader):
+        if isinstance(ev, yaml.CollectionStartEvent):
+            open_.append((ev.anchor, total))
+            total += 1
+            if len(open_) > MAX_YAML_DEPTH:
+                raise ConfigError(f'{where}: YAML nested deeper than {MAX_YAML_DEPTH} levels (line '
+                                  f'{ev.start_mark.line + 1}); refused')
+        elif isinstance(ev, yaml.CollectionEndEvent):
+            anchor, start = open_.pop()
+            if anchor is not None:
+                sizes[anchor] = total - start
+        elif isinstance(ev, yaml.ScalarEvent):
+            total += 1
+            if ev.anchor is not None:
+                sizes[ev.anchor] = 1
+        elif isinstance(ev, yaml.AliasEvent):
+            total += sizes.get(ev.anchor, 1)
+        if total > MAX_YAML_VALUES:
+            raise ConfigError(f'{where}: YAML expands to more than {MAX_YAML_VALUES:,} values (aliases '
+                              f'included; an alias bomb?) by line {ev.start_mark.line + 1}; refused')
+    return yaml.safe_load(text)
+
+
 def load_yaml(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if path.is_dir():
         raise ConfigError(f'config file {path} is a directory')
     if not path.is_file():
-        raise ConfigError(f'config file {path} does not exist')
+        raise ConfigError(f'config file {path} does not exist' if not path.exists() else
+                          f'config file {path} is not a regular file')
     try:
-        with path.open() as f:
-            data = yaml.safe_load(f)
+        size = path.stat().st_size
+        if size > MAX_YAML_BYTES:
+            raise ConfigError(f'config file {path} is {size:,} bytes, more than the limit of {MAX_YAML_BYTES:,}')
+        data = parse_yaml(path.read_bytes().decode('utf-8'), f'config file {path}')
     except (yaml.YAMLError, UnicodeDecodeError, OSError) as exc:
         raise ConfigError(f'config file {path} is not readable YAML: {exc}') from exc
     if data is not None and not isinstance(data, dict):

@@ -16,6 +16,8 @@ import yaml
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from ..config import ConfigError, parse_yaml
+
 log = logging.getLogger(__name__)
 
 
@@ -68,7 +70,9 @@ def _bag_info(path: Path) -> dict[str, Any]:
     meta = path / 'metadata.yaml'
     try:
         text = meta.read_bytes().decode('utf-8')
-        doc = yaml.safe_load(text)
+        doc = parse_yaml(text, str(meta))
+    except ConfigError as exc:   # too large, too deep, an alias bomb, or not YAML
+        raise BagError(str(exc)) from exc
     except UnicodeDecodeError as exc:
         raise BagError(f'{meta}: not a text file ({exc})') from exc
     except yaml.YAMLError as exc:

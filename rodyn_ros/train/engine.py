@@ -166,15 +166,20 @@ def terminate_saves():
 
 
 def parse_overrides(pairs: list[str]) -> dict[str, Any]:
-    """`--set a.b=VALUE` pairs (VALUE parsed as YAML) -> {'a.b': value}."""
+    """`--set a.b=VALUE` pairs (VALUE parsed as YAML, with the limits of `parse_yaml`) -> {'a.b': value}."""
     import yaml
+
+    from ..config import parse_yaml
 
     out = {}
     for pair in pairs:
         if '=' not in pair:
             raise ConfigError(f'--set expects KEY=VALUE, got {pair!r}')
         k, v = pair.split('=', 1)
-        out[k.strip()] = yaml.safe_load(v)
+        try:
+            out[k.strip()] = parse_yaml(v, f'--set {k.strip()}')
+        except yaml.YAMLError as exc:
+            raise ConfigError(f'--set {k.strip()}: the value is not YAML: {" ".join(str(exc).split())}') from None
     return out
 
 
