@@ -57,11 +57,26 @@ def _storage_of(path: Path) -> str:
         raise BagError(f'{path}: expected a rosbag2 folder or a .mcap file (for sqlite3 pass the bag folder)')
     if not path.is_dir():
         raise BagError(f'{path}: no such bag')
-    if (path / 'metadata.yaml').is_file():
+    meta = path / 'metadata.yaml'
+    if meta.exists() and not meta.is_file():   # a FIFO would block every reader; a folder, a device: no bag
+        raise BagError(f'{meta}: not a regular file ({_file_kind(meta)}); a bag folder\'s metadata.yaml must be '
+                       'a YAML file')
+    if meta.is_file():
         return str(_bag_info(path).get('storage_identifier', 'unknown'))
     if list(path.glob('*.mcap')):
         return 'mcap'
     raise BagError(f'{path}: not a rosbag2 folder (no metadata.yaml and no .mcap file)')
+
+
+def _file_kind(path: Path) -> str:
+    import stat
+
+    mode = path.stat().st_mode
+    for test, name in ((stat.S_ISDIR, 'a folder'), (stat.S_ISFIFO, 'a FIFO'), (stat.S_ISSOCK, 'a socket'),
+                       (stat.S_ISCHR, 'a character device'), (stat.S_ISBLK, 'a block device')):
+        if test(mode):
+            return name
+    return 'not a regular file'
 
 
 def _bag_info(path: Path) -> dict[str, Any]:

@@ -402,17 +402,22 @@ class ClipStore(EpisodeRows):
         _remove_stale_builds(path)
         # Built beside its final place and renamed: a store either exists complete or not at all.
         tmp = path.parent / f'.{path.name}.creating-{os.getpid()}-{uuid.uuid4().hex[:8]}'
-        root = zarr.open_group(str(tmp), mode='w')
-        root.attrs.put({
-            'format': FORMAT, 'format_version': FORMAT_VERSION,
-            'resolution': [int(resolution[0]), int(resolution[1])], 'rate_hz': float(rate_hz),
-            'action_names': list(action_names), 'action_definition': action_definition,
-            'chunk_frames': int(chunk_frames), 'keys': KEY_DOCS, **(attrs or {}),
-        })
-        root.create_group('data')
-        meta = root.create_group('meta')
-        meta.zeros('episode_ends', shape=(0,), chunks=(1024,), dtype='int64', compressor=None)
-        meta.attrs.put({'episodes': [], 'stats': {}})
+        try:
+            root = zarr.open_group(str(tmp), mode='w')
+            root.attrs.put({
+                'format': FORMAT, 'format_version': FORMAT_VERSION,
+                'resolution': [int(resolution[0]), int(resolution[1])], 'rate_hz': float(rate_hz),
+                'action_names': list(action_names), 'action_definition': action_definition,
+                'chunk_frames': int(chunk_frames), 'keys': KEY_DOCS, **(attrs or {}),
+            })
+            root.create_group('data')
+            meta = root.create_group('meta')
+            meta.zeros('episode_ends', shape=(0,), chunks=(1024,), dtype='int64', compressor=None)
+            meta.attrs.put({'episodes': [], 'stats': {}})
+        except OSError as exc:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise ClipStoreError(f'cannot create the clip store {path}: {exc.strerror or exc}'
+                                 f'{_free_space(path.parent)}') from exc
         try:
             os.rename(tmp, path)
         except OSError as exc:   # another process created it first
@@ -629,6 +634,14 @@ class ClipStore(EpisodeRows):
 
     def _append(self, arrays: dict[str, np.ndarray], info: dict[str, Any]) -> int:
         n = self._check_episode(arrays)
+        try:
+            return self._write(arrays, info, n)
+        except OSError as exc:   # a full disk, a quota, a file-size limit: name the store, not only errno
+            raise ClipStoreError(f'{self.path}: cannot write episode {self.n_episodes}: '
+                                 f'{exc.strerror or exc}{_free_space(self.path)}; nothing of it was committed '
+                                 '(the store keeps its earlier episodes; free space and rerun)') from exc
+
+    def _write(self, arrays: dict[str, np.ndarray], info: dict[str, Any], n: int) -> int:
         chunk_frames = int(self.attrs.get('chunk_frames', 16))
         for key, value in arrays.items():
             value = np.asarray(value)
@@ -660,6 +673,13 @@ class ClipStore(EpisodeRows):
         self.meta.attrs.put(meta)   # the commit point
         self._load_meta()
         return self.n_episodes - 1
+
+
+def _free_space(path: Path) -> str:
+    try:
+        return f' ({shutil.disk_usage(path).free:,} bytes free there)'
+    except OSError:
+        return ''
 
 
 def _remove_stale_builds(path: Path) -> None:
