@@ -55,6 +55,11 @@ class ARTrainConfig:
     device: str = 'auto'
     encode_batch: int = 32           # windows per tokenizer batch when building the token cache
 
+    def __post_init__(self) -> None:
+        engine.check_train_section(self, ('context_frames', 'future_frames', 'batch_size', 'steps', 'val_every',
+                                          'val_batches', 'ckpt_every', 'log_every', 'encode_batch'),
+                                   ('warmup_steps',), ('lr', 'grad_clip'), ('val_fraction',))
+
 
 @dataclass
 class ARRunConfig:

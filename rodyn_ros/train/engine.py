@@ -55,6 +55,24 @@ class Cadence:
                               f'{self.warmup_steps})')
 
 
+def check_train_section(cfg: Any, at_least_1: tuple[str, ...] = (), at_least_0: tuple[str, ...] = (),
+                        positive: tuple[str, ...] = (), fraction: tuple[str, ...] = ()) -> None:
+    """The numbers of a `train:` section, checked when the config is built (before any run folder exists):
+    integers >= 1 / >= 0, finite floats > 0, fractions in [0, 1). ConfigError naming the key otherwise."""
+    for name in at_least_1 + at_least_0:
+        value, low = getattr(cfg, name), 1 if name in at_least_1 else 0
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ConfigError(f'train.{name} must be an integer >= {low}, got {value!r}')
+    for name in positive:
+        value = getattr(cfg, name)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise ConfigError(f'train.{name} must be a finite number > 0, got {value!r}')
+    for name in fraction:
+        value = getattr(cfg, name)
+        if not (isinstance(value, (int, float)) and 0 <= value < 1):
+            raise ConfigError(f'train.{name} must be in [0, 1), got {value!r}')
+
+
 StepFn = Callable[[int, float], tuple[dict[str, float], int]]
 
 
@@ -189,10 +207,14 @@ def run_command(args: argparse.Namespace, cfg_cls: type, default_yaml: str, trai
     overrides = parse_overrides(args.set)
     overrides.update({k: v for k, v in flags.items() if v is not None})
     cfg = load_config(cfg_cls, args.config or config_path(default_yaml), overrides)
+    out = Path(args.out)
+    new_folder = not out.exists()
     try:
         with terminate_saves():
             summary = train_fn(cfg, args.data, args.out, progress=not args.no_progress)
     except (CheckpointError, ValueError) as exc:   # bad checkpoints, configs or data: a message, not a traceback
+        if new_folder and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()   # refused before anything was written: no empty run folder left behind
         print(f'error: {exc}', file=sys.stderr)
         return 2, None
     except KeyboardInterrupt as exc:

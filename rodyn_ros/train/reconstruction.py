@@ -57,6 +57,11 @@ class TrainConfig:
     disc_lr: float = 1e-4
     init: str = ''                  # tokenizer or world-model checkpoint a new run starts from (--init)
 
+    def __post_init__(self) -> None:
+        engine.check_train_section(self, ('context_frames', 'batch_size', 'steps', 'val_every', 'val_batches',
+                                          'ckpt_every', 'log_every'), ('future_frames', 'warmup_steps', 'num_workers'),
+                                   ('lr', 'grad_clip', 'disc_lr'), ('val_fraction',))
+
 
 @dataclass
 class TokenizerRunConfig:

@@ -46,6 +46,10 @@ class MaskTrainConfig:
     val_fraction: float = 0.1
     device: str = 'auto'
 
+    def __post_init__(self) -> None:
+        engine.check_train_section(self, ('steps', 'batch_size', 'log_every', 'val_every', 'val_frames',
+                                          'ckpt_every'), ('warmup_steps',), ('lr',), ('val_fraction',))
+
 
 @dataclass
 class MaskRunConfig:
