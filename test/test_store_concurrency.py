@@ -213,3 +213,16 @@ def test_workers_die_with_a_killed_parent(bag_factory, tmp_path):
     for k in left:                  # do not leave them behind if the test fails
         os.kill(k, 9)
     assert not left, f'processes {left} outlived their killed parent'
+
+
+def test_the_already_done_check_is_redone_under_the_lock_at_commit(tmp_path):
+    """Two writers that both saw an empty store do the same episode: the second commit is skipped, because
+    append_new_episode re-reads the store under the write lock before committing."""
+    path = tmp_path / 's.zarr'
+    new_store(path)
+    a, b = ClipStore(path, mode='a'), ClipStore(path, mode='a')
+    assert a.n_episodes == b.n_episodes == 0   # both planned against the empty store
+    assert a.append_new_episode(episode(5, 0), {'uid': 'x'}) == 0
+    assert b.append_new_episode(episode(5, 0), {'uid': 'x'}) is None
+    assert b.append_new_episode(episode(6, 1), {'uid': 'y'}) == 1
+    assert [e['uid'] for e in ClipStore(path).episodes] == ['x', 'y']

@@ -377,14 +377,11 @@ class ClipStore(EpisodeRows):
             if not (self.path / name / '.zgroup').is_file():
                 raise ClipStoreError(f'{self.path}: {name}/.zgroup is missing (not a clip store, or damaged)')
             _read_json(self.path, f'{name}/.zgroup', MAX_ATTRS_BYTES)
-        try:
+        try:   # attributes are read by _read_json above and in _load_meta, never through zarr's cache
             if self.root is None:
                 self.root = zarr.open_group(str(self.path), mode='r' if self.mode == 'r' else 'r+')
                 self._zdata = self.root['data']
                 self.meta = self.root['meta']
-            else:
-                self.root.attrs.refresh()
-                self.meta.attrs.refresh()
         except (KeyError, ValueError, TypeError) as exc:
             raise ClipStoreError(f'{self.path}: cannot be opened as a zarr group: {exc}') from exc
         self._load_meta()
@@ -456,7 +453,7 @@ class ClipStore(EpisodeRows):
 
     # -- reading -----------------------------------------------------------------------------------------
     def _load_meta(self) -> None:
-        if not (self.path / 'meta' / '.zattrs').is_file():
+        if not os.path.lexists(self.path / 'meta' / '.zattrs'):
             raise ClipStoreError(f'{self.path}: meta/.zattrs is missing (it lists the committed episodes); the '
                                  'store is damaged')
         meta_attrs = _read_json(self.path, 'meta/.zattrs', MAX_META_ATTRS_BYTES)
@@ -468,7 +465,7 @@ class ClipStore(EpisodeRows):
         self.episodes: list[dict[str, Any]] = list(episodes)
         self.stats: dict[str, Any] = dict(stats)
         n = len(self.episodes)
-        if not (self.path / 'meta' / 'episode_ends' / '.zarray').is_file():
+        if not os.path.lexists(self.path / 'meta' / 'episode_ends' / '.zarray'):
             raise ClipStoreError(f'{self.path}: meta/episode_ends is missing (not a clip store, or damaged)')
         _check_zarray(self.path, 'meta/episode_ends',
                       _read_json(self.path, 'meta/episode_ends/.zarray', MAX_ATTRS_BYTES), ('int64', ()), None)
@@ -491,7 +488,7 @@ class ClipStore(EpisodeRows):
         self.data: dict[str, CheckedArray] = {}
         for key in _listed_arrays(self.path):
             where = f'data/{key}/.zarray'
-            if not (self.path / where).is_file():
+            if not os.path.lexists(self.path / where):
                 raise ClipStoreError(f'{self.path}: {where} is missing; the store is damaged')
             meta = _read_json(self.path, where, MAX_ATTRS_BYTES)
             _check_zarray(self.path, f'data/{key}', meta, REQUIRED_KEYS.get(key), self.resolution)
