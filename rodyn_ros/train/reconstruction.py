@@ -60,6 +60,11 @@ class TrainConfig:
     freeze_context: bool = False    # train the dynamics pair only: context tokens stay those of the start
                                     #   checkpoint (and cost no backward pass)
 
+    def __post_init__(self) -> None:
+        engine.check_train_section(self, ('context_frames', 'batch_size', 'steps', 'val_every', 'val_batches',
+                                          'ckpt_every', 'log_every'), ('future_frames', 'warmup_steps', 'num_workers'),
+                                   ('lr', 'grad_clip', 'disc_lr'), ('val_fraction',))
+
 
 @dataclass
 class TokenizerRunConfig:
