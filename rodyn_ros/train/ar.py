@@ -58,12 +58,9 @@ class ARTrainConfig:
                                      #   window; 2 halves the cache's encoding cost, e.g. for a CPU fine-tune)
 
     def __post_init__(self) -> None:
-        if isinstance(self.window_stride, bool) or not isinstance(self.window_stride, int) or self.window_stride < 1:
-            raise ConfigError(f'train.window_stride must be an integer >= 1, got {self.window_stride!r}')
-
-    def __post_init__(self) -> None:
         engine.check_train_section(self, ('context_frames', 'future_frames', 'batch_size', 'steps', 'val_every',
-                                          'val_batches', 'ckpt_every', 'log_every', 'encode_batch'),
+                                          'val_batches', 'ckpt_every', 'log_every', 'encode_batch',
+                                          'window_stride'),
                                    ('warmup_steps',), ('lr', 'grad_clip'), ('val_fraction',))
 
 
