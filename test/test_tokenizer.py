@@ -488,3 +488,33 @@ def test_freeze_context_trains_the_dynamics_pair_only(tmp_path):
             assert torch.equal(v, want[k]), k
     assert not torch.equal(got.state_dict()['dynamics_decoder.flow_coarse.weight'],
                            torch.zeros_like(got.state_dict()['dynamics_decoder.flow_coarse.weight']))
+
+
+def test_motion_gate_copies_the_unmoved_reference_where_it_says_stay():
+    """model.motion_gate: per pixel the blend's reference is the moved one (gate 1) or the unmoved one (gate 0),
+    so a still object is copied exactly even where the flow is not exactly zero; a fine-tune may add the gate
+    to a motion checkpoint."""
+    from rodyn_ros.train.reconstruction import load_init
+
+    torch.manual_seed(0)
+    base = {**TINY, 'reference': True, 'motion': True}
+    gated = Tokenizer(TokenizerConfig(**base, motion_gate=True)).eval()
+    load_init(gated, {f'model.{k}': v for k, v in Tokenizer(TokenizerConfig(**base)).state_dict().items()})
+    dec = gated.dynamics_decoder
+    torch.nn.init.constant_(dec.flow_coarse.bias, 0.3)            # a flow that is not zero anywhere
+    batch = sample_batch()
+    inputs = gated.prepare(batch)
+    _, memory = gated.encode_context({m: v[:, :2] for m, v in inputs.items()})
+    dyn = gated.encode_dynamics({m: v[:, 2:] for m, v in inputs.items()}, memory)
+    for m in gated.cfg.modalities:                                 # the blend's gate: copy its reference
+        torch.nn.init.constant_(dec.gate_heads[m].bias, 40.0)
+    with torch.no_grad():
+        torch.nn.init.constant_(dec.flow_stay.bias, -40.0)         # stay: the unmoved newest context frame
+        stay = gated.to_physical(gated.decode_dynamics(dyn.z_q, memory))
+        torch.nn.init.constant_(dec.flow_stay.bias, 40.0)          # move: the warped frame
+        moved = gated.to_physical(gated.decode_dynamics(dyn.z_q, memory))
+    for k in range(2):
+        assert torch.equal(stay['rgb'][:, k], batch['rgb'][:, 1])
+    assert not torch.equal(moved['rgb'][:, 0], batch['rgb'][:, 1])
+    with pytest.raises(ValueError, match='needs motion: true'):
+        TokenizerConfig(**{**TINY, 'reference': True, 'motion_gate': True})

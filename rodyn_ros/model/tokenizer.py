@@ -63,6 +63,10 @@ class TokenizerConfig:
     # the same reason as reference; a fine-tune from a checkpoint without it adds it (train-tokenizer --init).
     motion: bool = False
     max_flow: float = 0.25         # largest displacement, as a fraction of the frame side (tanh-bounded)
+    # With motion: a per-pixel choice between the moved and the unmoved reference, so what stands still is
+    # copied exactly (a bilinear warp by a flow that is small but not zero blurs it). Off by default so that
+    # motion checkpoints saved before it existed load unchanged.
+    motion_gate: bool = False
     depth_mean: float = 1.0        # metres; set from the dataset statistics when training starts
     depth_std: float = 0.5
 
@@ -91,6 +95,9 @@ class TokenizerConfig:
         L.check_float('max_flow', self.max_flow, 0.0, 2.0, lo_open=True)
         if self.motion and not self.reference:
             raise ValueError('motion: true moves the reference frame and needs reference: true')
+        if self.motion_gate and not self.motion:
+            raise ValueError('motion_gate: true chooses between the moved and the unmoved reference and needs '
+                             'motion: true')
         L.check_float('depth_mean', self.depth_mean, -L.MAX_ABS_VALUE, L.MAX_ABS_VALUE)
         L.check_float('depth_std', self.depth_std, 0.0, L.MAX_ABS_VALUE, lo_open=True)
         bad = [m for m in self.modalities if m not in MODALITIES]
@@ -276,6 +283,12 @@ class Decoder(nn.Module):
             for head in (self.flow_coarse, self.flow_fine):
                 nn.init.zeros_(head.weight)
                 nn.init.zeros_(head.bias)
+            # motion_gate: one logit per pixel, moved (1) vs unmoved (0) reference, shared by the modalities;
+            # starts undecided (the flow starts at zero, so both are the same frame then)
+            self.flow_stay = nn.Linear(cfg.width, p2) if cfg.motion_gate else None
+            if self.flow_stay is not None:
+                nn.init.zeros_(self.flow_stay.weight)
+                nn.init.zeros_(self.flow_stay.bias)
 
     def _unpatchify(self, x: torch.Tensor, ch: int) -> torch.Tensor:
         b, g, p = x.shape[0], self.cfg.context_grid, self.cfg.patch
@@ -319,8 +332,14 @@ class Decoder(nn.Module):
         out, content = {}, {}
         if self.motion:   # fused: one grid; per modality otherwise, the rgb stream's motion moves every modality
             flow = self.flow(chunks['rgb'])
-            reference = warp_reference(reference, flow)
-            content['warped'], content['flow'] = reference, flow
+            warped = warp_reference(reference, flow)
+            content['warped'], content['flow'] = warped, flow
+            if self.flow_stay is not None:
+                moved = torch.sigmoid(self._unpatchify(self.flow_stay(chunks['rgb']), 1))
+                reference = {m: moved * warped[m] + (1 - moved) * reference[m].to(warped[m].dtype)
+                             for m in reference}
+            else:
+                reference = warped
         for m, xm in chunks.items():
             img = self._unpatchify(self.heads[m](xm), OUT_CHANNELS[m])
             img = img + self.refine[m](img) if self.refine is not None else img

@@ -161,6 +161,8 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
         model_cfg, init_tensors, lineage = init_from(tc.init)
         if cfg.model.motion and not model_cfg.motion:   # what a fine-tune may add: the motion path (zero at start)
             model_cfg = dataclasses.replace(model_cfg, motion=True, max_flow=cfg.model.max_flow)
+        if cfg.model.motion_gate and model_cfg.motion and not model_cfg.motion_gate:   # and its stay/move gate
+            model_cfg = dataclasses.replace(model_cfg, motion_gate=True)
         cfg = dataclasses.replace(cfg, model=model_cfg)
     else:
         stats = train_ds.stats.get('depth')
