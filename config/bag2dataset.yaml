@@ -28,3 +28,5 @@ min_episode_frames: 10        # shorter episodes are dropped (counted in the rep
 drop_all_invalid_depth: true  # drop frames whose depth has no valid pixel at all
 chunk_frames: 16              # zarr chunk length (frames) of image arrays: the unit a training window reads
 workers: 2                    # bags converted in parallel processes
+allow_duplicates: false       # true (or --allow-duplicates): a bag already in the store is converted and committed
+                              # again as a new copy (own uid and `copy` id, the original's split); false: skipped

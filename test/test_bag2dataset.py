@@ -240,6 +240,36 @@ def test_store_append_skip_and_parallel_equivalence(bag_factory, tmp_path):
         convert([a], out, cfg(resolution=[32, 32]), progress=False)
 
 
+def test_allow_duplicates_commits_a_bag_already_in_the_store_as_a_new_copy(bag_factory, tmp_path, capsys):
+    """--allow-duplicates: a bag already in the store is converted and committed again, as new episodes with
+    their own uid and copy id, in the original's split (split_key); without it the bag is skipped, also
+    after a copy was made (a complete copy counts as converted)."""
+    from rodyn_ros.data.clip_dataset import episode_splits
+
+    a = bag_factory(**SMALL)
+    out = tmp_path / 'dup.zarr'
+    convert([a], out, cfg(), progress=False)
+    args = [str(a), '-o', str(out), '--no-progress', '--workers', '1']
+    assert main(args) == 0 and ClipStore(out).n_episodes == 1                 # skipped: already in it
+    assert main([*args, '--allow-duplicates']) == 0
+    assert 'committed again as copy' in capsys.readouterr().out
+    store = ClipStore(out)
+    assert store.n_episodes == 2 and store.n_frames == 80
+    orig, dup = store.episodes
+    assert dup['fingerprint'] == orig['fingerprint'] and dup['bag_episode'] == orig['bag_episode'] == 0
+    assert dup['uid'] != orig['uid'] and dup['split_key'] == orig['uid'] and dup['copy'] and 'copy' not in orig
+    for k in store.keys:                                        # the same bag, the same conversion
+        np.testing.assert_array_equal(store.episode(0)[k], store.episode(1)[k], err_msg=k)
+    splits = episode_splits(store, 0.5)
+    assert (0 in splits['val']) == (1 in splits['val'])          # a copy never leaks into the other split
+    # twice more in one run (the config key this time), then without the flag: skipped
+    reports = convert([a, a], out, cfg(allow_duplicates=True), progress=False)
+    assert ClipStore(out).n_episodes == 4 and len({e['uid'] for e in ClipStore(out).episodes}) == 4
+    assert all('committed again' in r.notes[-1] for r in reports)
+    again = convert([a], out, cfg(), progress=False)
+    assert 'skipped' in again[0].notes[0] and ClipStore(out).n_episodes == 4
+
+
 def test_cli_reports_and_exit_codes(bag_factory, tmp_path, capsys):
     good = bag_factory(**SMALL)
     bad = bag_factory(**SMALL, invalid_depth=True)

@@ -22,6 +22,7 @@ import os
 import signal
 import sys
 import threading
+import uuid
 from collections import Counter
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -127,6 +128,7 @@ class Bag2DatasetConfig:
     workers: int = 2
     limits: LimitsConfig = field(default_factory=LimitsConfig)
     lock_timeout_s: float = DEFAULT_LOCK_TIMEOUT_S   # how long to wait for another writer's commit
+    allow_duplicates: bool = False   # a bag already in the store is converted and committed again (a new copy)
 
     def __post_init__(self) -> None:
         if len(self.resolution) != 2 or min(self.resolution) < 8 or max(self.resolution) > MAX_RESOLUTION:
@@ -617,9 +619,11 @@ def fingerprint(path: Path) -> str:
     return f'{path.resolve()}:{size}:{mtime}'
 
 
-def convert(bags: Sequence[str | Path], out: str | Path, cfg: Bag2DatasetConfig, progress: bool = True,
-            allow_duplicates: bool = False) -> list[BagReport]:
-    """Convert `bags` into the store at `out` (created or appended); returns one report per bag."""
+def convert(bags: Sequence[str | Path], out: str | Path, cfg: Bag2DatasetConfig,
+            progress: bool = True) -> list[BagReport]:
+    """Convert `bags` into the store at `out` (created or appended); returns one report per bag. A bag whose
+    episodes are all in the store already is skipped, unless `cfg.allow_duplicates`: then it is converted
+    and committed again as a new copy (episodes with their own uid and `copy` id, in the original's split)."""
     bags = [Path(b) for b in bags]
     for b in bags:
         if not b.exists():
@@ -628,12 +632,11 @@ def convert(bags: Sequence[str | Path], out: str | Path, cfg: Bag2DatasetConfig,
     store = ClipStore.open_or_create(out, resolution=cfg.size, rate_hz=cfg.rate_hz, action_names=ACTION_NAMES,
                                      action_definition=ACTION_DEFINITION, chunk_frames=cfg.chunk_frames,
                                      attrs={'converter': 'bag2dataset'}, lock_timeout_s=cfg.lock_timeout_s)
-    present = Counter((e.get('fingerprint'), e.get('bag_episodes')) for e in store.episodes)
-    complete = {fp for (fp, total), n in present.items() if fp and n == total}
+    complete = _complete_fingerprints(store)
     reports: list[BagReport] = []
     todo = []
     for b in bags:
-        if not allow_duplicates and fingerprint(b) in complete:
+        if not cfg.allow_duplicates and fingerprint(b) in complete:
             r = BagReport(source=str(b))
             r.notes.append('already in the store (same path, size and mtime): skipped')
             reports.append(r)
@@ -644,13 +647,13 @@ def convert(bags: Sequence[str | Path], out: str | Path, cfg: Bag2DatasetConfig,
     try:
         if workers == 1:
             results = (_convert_safe(str(b), cfg) for b in todo)
-            _commit_all(store, todo, results, reports, bar)
+            _commit_all(store, todo, results, reports, bar, cfg.allow_duplicates)
         else:
             pool = ProcessPoolExecutor(workers, mp_context=get_context('spawn'), initializer=_worker_init,
                                        initargs=(os.getpid(),))
             try:
                 results = pool.map(_convert_safe, [str(b) for b in todo], [cfg] * len(todo))
-                _commit_all(store, todo, results, reports, bar)
+                _commit_all(store, todo, results, reports, bar, cfg.allow_duplicates)
             finally:   # on Ctrl-C: queued bags are cancelled; the store only holds committed episodes
                 pool.shutdown(wait=True, cancel_futures=True)
     finally:
@@ -682,21 +685,40 @@ def _worker_init(parent_pid: int) -> None:
     threading.Thread(target=watchdog, name='parent-watchdog', daemon=True).start()
 
 
-def _commit_all(store: ClipStore, todo: list[Path], results, reports: list[BagReport], bar: tqdm) -> None:
+def _complete_fingerprints(store: ClipStore) -> set[str]:
+    """Fingerprints of bags with every episode of at least one conversion (the original or a copy) in the store."""
+    got: dict[tuple[str, Any, Any], set] = {}
+    for e in store.episodes:
+        if e.get('fingerprint'):
+            got.setdefault((e['fingerprint'], e.get('copy'), e.get('bag_episodes')), set()).add(e.get('bag_episode'))
+    return {fp for (fp, _, total), have in got.items() if len(have) == total}
+
+
+def _commit_all(store: ClipStore, todo: list[Path], results, reports: list[BagReport], bar: tqdm,
+                duplicates: bool = False) -> None:
     for bag, result in zip(todo, results):
         fp = fingerprint(bag)
+        # a duplicate is a new copy: its own id, so it is neither skipped against nor mixed with earlier ones
+        copy = uuid.uuid4().hex[:12] if duplicates else None
         if result.episodes:
             # Under the write lock the store is re-read, so episodes another writer (or an interrupted
             # earlier run) committed for this bag are seen and skipped, and a bag's episodes stay together.
             with store.writing():
-                have = {e.get('bag_episode') for e in store.episodes if e.get('fingerprint') == fp}
+                have = {e.get('bag_episode') for e in store.episodes
+                        if e.get('fingerprint') == fp and e.get('copy') == copy}
                 for n, ep in enumerate(result.episodes):
                     if n not in have:
                         info = {**ep.info, 'fingerprint': fp, 'bag_episode': n,
                                 'bag_episodes': len(result.episodes)}
+                        if copy is not None:   # a unique uid; the split follows the original's (no leak)
+                            info.update(uid=f'{ep.info["uid"]}~{copy}', split_key=ep.info['uid'], copy=copy)
                         store.append_episode(ep.arrays, info)
                 if len(have) >= len(result.episodes):
                     result.report.notes.append('already in the store (committed by another writer): skipped')
+                elif copy is not None and any(e.get('fingerprint') == fp and e.get('copy') != copy
+                                              for e in store.episodes):
+                    result.report.notes.append(f'already in the store: committed again as copy {copy} '
+                                               '(--allow-duplicates)')
         reports.append(result.report)
         bar.set_postfix(frames=store.n_frames, episodes=store.n_episodes)
         bar.update(1)
@@ -715,7 +737,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--workers', type=int, help='parallel processes; overrides the config')
     p.add_argument('--lock-timeout', type=float, metavar='S',
                    help='seconds to wait for another writer of the same store (default 600; 0 = fail at once)')
-    p.add_argument('--allow-duplicates', action='store_true', help='convert bags already in the store again')
+    p.add_argument('--allow-duplicates', action='store_true',
+                   help='convert bags already in the store again and commit them as new episodes (a copy); '
+                   'overrides the config')
     p.add_argument('--report-json', help='also write the per-bag reports to this JSON file')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
     return p
@@ -733,10 +757,11 @@ def run(args: argparse.Namespace) -> int:
         overrides['workers'] = args.workers
     if getattr(args, 'lock_timeout', None) is not None:
         overrides['lock_timeout_s'] = args.lock_timeout
+    if getattr(args, 'allow_duplicates', False):
+        overrides['allow_duplicates'] = True
     cfg = load_config(Bag2DatasetConfig, args.config or config_path('bag2dataset.yaml'), overrides)
     try:
-        reports = convert(args.bags, args.out, cfg, progress=not args.no_progress,
-                          allow_duplicates=args.allow_duplicates)
+        reports = convert(args.bags, args.out, cfg, progress=not args.no_progress)
     except KeyboardInterrupt:
         store = ClipStore(args.out, mode='r') if Path(args.out).exists() else None
         kept = f'{store.n_episodes} complete episode(s)' if store else 'nothing'
