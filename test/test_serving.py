@@ -37,6 +37,39 @@ def test_sync_matches_nearest_and_waits_for_late_partners():
     assert [f.values.get('mask') for f in s.add('mask', 1101 * MS, 'm1')] == ['m1']
 
 
+def test_sync_picks_the_nearest_partner_even_when_an_earlier_one_is_nearer():
+    """For each stream the predictor synchronizes (its default tolerances, a mask topic included): three
+    partners within the tolerance, 15 ms before, 3 ms before and 10 ms after the colour frame. The one 3 ms
+    before is the nearest: neither the first within the tolerance (-15) nor the last (+10, the newest, whose
+    arrival completes the frame); the other streams have an exact partner. Each stream arrives in stamp order."""
+    from rodyn_ros.serving.params import PredictorParams
+    from rodyn_ros.serving.synchronizer import predictor_streams
+
+    p = PredictorParams()
+    specs = predictor_streams(p.sync_tolerance_s, p.state_tolerance_s, mask_topic=True)
+    names = [sp.name for sp in specs]
+    assert names == ['depth', 'ee_pose', 'gripper', 'mask']
+    assert all(sp.tolerance_s >= 0.015 for sp in specs)         # all three candidates are within it
+    t = 1000 * MS
+    offsets = {'first': -15, 'nearest': -3, 'last': 10}
+    for name in names:
+        s = ApproximateSync(specs, max_wait_s=p.sync_max_wait_s, jump_s=p.clock_jump_s)
+        out = []
+        for other in names:                          # each has published (an optional mask is then waited for)
+            out += s.add(other, t - 500 * MS, 'old')
+        out += s.add('color', t, 'c')
+        for other in names:
+            if other != name:
+                out += s.add(other, t, f'{other}@0')
+        for which in ('first', 'nearest', 'last'):
+            out += s.add(name, t + offsets[which] * MS, which)
+        out += s.add('color', t + 200 * MS, 'c_next')            # message time moves on: no more waiting
+        assert [f.values['color'] for f in out][:1] == ['c'], name
+        got = out[0].values
+        assert got[name] == 'nearest', (name, got[name])
+        assert all(got[o] == f'{o}@0' for o in names if o != name), got
+
+
 def test_sync_drops_frames_without_partners_and_counts_why():
     s = make_sync()
     s.add('ee_pose', 900 * MS, 'p')

@@ -59,7 +59,7 @@ from ..serving.params import ParamError, PredictorParams, output_topics, specs
 from ..serving.plan import plan_from_array, plan_from_pose_array
 from ..serving.predictor_core import PredictorCore
 from ..serving.stats import EventWindow, Latency, RateMeter
-from ..serving.synchronizer import ApproximateSync, StreamSpec
+from ..serving.synchronizer import ApproximateSync, predictor_streams
 from .params import declare_typed
 
 RELIABLE, BEST_EFFORT = 'reliable', 'best effort'
@@ -87,10 +87,7 @@ class PredictorNode(Node):
         self.p = p = declare_typed(self, PredictorParams, 'predictor.yaml')
         self.model_info = self._load()
         self.size = (p.resolution, p.resolution)
-        streams = [StreamSpec('depth', p.sync_tolerance_s), StreamSpec('ee_pose', p.state_tolerance_s),
-                   StreamSpec('gripper', p.state_tolerance_s)]
-        if p.mask_source == 'topic':
-            streams.append(StreamSpec('mask', p.sync_tolerance_s, required=False))
+        streams = predictor_streams(p.sync_tolerance_s, p.state_tolerance_s, p.mask_source == 'topic')
         self.sync = ApproximateSync(streams, max_wait_s=p.sync_max_wait_s, jump_s=p.clock_jump_s)
         dt = self.core.dt_s
         self.gate = RequestGate(self.core.context_frames, dt, p.horizon, p.max_obs_age_s, p.max_plan_age_s,

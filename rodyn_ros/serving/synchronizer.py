@@ -28,6 +28,16 @@ class Synced:
     values: dict[str, Any] = field(default_factory=dict)   # stream -> matched value (absent if optional)
 
 
+def predictor_streams(sync_tolerance_s: float, state_tolerance_s: float, mask_topic: bool) -> list[StreamSpec]:
+    """The streams the predictor synchronizes with its colour frames: depth (and a mask topic, optional) within
+    sync_tolerance_s, the EE pose and the gripper joint within state_tolerance_s."""
+    streams = [StreamSpec('depth', sync_tolerance_s), StreamSpec('ee_pose', state_tolerance_s),
+               StreamSpec('gripper', state_tolerance_s)]
+    if mask_topic:
+        streams.append(StreamSpec('mask', sync_tolerance_s, required=False))
+    return streams
+
+
 class ApproximateSync:
     def __init__(self, streams: list[StreamSpec], max_wait_s: float = 0.2, buffer: int = 64, pending: int = 8,
                  jump_s: float = 0.5):
