@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from child_process import restore_sigint
+from numerics import FLOAT_ATOL, FLOAT_RTOL
 from sample_paths import REPO, SAMPLE_DATASET
 from tiny_models import write_tiny_checkpoints
 
@@ -190,6 +191,30 @@ def test_default_checkpoint_on_a_sample_episode(tmp_path):
     assert both.mean() > 0.8 and np.median(np.abs(d[both] - dr[both])) < 0.05
     assert 0.02 < ep['robot_mask'][T0:].mean() < 0.4
     assert np.isfinite(ep['reward'][T0 - 1:]).all()
+    # reward alignment: reward[t] (t >= T0 - 1) is the head's reading of the step that imagines frame t + 1,
+    # i.e. the transition t -> t+1 as in the source store. The same row stepped here (its recorded seed, the
+    # same chunks) gives the same frames, and its step rewards land at reward[T0 - 1:] — not one frame early
+    # or late. That a step's reward is the transition into its frame, against the store's real rewards, is
+    # test_rewards.py's (an imagined episode this long drifts too far from the real one to score it there).
+    import torch
+
+    from rodyn_ros.model.checkpoint_kinds import load_world_model
+    from rodyn_ros.model.rollout import CONTEXT_KEYS
+    from rodyn_ros.synth.synthesize import RowSeededSession
+
+    prov = im.episodes[0]['provenance']
+    assert prov['context_masks'] == 'store'                       # the context as the store holds it
+    wm = load_world_model(REPO / 'models/default/world_model')
+    session = RowSeededSession(wm, {k: torch.from_numpy(np.asarray(real[k][:T0]))[None] for k in CONTEXT_KEYS},
+                               [prov['row_seed']], prov['temperature'], prov['top_k'])
+    n, chunk = len(real['rgb']), wm.transformer.cfg.max_future_frames
+    acts = torch.from_numpy(real['action'][T0 - 1:n - 1][None])
+    parts = [session.step(acts[:, k:k + chunk]) for k in range(0, n - T0, chunk)]
+    rgb, rew = (torch.cat([getattr(p, f) for p in parts], 2)[0, 0].numpy() for f in ('rgb', 'reward'))
+    np.testing.assert_array_equal(ep['rgb'][T0:], rgb)           # the same sample: the same tokens
+    np.testing.assert_allclose(ep['reward'][T0 - 1:n - 1], rew, rtol=FLOAT_RTOL, atol=FLOAT_ATOL)
+    for wrong in (ep['reward'][T0:n], ep['reward'][T0 - 2:n - 2]):   # one frame late, one early
+        assert not np.allclose(wrong, rew, rtol=1e-3, atol=1e-3)
 
 
 def test_bad_requests_say_what_is_wrong(tiny, tmp_path):
