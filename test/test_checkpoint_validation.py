@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from tiny_models import TINY_TOK, write_tiny_checkpoints  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-MAX_SECONDS = 10.0          # a rejected load is well under a second; building a 17 GB model is not
+MAX_SECONDS = 10.0          # CPU s: a rejected load is well under a second; building a 17 GB model is not
 MAX_RSS_GROWTH_MB = 300     # peak RSS growth allowed while loading a tampered checkpoint
 
 
@@ -67,11 +67,11 @@ def _maxrss_mb() -> float:
 
 
 def assert_rejected(kind: str, prefix: Path, match: str | None = None) -> str:
-    before, t0 = _maxrss_mb(), time.monotonic()
+    before, t0 = _maxrss_mb(), time.process_time()     # CPU time: not stretched by a loaded machine
     with pytest.raises(ckpt.CheckpointError, match=match) as info:
         LOADERS[kind](prefix)
-    elapsed, grown = time.monotonic() - t0, _maxrss_mb() - before
-    assert elapsed < MAX_SECONDS, f'rejection took {elapsed:.1f} s'
+    elapsed, grown = time.process_time() - t0, _maxrss_mb() - before
+    assert elapsed < MAX_SECONDS, f'rejection took {elapsed:.1f} s of CPU'
     assert grown < MAX_RSS_GROWTH_MB, f'peak RSS grew by {grown:.0f} MB while rejecting'
     return str(info.value)
 

@@ -18,7 +18,7 @@ from msg_adapters.compressed import DEPTH_HEADER, MAX_PIXELS, declared_size
 from rodyn_ros.data.decode import decode_color, decode_depth, decode_image, decode_mask
 
 BOMB_SIDE = 20000              # 20000 x 20000 mono8 = 400 MB decoded (rgb: 1.2 GB)
-MAX_SECONDS = 1.0
+MAX_SECONDS = 1.0              # CPU seconds of this process: a loaded machine stretches wall time, not this
 MAX_RSS_GROWTH_MB = 100
 
 
@@ -62,11 +62,11 @@ def _maxrss_mb() -> float:
 
 
 def assert_refused_fast(fn, match: str = 'pixels') -> None:
-    before, t0 = _maxrss_mb(), time.monotonic()
+    before, t0 = _maxrss_mb(), time.process_time()
     with pytest.raises(MessageFormatError, match=match):
         fn()
-    elapsed, grown = time.monotonic() - t0, _maxrss_mb() - before
-    assert elapsed < MAX_SECONDS, f'refusal took {elapsed:.2f} s'
+    elapsed, grown = time.process_time() - t0, _maxrss_mb() - before
+    assert elapsed < MAX_SECONDS, f'refusal took {elapsed:.2f} s of CPU'
     assert grown < MAX_RSS_GROWTH_MB, f'peak RSS grew by {grown:.0f} MB'
 
 

@@ -157,10 +157,10 @@ def test_farthest_point_sampling():
     few = farthest_point_sample(pts[:100], 512, 0)                         # padded by repetition
     assert few.shape == (512, 6) and {r.tobytes() for r in few} == {r.tobytes() for r in pts[:100]}
     assert np.array_equal(farthest_point_sample(np.zeros((0, 6), np.float32), 4, 0), np.zeros((4, 6), np.float32))
-    t = time.perf_counter()
+    t = time.process_time()                         # CPU time: a loaded machine stretches wall time, not this
     for _ in range(5):
         farthest_point_sample(pts, 512, 0)
-    assert (time.perf_counter() - t) / 5 < 0.5      # ~5 ms here: only catches a per-point Python loop
+    assert (time.process_time() - t) / 5 < 0.5      # ~5 ms here: only catches a per-point Python loop
 
 
 def test_store_without_camera_pose_needs_one(tmp_path):
