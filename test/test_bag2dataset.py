@@ -231,7 +231,7 @@ def test_store_append_skip_and_parallel_equivalence(bag_factory, tmp_path):
     par_out = tmp_path / 'par.zarr'
     convert([a, b], par_out, dataclasses.replace(cfg(), workers=2), progress=False)
     par = ClipStore(par_out)
-    for k in seq.keys:
+    for k in seq.keys:   # exact across processes: decoding and resizing are per pixel (no thread-split sums)
         np.testing.assert_array_equal(seq.data[k][:], par.data[k][:])
     assert par.stats['ee_pose']['count'] == 80
     ds = ClipDataset(out, context_frames=2, future_frames=8, split='all')

@@ -72,7 +72,9 @@ def test_two_gloo_ranks_train_identical_weights_on_disjoint_shards_and_resume(tm
     w0, w1 = (torch.load(tmp_path / f'a.rank{r}.pt') for r in range(2))
     assert set(w0) == set(w1)
     for k in w0:
-        assert torch.equal(w0[k], w1[k]), k                   # DDP kept the replicas in lockstep
+        # exact: both ranks (1 thread each) apply the same all-reduced gradient to the same weights, elementwise;
+        # DDP's promise is replicas in lockstep, bit for bit
+        assert torch.equal(w0[k], w1[k]), k
     reads0, reads1 = ({tuple(x) for x in r['reads']} for r in first)
     assert reads0 and reads1 and not reads0 & reads1         # disjoint shards of the training windows
     assert first[0]['saves'] and not first[1]['saves']       # only rank 0 wrote files

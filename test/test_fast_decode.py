@@ -45,9 +45,9 @@ def test_compiled_equals_eager_on_the_tiny_model(tiny, temperature):
     (eager, le), (comp, lc) = run(wm, ctx, plan, False, temperature), run(wm, ctx, plan, True, temperature)
     assert fast_decode.get_decoder(wm).failed is None
     assert fast_decode.get_decoder(wm).calls > 0
-    assert torch.equal(eager.tokens, comp.tokens)
-    assert float((le - lc).abs().max()) < LOGIT_TOL
-    assert torch.equal(eager.rgb, comp.rgb)
+    assert torch.equal(eager.tokens, comp.tokens)        # the compiled step's promise: the same tokens
+    assert float((le - lc).abs().max()) < LOGIT_TOL       # (its logits only to a tolerance)
+    assert torch.equal(eager.rgb, comp.rgb)               # the same tokens, one eager decoder: the same images
 
 
 def test_compiled_step_writes_the_cache_in_place(tiny):

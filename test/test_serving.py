@@ -7,6 +7,7 @@ from types import SimpleNamespace as N
 
 import numpy as np
 import pytest
+from numerics import FLOAT_ATOL, FLOAT_RTOL, assert_same_frames
 
 from msg_adapters import MessageFormatError
 from rodyn_ros.serving.history import ContextHistory, Observation
@@ -488,11 +489,9 @@ def test_streamed_prediction_equals_one_call_and_hands_over_each_step(tmp_path):
     assert steps[-1].latency_s <= streamed.latency_s
     for j, s in enumerate(steps):
         assert s.rgb.shape == (2, 64, 64, 3) and s.rgb.dtype == np.uint8 and s.mask.dtype == np.uint8
+        # the same tokens: images and masks equal; depth to numerics' tolerance (without mask guidance the one
+        # call decodes a window's frames in one batch, the stream one frame at a time: other GEMM shapes)
         assert np.array_equal(s.rgb, whole.rgb[:, j]) and np.array_equal(s.mask, whole.mask[:, j])
-        np.testing.assert_array_equal(s.depth, whole.depth[:, j])
-    for key in ('rgb', 'depth', 'mask', 'reward'):
-        a, b = getattr(streamed, key), getattr(whole, key)
-        assert (a is None) == (b is None), key
-        if a is not None:
-            np.testing.assert_array_equal(a, b, err_msg=key)
+        np.testing.assert_allclose(s.depth, whole.depth[:, j], rtol=FLOAT_RTOL, atol=FLOAT_ATOL, equal_nan=True)
+    assert_same_frames(*((r.rgb, r.depth, r.mask, r.reward) for r in (whole, streamed)))
     assert streamed.seed == whole.seed == 7

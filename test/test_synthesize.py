@@ -41,9 +41,16 @@ def imagined(tiny, tmp_path_factory):
     return out, summary
 
 
-def _equal(a: dict, b: dict, keys=None) -> bool:
-    keys = keys or [k for k in a if k != 'reward']
-    return all(np.array_equal(a[k], b[k], equal_nan=True) for k in keys)
+def assert_same_rows(a: dict, b: dict) -> None:
+    """Two imagined episodes of one row (source, sample, seed): the same tokens, so images, masks and copied
+    keys equal; depth and rewards are floats computed beside them, equal to numerics' tolerance (other batch
+    sizes, another process, another thread count round them differently: test/numerics.py)."""
+    assert set(a) == set(b)
+    for k in a:
+        if k in ('depth', 'reward'):
+            np.testing.assert_allclose(a[k], b[k], rtol=FLOAT_RTOL, atol=FLOAT_ATOL, equal_nan=True, err_msg=k)
+        else:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
 def test_imagined_episodes_mirror_their_sources(tiny, imagined):
@@ -105,8 +112,7 @@ def test_same_seed_same_frames_whatever_the_batch(tiny, imagined, tmp_path):
     by_key = {e['uid']: i for i, e in enumerate(ref.episodes)}
     for i, info in enumerate(one.episodes):
         a, b = one.episode(i), ref.episode(by_key[info['uid']])
-        assert _equal(a, b)                                      # frames bit-identical, batch 1 vs batch 3
-        np.testing.assert_allclose(a['reward'], b['reward'], atol=1e-5)
+        assert_same_rows(a, b)                                   # batch 1 vs batch 3
     other = tmp_path / 'seed1.zarr'
     synthesize(SAMPLE_DATASET, tiny, other, SynthConfig(samples=1, batch=1, episodes=[1], seed=1), progress=False)
     s1 = ClipStore(other)
@@ -129,7 +135,7 @@ def test_parallel_decoding_rows_are_batch_independent_and_recorded(tiny, tmp_pat
     assert len(by_key) == 4 and all(u.endswith(':passes1') for u in by_key)
     for i, info in enumerate(b1.episodes):
         assert info['provenance']['decode_passes'] == 1
-        assert _equal(b1.episode(i), b3.episode(by_key[info['uid']]))
+        assert_same_rows(b1.episode(i), b3.episode(by_key[info['uid']]))
     summary = synthesize(SAMPLE_DATASET, par, tmp_path / 'b3.zarr', SynthConfig(samples=1, episodes=[0]),
                          progress=False)
     assert summary['new_episodes'] == 1 and ClipStore(tmp_path / 'b3.zarr').n_episodes == 5
@@ -172,7 +178,7 @@ def test_resume_after_ctrl_c_skips_finished_episodes(tiny, imagined, tmp_path):
     shared = [i for i, u in enumerate(uids) if u in by_key]
     assert len(shared) == 2
     for i in shared:
-        assert _equal(store.episode(i), ref.episode(by_key[uids[i]]))
+        assert_same_rows(store.episode(i), ref.episode(by_key[uids[i]]))   # a child at 1 thread vs here
     again = synthesize(SAMPLE_DATASET, tiny, out, SynthConfig(episodes=[0, 1, 2, 3]), progress=False)
     assert again['new_episodes'] == 0 and again['skipped_rows'] == 4
 

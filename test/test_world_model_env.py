@@ -67,7 +67,7 @@ def test_seeded_runs_are_reproducible(wm):
     a = run(WorldModelVectorEnv(wm, SAMPLE_DATASET, num_envs=2, horizon=8), 3, 2)
     b = run(WorldModelVectorEnv(wm, SAMPLE_DATASET, num_envs=2, horizon=8), 3, 2)
     c = run(WorldModelVectorEnv(wm, SAMPLE_DATASET, num_envs=2, horizon=8), 4, 2)
-    for x, y in zip(a[1:], b[1:]):
+    for x, y in zip(a[1:], b[1:]):   # exact: one process, one thread count, one batch, the same path twice
         assert all(np.array_equal(x[0][k], y[0][k]) for k in x[0]) and np.array_equal(x[1], y[1])
     assert not np.array_equal(a[-1][0]['rgb'], c[-1][0]['rgb'])
 
