@@ -8,7 +8,6 @@ import signal
 import subprocess
 import sys
 import sysconfig
-import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -57,12 +56,14 @@ def test_colcon_style_install_layout(tmp_path):
     assert sample == str(bag) and launch == str(prefix / 'share/rodyn_ros/launch/predictor.launch.py')
     # `ros2 run rodyn_ros predictor` starts the installed executable, whose inference process (spawned: it
     # re-runs that script as its main module) must start from the installed copy too, then stop on Ctrl-C
-    from test_nodes import next_domain
+    from test_nodes import Collector, next_domain
     from tiny_models import write_tiny_checkpoints
 
     wm, mask = write_tiny_checkpoints(tmp_path)
-    node_env = {**env, 'ROS_DOMAIN_ID': next_domain(), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+    domain = next_domain()
+    node_env = {**env, 'ROS_DOMAIN_ID': domain, 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
                 'PYTHONUNBUFFERED': '1'}
+    col = Collector(domain)
     pred = subprocess.Popen([str(prefix / 'lib/rodyn_ros/predictor'), '--ros-args', '-p', f'checkpoint:={wm}', '-p',
                              f'mask_checkpoint:={mask}'], env=node_env, cwd=tmp_path, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
@@ -73,7 +74,10 @@ def test_colcon_style_install_layout(tmp_path):
             if 'ready:' in line:
                 break
     finally:
-        time.sleep(1.0)        # into rclpy.spin: a SIGINT inside its executor's constructor makes rclpy print noise
+        # into rclpy.spin (a SIGINT inside its executor's constructor makes rclpy print noise): its /diagnostics
+        # timer publishes, rather than a fixed sleep after the ready line
+        col.wait(lambda: bool(col.diagnostics()) or pred.poll() is not None, 60)
+        col.close()
         pred.send_signal(signal.SIGINT)
         rest, _ = pred.communicate(timeout=60)
     out = ''.join(lines) + rest

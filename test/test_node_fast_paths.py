@@ -41,21 +41,20 @@ def test_reliable_camera_qos_receives_the_camera_and_publishes_the_same_values(t
 def test_reliable_camera_qos_warns_about_a_best_effort_camera(tiny):
     """A reliable subscription gets nothing from a best-effort publisher: the node's log says so (rclpy's
     incompatible-QoS warning names the topic and the policy) instead of silently never predicting."""
-    import time
-
+    from child_process import interrupt_after
     from sensor_msgs.msg import Image
 
     domain = T.next_domain()
     col = T.Collector(domain)
     pred = T.spawn(T.predictor_args(*tiny, '-p', 'camera_qos:=reliable', '-p', 'mask_source:=none'), domain)
     try:
-        color = col.publisher(Image, '/camera/camera/color/image_raw')    # sensor-data QoS: best effort
-        assert col.wait(lambda: bool(col.diagnostics()), 60), T.stop(pred)[1][-3000:]
-        for _ in range(20):
-            color.publish(Image())
-            time.sleep(0.1)
+        col.publisher(Image, '/camera/camera/color/image_raw')    # sensor-data QoS: best effort
+        # until the node's log says so (discovery can take seconds on a loaded machine), then Ctrl-C
+        out = interrupt_after(pred, 'incompatible QoS', 0.0)
+        code = pred.returncode
     finally:
-        code, out = T.stop(pred)
+        if pred.poll() is None:
+            T.stop(pred)
         col.close()
     assert code == 0 and 'Traceback' not in out, out[-3000:]
     assert 'incompatible QoS' in out and '/camera/camera/color/image_raw' in out, out[-3000:]

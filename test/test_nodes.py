@@ -122,19 +122,27 @@ def test_player_to_predictor_to_subscriber(tiny):
     col = Collector(domain)
     pred = spawn(predictor_args(*tiny), domain)
     try:
-        time.sleep(3)
+        assert col.wait(lambda: bool(col.diagnostics()), 60), stop(pred)[1][-3000:]   # the predictor is up
         player = spawn(['rodyn_ros.nodes.player', str(SAMPLE_BAG), '--ros-args', '-p', 'loop:=true', '-p',
                         'start_delay_s:=0.5'], domain)
         ok = col.wait(lambda: len(col.msgs['/rodyn/rollout_info']) >= 2 and
                       len(col.msgs['/rodyn/future_image']) >= 16 and len(col.msgs[CAMERA_INFO_IN]) >= 1, 60)
         stop(player)
         assert ok, stop(pred)[1][-3000:]
-        time.sleep(1.0)
+        stamp = lambda m: m.header.stamp.sec * 10**9 + m.header.stamp.nanosec  # noqa: E731
+
+        def settled() -> bool:   # what the checks below read has arrived (instead of a fixed sleep)
+            infos = [json.loads(m.data) for m in col.msgs['/rodyn/rollout_info']]
+            at = {stamp(m) for m in col.msgs['/rodyn/camera_info']}
+            return (sum(stamp(m) in infos[0]['stamps_ns'] for m in col.msgs['/rodyn/future_image']) >= 8
+                    and all(col.msgs[t] for t in ('/rodyn/future_depth', '/rodyn/future_mask'))
+                    and any(all(t in at for t in i['stamps_ns']) for i in infos)
+                    and int(col.diagnostics().get('rollouts published', 0)) >= 2)
+        assert col.wait(settled, 30), stop(pred)[1][-3000:]
         infos = [json.loads(m.data) for m in col.msgs['/rodyn/rollout_info']]
         first = infos[0]
         assert first['samples'] == 2 and first['horizon'] == 4 and first['frame_dt_s'] == pytest.approx(0.05)
         assert all(s - first['base_stamp_ns'] == round((j + 1) * 0.05e9) for j, s in enumerate(first['stamps_ns']))
-        stamp = lambda m: m.header.stamp.sec * 10**9 + m.header.stamp.nanosec  # noqa: E731
         imgs = [m for m in col.msgs['/rodyn/future_image'] if stamp(m) in first['stamps_ns']]
         assert first['streamed'] and first['order'].startswith('step-major')   # stream_frames: true (default)
         assert [stamp(m) for m in imgs[:8]] == [s for s in first['stamps_ns'] for _ in range(2)]
@@ -185,7 +193,6 @@ def test_bad_inputs_are_reported_and_never_crash(tiny):
         # fixed sleep was not enough and every frame went out before the node subscribed
         assert col.wait(lambda: bool(col.diagnostics()), 60), stop(pred)[1][-3000:]
         assert col.wait(lambda: all(p.get_subscription_count() > 0 for p in (color, depth, pose, joints)), 20)
-        time.sleep(0.5)
         rng = np.random.default_rng(0)
 
         def frame(t_ns, size=(80, 60), enc='rgb8', nan_depth=False, with_pose=True):
@@ -201,12 +208,15 @@ def test_bad_inputs_are_reported_and_never_crash(tiny):
                 pose.publish(p)
                 joints.publish(JointState(header=make_header(Header, Time, t_ns, ''), name=['gripper'], position=[0.5]))
 
-        now = time.time_ns()
-        for i in range(20):                                    # good frames, no camera_info
-            frame(now + i * 50_000_000)
+        # good frames, no camera_info, until one is served: a fixed stretch of frames was not enough where the
+        # node matched our publishers late or started its first rollout late (a loaded machine)
+        end = time.time() + 60
+        while time.time() < end and int(col.diagnostics().get('rollouts published', 0)) < 1:
+            frame(time.time_ns())
             time.sleep(0.05)
+        now = time.time_ns()
         for k in range(3):                                      # unsupported encoding (best effort: not once)
-            frame(now + 21 * 50_000_000 + k * 15_000_000, enc='yuv422')
+            frame(now + k * 15_000_000, enc='yuv422')
             time.sleep(0.05)
         # size changes mid-stream, NaN depth: until counted (decode_on_demand counts it only when a request
         # uses such a frame), stamped now so they stay fresh however slow this loop runs
@@ -353,7 +363,7 @@ def test_published_values_equal_an_in_process_prediction(tiny, stream):
             if complete() is not None:
                 break
             time.sleep(max(0.0, (t0 + (i + 1) * 50_000_000 - time.time_ns()) / 1e9))   # 20 Hz, stamps = now
-        time.sleep(0.5)
+        col.wait(lambda: complete() is not None, 10)
         info = complete()
         assert info is not None, stop(pred)[1][-3000:]
     finally:
