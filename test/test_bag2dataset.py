@@ -260,14 +260,16 @@ def test_allow_duplicates_commits_a_bag_already_in_the_store_as_a_new_copy(bag_f
     assert dup['uid'] != orig['uid'] and dup['split_key'] == orig['uid'] and dup['copy'] and 'copy' not in orig
     for k in store.keys:                                        # the same bag, the same conversion
         np.testing.assert_array_equal(store.episode(0)[k], store.episode(1)[k], err_msg=k)
-    splits = episode_splits(store, 0.5)
-    assert (0 in splits['val']) == (1 in splits['val'])          # a copy never leaks into the other split
+    convert([bag_factory(**SMALL, seed=1)], out, cfg(), progress=False)   # another bag
+    for frac, seed in ((f, s) for f in (0.05, 0.5) for s in range(8)):   # 0.05: mostly the at-least-one-val
+        splits = episode_splits(ClipStore(out), frac, seed)               # fallback; a copy never leaks
+        assert (0 in splits['val']) == (1 in splits['val']) and splits['val'], (frac, seed, splits)
     # twice more in one run (the config key this time), then without the flag: skipped
     reports = convert([a, a], out, cfg(allow_duplicates=True), progress=False)
-    assert ClipStore(out).n_episodes == 4 and len({e['uid'] for e in ClipStore(out).episodes}) == 4
+    assert ClipStore(out).n_episodes == 5 and len({e['uid'] for e in ClipStore(out).episodes}) == 5
     assert all('committed again' in r.notes[-1] for r in reports)
     again = convert([a], out, cfg(), progress=False)
-    assert 'skipped' in again[0].notes[0] and ClipStore(out).n_episodes == 4
+    assert 'skipped' in again[0].notes[0] and ClipStore(out).n_episodes == 5
 
 
 def test_cli_reports_and_exit_codes(bag_factory, tmp_path, capsys):

@@ -165,11 +165,12 @@ def split_score(uid: str, seed: int) -> float:
 
 def episode_splits(store: ClipStore | MultiClipStore, val_fraction: float, seed: int = 0) -> dict[str, list[int]]:
     """Episodes per split. An explicit `split` in an episode's info wins; the rest go to val when their
-    score is below `val_fraction` (at least one val episode when there are two or more and none is explicit)."""
+    score is below `val_fraction` (at least one val episode when there are two or more and none is explicit:
+    the lowest-scoring key's episodes, together, where that leaves a train episode)."""
     if not 0.0 <= val_fraction < 1.0:
         raise ValueError(f'val_fraction must be in [0, 1), got {val_fraction}')
     train, val = [], []
-    free = []
+    free, keys = [], {}
     for i, info in enumerate(store.episodes):
         explicit = info.get('split')
         if explicit == 'val':
@@ -178,13 +179,18 @@ def episode_splits(store: ClipStore | MultiClipStore, val_fraction: float, seed:
             train.append(i)
         else:
             # `split_key` (imagined episodes: their source's uid) keeps derived episodes in their source's split
-            free.append((split_score(str(info.get('split_key', info.get('uid', i))), seed), i))
+            keys[i] = str(info.get('split_key', info.get('uid', i)))
+            free.append((split_score(keys[i], seed), i))
     for score, i in free:
         (val if score < val_fraction else train).append(i)
     if not val and val_fraction > 0 and len(free) >= 2:
         _, first = min(free)
-        train.remove(first)
-        val.append(first)
+        # the episodes sharing a key (copies, imagined episodes of one source) move together; one key alone
+        # cannot be split without a leak, and then one episode moves as before (val is never empty)
+        group = [i for _, i in free if keys[i] == keys[first]]
+        for i in group if len(group) < len(train) else [first]:
+            train.remove(i)
+            val.append(i)
     return {'train': sorted(train), 'val': sorted(val), 'all': list(range(store.n_episodes))}
 
 
