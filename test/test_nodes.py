@@ -2,6 +2,7 @@
 real rclpy subscriber: outputs, stamps, encodings, bad inputs, clean shutdown, start-up checks."""
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -347,14 +348,18 @@ def test_published_values_equal_an_in_process_prediction(tiny, stream):
         return None
 
     try:
-        t0 = time.time_ns()
-        for i in range(2400):                      # from before the predictor is up until a rollout is complete
-                                                   # (up to 120 s: two cold starts of torch on a loaded machine)
-            h = make_header(Header, Time, t0 + i * 50_000_000, 'camera_color_optical_frame')
+        # from before the predictor is up until a rollout is complete, while it runs: evidence, not a count of
+        # frames (two cold starts of torch on a loaded machine took more than the 120 s a count once allowed)
+        deadline = time.monotonic() + 300
+        ts = time.time_ns()
+        while time.monotonic() < deadline and pred.poll() is None:
+            if time.time_ns() - ts > 250_000_000:   # this loop fell behind: stamps near now again (stale ones
+                ts = time.time_ns()                 # made the node refuse every observation), still 50 ms apart
+            h = make_header(Header, Time, ts, 'camera_color_optical_frame')
             pubs['color'].publish(numpy_to_image(rgb, 'rgb8', Image, h))
             pubs['depth'].publish(numpy_to_image(np.full((64, 64), 900, np.uint16), '16UC1', Image, h))
             pubs['info'].publish(intrinsics_to_camera_info(intr, CameraInfo, h))
-            base = make_header(Header, Time, t0 + i * 50_000_000, 'base_link')
+            base = make_header(Header, Time, ts, 'base_link')
             p = PoseStamped(header=base)
             p.pose.position.x, p.pose.position.y, p.pose.position.z = pose7[:3]
             p.pose.orientation.w = 1.0
@@ -362,7 +367,8 @@ def test_published_values_equal_an_in_process_prediction(tiny, stream):
             pubs['joints'].publish(JointState(header=base, name=['gripper'], position=[grip]))
             if complete() is not None:
                 break
-            time.sleep(max(0.0, (t0 + (i + 1) * 50_000_000 - time.time_ns()) / 1e9))   # 20 Hz, stamps = now
+            ts += 50_000_000
+            time.sleep(max(0.0, (ts - time.time_ns()) / 1e9))   # 20 Hz
         col.wait(lambda: complete() is not None, 10)
         info = complete()
         assert info is not None, stop(pred)[1][-3000:]
@@ -476,8 +482,9 @@ def test_absurd_values_and_future_stamps_are_rejected_counted_and_shown(tiny):
                 and dg['_message'].startswith('bad inputs in the last 5 s'))
 
     try:
-        for i in range(900):
-            if i % 20 == 0 and reported():
+        deadline = time.monotonic() + 300   # until reported, while the node runs (not a count of frames)
+        for i in itertools.count():
+            if (i % 20 == 0 and reported()) or time.monotonic() > deadline or pred.poll() is not None:
                 break
             t = time.time_ns()
             h = make_header(Header, Time, t, 'camera_color_optical_frame')
