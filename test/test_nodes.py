@@ -2,6 +2,7 @@
 real rclpy subscriber: outputs, stamps, encodings, bad inputs, clean shutdown, start-up checks."""
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -122,19 +123,27 @@ def test_player_to_predictor_to_subscriber(tiny):
     col = Collector(domain)
     pred = spawn(predictor_args(*tiny), domain)
     try:
-        time.sleep(3)
+        assert col.wait(lambda: bool(col.diagnostics()), 60), stop(pred)[1][-3000:]   # the predictor is up
         player = spawn(['rodyn_ros.nodes.player', str(SAMPLE_BAG), '--ros-args', '-p', 'loop:=true', '-p',
                         'start_delay_s:=0.5'], domain)
         ok = col.wait(lambda: len(col.msgs['/rodyn/rollout_info']) >= 2 and
                       len(col.msgs['/rodyn/future_image']) >= 16 and len(col.msgs[CAMERA_INFO_IN]) >= 1, 60)
         stop(player)
         assert ok, stop(pred)[1][-3000:]
-        time.sleep(1.0)
+        stamp = lambda m: m.header.stamp.sec * 10**9 + m.header.stamp.nanosec  # noqa: E731
+
+        def settled() -> bool:   # what the checks below read has arrived (instead of a fixed sleep)
+            infos = [json.loads(m.data) for m in col.msgs['/rodyn/rollout_info']]
+            at = {stamp(m) for m in col.msgs['/rodyn/camera_info']}
+            return (sum(stamp(m) in infos[0]['stamps_ns'] for m in col.msgs['/rodyn/future_image']) >= 8
+                    and all(col.msgs[t] for t in ('/rodyn/future_depth', '/rodyn/future_mask'))
+                    and any(all(t in at for t in i['stamps_ns']) for i in infos)
+                    and int(col.diagnostics().get('rollouts published', 0)) >= 2)
+        assert col.wait(settled, 30), stop(pred)[1][-3000:]
         infos = [json.loads(m.data) for m in col.msgs['/rodyn/rollout_info']]
         first = infos[0]
         assert first['samples'] == 2 and first['horizon'] == 4 and first['frame_dt_s'] == pytest.approx(0.05)
         assert all(s - first['base_stamp_ns'] == round((j + 1) * 0.05e9) for j, s in enumerate(first['stamps_ns']))
-        stamp = lambda m: m.header.stamp.sec * 10**9 + m.header.stamp.nanosec  # noqa: E731
         imgs = [m for m in col.msgs['/rodyn/future_image'] if stamp(m) in first['stamps_ns']]
         assert first['streamed'] and first['order'].startswith('step-major')   # stream_frames: true (default)
         assert [stamp(m) for m in imgs[:8]] == [s for s in first['stamps_ns'] for _ in range(2)]
@@ -185,7 +194,6 @@ def test_bad_inputs_are_reported_and_never_crash(tiny):
         # fixed sleep was not enough and every frame went out before the node subscribed
         assert col.wait(lambda: bool(col.diagnostics()), 60), stop(pred)[1][-3000:]
         assert col.wait(lambda: all(p.get_subscription_count() > 0 for p in (color, depth, pose, joints)), 20)
-        time.sleep(0.5)
         rng = np.random.default_rng(0)
 
         def frame(t_ns, size=(80, 60), enc='rgb8', nan_depth=False, with_pose=True):
@@ -201,12 +209,15 @@ def test_bad_inputs_are_reported_and_never_crash(tiny):
                 pose.publish(p)
                 joints.publish(JointState(header=make_header(Header, Time, t_ns, ''), name=['gripper'], position=[0.5]))
 
-        now = time.time_ns()
-        for i in range(20):                                    # good frames, no camera_info
-            frame(now + i * 50_000_000)
+        # good frames, no camera_info, until one is served: a fixed stretch of frames was not enough where the
+        # node matched our publishers late or started its first rollout late (a loaded machine)
+        end = time.time() + 60
+        while time.time() < end and int(col.diagnostics().get('rollouts published', 0)) < 1:
+            frame(time.time_ns())
             time.sleep(0.05)
+        now = time.time_ns()
         for k in range(3):                                      # unsupported encoding (best effort: not once)
-            frame(now + 21 * 50_000_000 + k * 15_000_000, enc='yuv422')
+            frame(now + k * 15_000_000, enc='yuv422')
             time.sleep(0.05)
         # size changes mid-stream, NaN depth: until counted (decode_on_demand counts it only when a request
         # uses such a frame), stamped now so they stay fresh however slow this loop runs
@@ -346,14 +357,18 @@ def test_published_values_equal_an_in_process_prediction(tiny, stream):
         return None
 
     try:
-        t0 = time.time_ns()
-        for i in range(2400):                      # from before the predictor is up until a rollout is complete
-                                                   # (up to 120 s: two cold starts of torch on a loaded machine)
-            h = make_header(Header, Time, t0 + i * 50_000_000, 'camera_color_optical_frame')
+        # from before the predictor is up until a rollout is complete, while it runs: evidence, not a count of
+        # frames (two cold starts of torch on a loaded machine took more than the 120 s a count once allowed)
+        deadline = time.monotonic() + 300
+        ts = time.time_ns()
+        while time.monotonic() < deadline and pred.poll() is None:
+            if time.time_ns() - ts > 250_000_000:   # this loop fell behind: stamps near now again (stale ones
+                ts = time.time_ns()                 # made the node refuse every observation), still 50 ms apart
+            h = make_header(Header, Time, ts, 'camera_color_optical_frame')
             pubs['color'].publish(numpy_to_image(rgb, 'rgb8', Image, h))
             pubs['depth'].publish(numpy_to_image(np.full((64, 64), 900, np.uint16), '16UC1', Image, h))
             pubs['info'].publish(intrinsics_to_camera_info(intr, CameraInfo, h))
-            base = make_header(Header, Time, t0 + i * 50_000_000, 'base_link')
+            base = make_header(Header, Time, ts, 'base_link')
             p = PoseStamped(header=base)
             p.pose.position.x, p.pose.position.y, p.pose.position.z = pose7[:3]
             p.pose.orientation.w = 1.0
@@ -361,8 +376,9 @@ def test_published_values_equal_an_in_process_prediction(tiny, stream):
             pubs['joints'].publish(JointState(header=base, name=['gripper'], position=[grip]))
             if complete() is not None:
                 break
-            time.sleep(max(0.0, (t0 + (i + 1) * 50_000_000 - time.time_ns()) / 1e9))   # 20 Hz, stamps = now
-        time.sleep(0.5)
+            ts += 50_000_000
+            time.sleep(max(0.0, (ts - time.time_ns()) / 1e9))   # 20 Hz
+        col.wait(lambda: complete() is not None, 10)
         info = complete()
         assert info is not None, stop(pred)[1][-3000:]
     finally:
@@ -475,8 +491,9 @@ def test_absurd_values_and_future_stamps_are_rejected_counted_and_shown(tiny):
                 and dg['_message'].startswith('bad inputs in the last 5 s'))
 
     try:
-        for i in range(900):
-            if i % 20 == 0 and reported():
+        deadline = time.monotonic() + 300   # until reported, while the node runs (not a count of frames)
+        for i in itertools.count():
+            if (i % 20 == 0 and reported()) or time.monotonic() > deadline or pred.poll() is not None:
                 break
             t = time.time_ns()
             h = make_header(Header, Time, t, 'camera_color_optical_frame')

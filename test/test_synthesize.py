@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from child_process import restore_sigint
+from numerics import FLOAT_ATOL, FLOAT_RTOL
 from sample_paths import REPO, SAMPLE_DATASET
 from tiny_models import write_tiny_checkpoints
 
@@ -40,9 +41,16 @@ def imagined(tiny, tmp_path_factory):
     return out, summary
 
 
-def _equal(a: dict, b: dict, keys=None) -> bool:
-    keys = keys or [k for k in a if k != 'reward']
-    return all(np.array_equal(a[k], b[k], equal_nan=True) for k in keys)
+def assert_same_rows(a: dict, b: dict) -> None:
+    """Two imagined episodes of one row (source, sample, seed): the same tokens, so images, masks and copied
+    keys equal; depth and rewards are floats computed beside them, equal to numerics' tolerance (other batch
+    sizes, another process, another thread count round them differently: test/numerics.py)."""
+    assert set(a) == set(b)
+    for k in a:
+        if k in ('depth', 'reward'):
+            np.testing.assert_allclose(a[k], b[k], rtol=FLOAT_RTOL, atol=FLOAT_ATOL, equal_nan=True, err_msg=k)
+        else:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
 def test_imagined_episodes_mirror_their_sources(tiny, imagined):
@@ -104,8 +112,7 @@ def test_same_seed_same_frames_whatever_the_batch(tiny, imagined, tmp_path):
     by_key = {e['uid']: i for i, e in enumerate(ref.episodes)}
     for i, info in enumerate(one.episodes):
         a, b = one.episode(i), ref.episode(by_key[info['uid']])
-        assert _equal(a, b)                                      # frames bit-identical, batch 1 vs batch 3
-        np.testing.assert_allclose(a['reward'], b['reward'], atol=1e-5)
+        assert_same_rows(a, b)                                   # batch 1 vs batch 3
     other = tmp_path / 'seed1.zarr'
     synthesize(SAMPLE_DATASET, tiny, other, SynthConfig(samples=1, batch=1, episodes=[1], seed=1), progress=False)
     s1 = ClipStore(other)
@@ -128,7 +135,7 @@ def test_parallel_decoding_rows_are_batch_independent_and_recorded(tiny, tmp_pat
     assert len(by_key) == 4 and all(u.endswith(':passes1') for u in by_key)
     for i, info in enumerate(b1.episodes):
         assert info['provenance']['decode_passes'] == 1
-        assert _equal(b1.episode(i), b3.episode(by_key[info['uid']]))
+        assert_same_rows(b1.episode(i), b3.episode(by_key[info['uid']]))
     summary = synthesize(SAMPLE_DATASET, par, tmp_path / 'b3.zarr', SynthConfig(samples=1, episodes=[0]),
                          progress=False)
     assert summary['new_episodes'] == 1 and ClipStore(tmp_path / 'b3.zarr').n_episodes == 5
@@ -171,7 +178,7 @@ def test_resume_after_ctrl_c_skips_finished_episodes(tiny, imagined, tmp_path):
     shared = [i for i, u in enumerate(uids) if u in by_key]
     assert len(shared) == 2
     for i in shared:
-        assert _equal(store.episode(i), ref.episode(by_key[uids[i]]))
+        assert_same_rows(store.episode(i), ref.episode(by_key[uids[i]]))   # a child at 1 thread vs here
     again = synthesize(SAMPLE_DATASET, tiny, out, SynthConfig(episodes=[0, 1, 2, 3]), progress=False)
     assert again['new_episodes'] == 0 and again['skipped_rows'] == 4
 
@@ -190,6 +197,30 @@ def test_default_checkpoint_on_a_sample_episode(tmp_path):
     assert both.mean() > 0.8 and np.median(np.abs(d[both] - dr[both])) < 0.05
     assert 0.02 < ep['robot_mask'][T0:].mean() < 0.4
     assert np.isfinite(ep['reward'][T0 - 1:]).all()
+    # reward alignment: reward[t] (t >= T0 - 1) is the head's reading of the step that imagines frame t + 1,
+    # i.e. the transition t -> t+1 as in the source store. The same row stepped here (its recorded seed, the
+    # same chunks) gives the same frames, and its step rewards land at reward[T0 - 1:] — not one frame early
+    # or late. That a step's reward is the transition into its frame, against the store's real rewards, is
+    # test_rewards.py's (an imagined episode this long drifts too far from the real one to score it there).
+    import torch
+
+    from rodyn_ros.model.checkpoint_kinds import load_world_model
+    from rodyn_ros.model.rollout import CONTEXT_KEYS
+    from rodyn_ros.synth.synthesize import RowSeededSession
+
+    prov = im.episodes[0]['provenance']
+    assert prov['context_masks'] == 'store'                       # the context as the store holds it
+    wm = load_world_model(REPO / 'models/default/world_model')
+    session = RowSeededSession(wm, {k: torch.from_numpy(np.asarray(real[k][:T0]))[None] for k in CONTEXT_KEYS},
+                               [prov['row_seed']], prov['temperature'], prov['top_k'])
+    n, chunk = len(real['rgb']), wm.transformer.cfg.max_future_frames
+    acts = torch.from_numpy(real['action'][T0 - 1:n - 1][None])
+    parts = [session.step(acts[:, k:k + chunk]) for k in range(0, n - T0, chunk)]
+    rgb, rew = (torch.cat([getattr(p, f) for p in parts], 2)[0, 0].numpy() for f in ('rgb', 'reward'))
+    np.testing.assert_array_equal(ep['rgb'][T0:], rgb)           # the same sample: the same tokens
+    np.testing.assert_allclose(ep['reward'][T0 - 1:n - 1], rew, rtol=FLOAT_RTOL, atol=FLOAT_ATOL)
+    for wrong in (ep['reward'][T0:n], ep['reward'][T0 - 2:n - 2]):   # one frame late, one early
+        assert not np.allclose(wrong, rew, rtol=1e-3, atol=1e-3)
 
 
 def test_bad_requests_say_what_is_wrong(tiny, tmp_path):
