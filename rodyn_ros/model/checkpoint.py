@@ -7,9 +7,10 @@ save never replaces a good checkpoint with a broken one.
 
 The sidecar is not trusted: it must be a JSON object whose `config` is a mapping; the configs it holds are
 range-checked by their dataclasses (`model/limits.py`); and before a module is built for real, `check_header`
-builds it on the `meta` device (no memory) and compares every tensor name and shape with the safetensors
-file's own header (read alone: 8-byte length + JSON, no tensor data), so a sidecar that lies about the model
-cannot make the loader allocate more than the file holds.
+builds it under an element budget (a tensor past twice the file's size is refused before it is allocated) and
+compares every tensor name and shape with the safetensors file's own header (read alone: 8-byte length + JSON,
+no tensor data), so a sidecar that lies about the model cannot make the loader allocate much more than the file
+holds.
 """
 from __future__ import annotations
 
@@ -23,6 +24,8 @@ from typing import Any
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
+from torch.overrides import TorchFunctionMode
+from torch.utils._device import _device_constructors
 
 from ..config import ConfigError, from_dict
 
@@ -194,9 +197,50 @@ def _numel(shape: tuple[int, ...]) -> int:
     return n
 
 
+SLACK_ELEMS = 1 << 24     # check_header: tensors beyond the file's own a module may make (rope tables ...)
+
+
+class _OverBudget(Exception):
+    pass
+
+
+class _Budget(TorchFunctionMode):
+    """Counts the elements of every tensor factory call (torch.empty, zeros, randn ...) and refuses, before
+    allocating, one that would take the total past `limit`: a module built on the CPU under it never grows
+    beyond what the checkpoint file could fill. (Built on the meta device instead, the random initializers
+    run torch's Python reference kernels, whose first use imports sympy and torch._dynamo: ~3 s of every node
+    start on a 2-core CPU.)"""
+
+    def __init__(self, limit: int):
+        super().__init__()
+        self.limit, self.total = limit, 0
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func in _SIZED:
+            size = kwargs.get('size', args[0] if len(args) == 1 and not isinstance(args[0], int) else args)
+            if func is torch.full:
+                size = args[0] if args else kwargs['size']
+            self._add(_numel(tuple(int(d) for d in size)))
+            return func(*args, **kwargs)
+        out = func(*args, **kwargs)
+        if func in _device_constructors() and isinstance(out, torch.Tensor):
+            self._add(out.numel())
+        return out
+
+    def _add(self, n: int) -> None:
+        self.total += n
+        if self.total > self.limit:
+            raise _OverBudget(self.total)
+
+
+_SIZED = (torch.empty, torch.zeros, torch.ones, torch.randn, torch.rand, torch.full)
+
+
 def check_header(prefix: str | Path, builders: dict[str, Callable[[], torch.nn.Module]]) -> None:
-    """Before anything is allocated: build each module on the meta device (shapes only, no memory) and
-    require its state-dict names and shapes, under its key prefix, to match the tensor file's header.
+    """Before the tensors are read: build each module on the CPU under a budget of elements (twice the file's
+    plus SLACK_ELEMS: a tensor factory call past it is refused before it allocates) and require its state-dict
+    names and shapes, under its key prefix, to match the tensor file's header.
 
     builders: {key prefix: () -> module}, e.g. {'model.': lambda: Tokenizer(cfg)}. A sidecar config that
     disagrees with the tensors it ships with (a lying width, depth, codebook size ...) is a CheckpointError
@@ -205,14 +249,19 @@ def check_header(prefix: str | Path, builders: dict[str, Callable[[], torch.nn.M
     header = read_header(prefix)
     file_elems = sum(_numel(shape) for _, shape in header.values())
     implied: dict[str, tuple[int, ...]] = {}
+    budget = _Budget(2 * file_elems + SLACK_ELEMS)
     for key, build in builders.items():
         try:
-            with torch.device('meta'):
+            with torch.device('cpu'), budget:
                 module = build()
+        except _OverBudget as exc:
+            raise CheckpointError(f'{tpath}: the sidecar config implies more than {budget.limit:,} values '
+                                  f'({exc.args[0]:,} so far), the file holds {file_elems:,}') from None
         except (ValueError, TypeError, ArithmeticError, RuntimeError) as exc:
             raise CheckpointError(f'{prefix}: the stored config does not build a model: {exc}') from exc
         for name, t in module.state_dict().items():
             implied[key + name] = tuple(t.shape)
+        del module
     total = sum(_numel(s) for s in implied.values())
     own = {k: v for k, v in header.items() if any(k.startswith(p) for p in builders)}
     missing = sorted(set(implied) - set(own))

@@ -6,8 +6,8 @@ tensors are loaded strictly. Training writes them, everything else reads them; n
 training code.
 
 Loading order (so a tampered sidecar is a CheckpointError, never a traceback or a huge allocation): the
-sidecar is read and its configs validated (`ckpt.config_of`), the modules they describe are built on the
-meta device and compared with the tensor file's header (`ckpt.check_header`), and only then are the
+sidecar is read and its configs validated (`ckpt.config_of`), the modules they describe are built under an
+element budget and compared with the tensor file's header (`ckpt.check_header`), and only then are the
 checksum verified, the tensors read, and the modules built and loaded.
 """
 from __future__ import annotations
