@@ -183,8 +183,10 @@ class Player(Node):
     def wait_for_subscribers(self, topics: list[str], plans: bool) -> bool:
         """After start_delay_s: wait until each of `topics` (and the plan topic, when `plans`) has
         `wait_for_subscribers` matched subscriptions, so a late-discovered subscriber loses no message. False when
-        stopped first."""
-        self.stopped.wait(self.p.start_delay_s)
+        stopped first. Only before the first play: a loop goes on at once (a pause of start_delay_s at each
+        restart left the predictor's newest observation 1+ s old, so stale, at every loop of a short bag)."""
+        if not self.plays:
+            self.stopped.wait(self.p.start_delay_s)
         need = self.p.wait_for_subscribers
         pubs = [self.pubs[t] for t in topics] + ([self.plan_pub] if plans else [])
         next_log = time.monotonic()
