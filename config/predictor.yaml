@@ -89,3 +89,12 @@
     error_after_failures: 3           # this many failed rollouts in a row make /diagnostics ERROR
     diagnostics_period_s: 1.0         # period of /diagnostics (s)
     log_throttle_s: 5.0               # at most one line per repeated warning per this many seconds
+    min_frame_size: 32                # colour / depth / camera_info with a shorter side below this (pixels):
+                                      # refused and counted (a 1x1 stream is never predicted on); frames are
+                                      # centre-cropped and resized to `resolution`
+    max_plan_rate_hz: 100.0           # plans arriving faster than this are a flood: /diagnostics WARN with the
+                                      # rate. Plans are coalesced either way (the newest wins; a plan costs its
+                                      # parsing, the rollout is built when the worker is free)
+    lifecycle: false                  # true: a managed (lifecycle) node: configure loads the model and masks,
+                                      # activate subscribes and serves, deactivate pauses (model kept), cleanup
+                                      # unloads (`ros2 lifecycle set /rodyn_predictor configure`; docs/node.md)

@@ -2,10 +2,13 @@
 imagined future image / depth / mask streams for the actions the robot is about to take.
 
 Wiring only: decoding, synchronization, history, plans, masks and the model live in `rodyn_ros.serving`.
-Callbacks never run the model: a timer or a new plan puts a request in a one-slot mailbox (a newer request
-replaces an unserved one, counted as dropped) and a worker thread serves it, re-reading the newest context and
-plan when it starts (a request may have waited a whole rollout); the rollout itself runs in a child process
-(inference_process, serving/inference_process.py) unless it is turned off. See docs/node.md.
+The topics exist from the first second: the model loads behind them (in the inference process, started before
+anything else; /diagnostics says "loading" until it is ready), and inputs fill the history meanwhile.
+Callbacks never run the model: a timer or a new plan puts a request in a one-slot mailbox (a newer one replaces
+an unserved one: a plan flood is coalesced, the newest plan wins) and a worker thread serves it, building the
+request from the newest context and plan when it starts; the rollout itself runs in a child process
+(inference_process, serving/inference_process.py) unless it is turned off. With `lifecycle: true` the node is a
+managed (lifecycle) node: configure loads the model, activate serves. See docs/node.md.
 """
 from __future__ import annotations
 
@@ -21,14 +24,16 @@ from typing import Any
 
 import numpy as np
 import rclpy
-import torch
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseArray, PoseStamped
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, JointState
 from std_msgs.msg import Float32MultiArray, Header, String
@@ -45,25 +50,43 @@ from msg_adapters import (
 from msg_adapters.image import COLOR_ENCODINGS, DEPTH_ENCODINGS, check_image
 
 from ..data.decode import decode_color, decode_depth, decode_mask
-from ..model.checkpoint import CheckpointError
 from ..paths import model_path
 from ..serving import compat
 from ..serving.compat import IncompatibleCheckpoint, ModelFacts
-from ..serving.diagnostics import HealthInputs, RolloutHealth, assemble
-from ..serving.gating import SUPERSEDED, TOO_OLD, Request, RequestGate, Skip, TimedPlan
+from ..serving.diagnostics import HealthInputs, RolloutHealth, assemble, state_health
+from ..serving.gating import TOO_OLD, Request, RequestGate, Skip, TimedPlan, stale_detail
 from ..serving.history import ContextHistory, Observation
-from ..serving.inference_process import InferenceProcessError, ProcessRunner, RunnerSpec
-from ..serving.limits import InputLimits, OutOfRange, check_gripper, check_plan, check_pose, clean_depth, too_far_ahead
+from ..serving.inference_process import EarlyChild, InferenceProcessError, ProcessRunner, RunnerSpec
+from ..serving.limits import (
+    InputLimits,
+    OutOfRange,
+    check_gripper,
+    check_plan,
+    check_pose,
+    clean_depth,
+    too_far_ahead,
+    too_small,
+)
 from ..serving.masks import make_mask_source
 from ..serving.params import ParamError, PredictorParams, output_topics, specs
 from ..serving.plan import plan_from_array, plan_from_pose_array
-from ..serving.predictor_core import PredictorCore
+from ..serving.predictor_core import PredictorCore, RemoteMasks
 from ..serving.stats import EventWindow, Latency, RateMeter
 from ..serving.synchronizer import ApproximateSync, StreamSpec
 from .params import declare_typed
 
 RELIABLE, BEST_EFFORT = 'reliable', 'best effort'
 CAMERA_QOS_CHECK_S = 1.0     # camera_qos auto: how often the camera topics' publishers are looked up
+INPUTS = ('color', 'depth', 'camera_info', 'ee_pose', 'joint_state', 'plan', 'mask')
+SYNCED = {'color': 'color', 'depth': 'depth', 'ee_pose': 'ee_pose', 'joint_state': 'gripper'}  # rate -> sync
+
+
+class StartupError(RuntimeError):
+    """The node cannot serve with these parameters / this checkpoint (exit status 2, one line)."""
+
+
+STARTUP_ERRORS = (ParamError, IncompatibleCheckpoint, FileNotFoundError, ValueError, InferenceProcessError,
+                  StartupError)
 
 
 @dataclass
@@ -81,31 +104,40 @@ def _reason(exc: MessageFormatError) -> str:
     return 'out of range' if isinstance(exc, OutOfRange) else 'bad message'
 
 
-class PredictorNode(Node):
-    def __init__(self, **kwargs: Any):
-        super().__init__('rodyn_predictor', automatically_declare_parameters_from_overrides=True, **kwargs)
-        self.p = p = declare_typed(self, PredictorParams, 'predictor.yaml')
-        self.model_info = self._load()
+class PredictorWiring:
+    """What the plain and the managed predictor share: state, loading, topics, callbacks, worker, health.
+    Mixed into a `Node` (PredictorNode) or a `LifecycleNode` (ManagedPredictorNode)."""
+
+    # -- state and loading ---------------------------------------------------------------------------------
+    def _init_state(self) -> None:
+        """Everything that needs the parameters but not the model (inputs are taken while it loads)."""
+        p = self.p
+        self.started = time.monotonic()
+        self.state = 'loading'
+        self.phase = 'starting'
         self.size = (p.resolution, p.resolution)
         streams = [StreamSpec('depth', p.sync_tolerance_s), StreamSpec('ee_pose', p.state_tolerance_s),
                    StreamSpec('gripper', p.state_tolerance_s)]
         if p.mask_source == 'topic':
             streams.append(StreamSpec('mask', p.sync_tolerance_s, required=False))
         self.sync = ApproximateSync(streams, max_wait_s=p.sync_max_wait_s, jump_s=p.clock_jump_s)
-        dt = self.core.dt_s
-        self.gate = RequestGate(self.core.context_frames, dt, p.horizon, p.max_obs_age_s, p.max_plan_age_s,
-                                p.max_request_age_s, p.no_plan)
-        self.history = ContextHistory(keep_s=max(2.0, 3 * self.core.context_frames * dt), jump_s=p.clock_jump_s)
+        self.history = ContextHistory(keep_s=2.0, jump_s=p.clock_jump_s)   # widened once the model is known
+        self.core: PredictorCore | None = None
+        self.gate: RequestGate | None = None
+        self.runner: ProcessRunner | None = None
+        self.model_info = ''
         self.limits = InputLimits.of(p)
         self.bad: Counter = Counter()
         self.recent_bad = EventWindow(p.health_window_s)
         self.last_logged: dict[str, float] = {}
         self.failures = RolloutHealth()
         self.dropped: Counter = Counter()
-        self.rates = {k: RateMeter() for k in ('color', 'depth', 'camera_info', 'ee_pose', 'joint_state', 'plan',
-                                               'mask')}
+        self.rates = {k: RateMeter() for k in INPUTS}
+        self.served = RateMeter()        # rollouts published
+        self.coalesced = RateMeter()     # requests replaced in the mailbox by a newer one
         self.latency = Latency()
         self.rollouts = 0
+        self.first_frame_logged = False
         self.frames_published = 0   # imagined frames published, and how many were stamped after the clock then
         self.frames_ahead = 0
         self.intrinsics: dict[tuple[int, int], Any] = {}
@@ -114,9 +146,133 @@ class PredictorNode(Node):
         self.last_gripper = 0.0
         self.lock = threading.Lock()
         self.cv = threading.Condition(self.lock)
-        self.mailbox: Request | None = None
+        self.mailbox: tuple[str, int] | None = None     # (reason, node clock when asked)
         self.stop = threading.Event()
+        self.worker: threading.Thread | None = None
+        self.inputs: list[Any] = []     # subscriptions and timers of activate / the plain node
+        self.outputs: list[Any] = []
+        self.camera_subs: dict[str, CameraSubscription] = {}
 
+    def _say(self, what: str) -> None:
+        """A start-up step: logged with the seconds since the node started, and shown by /diagnostics."""
+        self.phase = what
+        self.get_logger().info(f'{what} ({time.monotonic() - self.started:.1f} s)')
+
+    def _checkpoints(self) -> tuple[str, str | None]:
+        p = self.p
+        ckpt = p.checkpoint or str(model_path('default/world_model'))
+        mask_ckpt = p.mask_checkpoint or (str(model_path('default/mask_net')) if p.mask_source == 'learned'
+                                          else None)
+        return ckpt, mask_ckpt
+
+    def _spawn_runner(self) -> None:
+        """inference_process: the child (started by main before anything else, already importing torch) gets
+        its spec and loads the checkpoint now, while this process wires its topics (the parent never imports
+        torch)."""
+        p = self.p
+        early, self.early = self.early, None
+        if not p.inference_process:
+            if early is not None:
+                early.close()
+            return
+        ckpt, mask_ckpt = self._checkpoints()
+        passes = -1 if p.decode_passes < 0 else (p.decode_passes or None)   # -1: the child applies the auto rule
+        self.runner = ProcessRunner(RunnerSpec(ckpt, p.device, p.torch_threads, p.samples, p.temperature,
+                                               p.top_k or None, passes, p.compiled_decode, p.inference_nice,
+                                               mask_ckpt if p.mask_source == 'learned' else None), wait=False,
+                                     early=early)
+        self._say(self.runner.phase)
+
+    def _load(self) -> None:
+        """Block until the model is loaded (here, or in the inference process), check it against the
+        parameters and build the serving objects. Raises one of STARTUP_ERRORS."""
+        p = self.p
+        ckpt, mask_ckpt = self._checkpoints()
+        if self.runner is not None:
+            info = self.runner.wait_ready(self._say)
+            facts, model = ModelFacts(**info['facts']), None
+            self._say(f'world model loaded in the inference process in {info["load_s"]:.1f} s')
+        else:
+            model, facts = self._load_here(ckpt)
+        compat.check(p, facts)
+        passes = compat.decode_passes(p, facts)
+        if self.runner is not None and p.mask_source == 'learned':
+            masks = RemoteMasks(self.runner.mask_latency)      # the MaskNet runs beside the model
+        else:
+            masks = make_mask_source(p.mask_source, mask_ckpt, p.device, params=p)
+        core = PredictorCore(model, masks, p.horizon, p.samples, p.temperature, p.top_k or None, p.seed,
+                             frame_dt_s=compat.frame_dt_s(facts), passes=passes, runner=self.runner,
+                             context_frames=facts.context_frames)
+        dt = core.dt_s
+        self.gate = RequestGate(core.context_frames, dt, p.horizon, p.max_obs_age_s, p.max_plan_age_s,
+                                p.max_request_age_s, p.no_plan)
+        self.history.keep_ns = int(max(2.0, 3 * core.context_frames * dt) * 1e9)
+        res = facts.resolution
+        decode = 'token-by-token decode' if passes is None else f'{passes}-pass parallel decode'
+        if self.runner is not None:
+            decode += f', in inference process {self.runner.info["pid"]}'
+            if p.compiled_decode:
+                failed = self.runner.info.get('compile_failed')
+                decode += (f', compiled decode step ({self.runner.info["compile_s"]:.1f} s warm-up)'
+                           if failed is None else f', eager (compile failed: {failed[:200]})')
+        elif p.compiled_decode:
+            from ..model import fast_decode
+            secs = fast_decode.warm_up(model, p.samples, passes=passes)   # compile now, not in the first request
+            dec = fast_decode.get_decoder(model)
+            decode += (f', compiled decode step ({secs:.1f} s warm-up)' if dec.failed is None
+                       else f', eager (compile failed: {dec.failed[:200]})')
+        self.model_info = (f'{ckpt} ({res}x{res}, {core.context_frames} context frames at {1 / dt:g} Hz, '
+                           f'{decode})')
+        self.core = core     # last: the callbacks and the worker see a complete node
+
+    def _load_here(self, ckpt: str):
+        """inference_process false: the model in this process (imports torch)."""
+        self._say(f'importing torch, loading the world model {ckpt}')
+        import torch
+
+        from ..model.checkpoint import CheckpointError
+        from ..model.checkpoint_kinds import load_world_model
+
+        if self.p.torch_threads > 0:
+            torch.set_num_threads(self.p.torch_threads)
+        try:
+            model = load_world_model(ckpt, self.p.device)
+        except CheckpointError as exc:
+            raise StartupError(str(exc)) from exc
+        return model, ModelFacts.of(model, ckpt)
+
+    def _unload(self) -> None:
+        if getattr(self, 'early', None) is not None:
+            self.early.close()
+            self.early = None
+        if self.core is not None:
+            self.core.close()
+        elif self.runner is not None:
+            self.runner.close()
+        self.core = self.gate = self.runner = None
+
+    def _ready_line(self) -> str:
+        p = self.p
+        timer = f'{p.rate_hz:g} Hz' if p.trigger != 'plan' else 'no timer'
+        return (f'ready in {time.monotonic() - self.started:.1f} s: {self.model_info} | horizon {p.horizon} x '
+                f'{p.samples} samples, mask source {p.mask_source}, trigger {p.trigger} ({timer}), outputs under '
+                f'{p.output_prefix.rstrip("/")}/')
+
+    # -- topics --------------------------------------------------------------------------------------------
+    def _create_outputs(self, create_publisher) -> None:
+        p = self.p
+        depth = max(10, 2 * p.horizon * p.samples)
+        out_qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+        self.topics = out = output_topics(p.output_prefix)
+        self.pub_image = create_publisher(Image, out['image'], out_qos)
+        self.pub_depth = create_publisher(Image, out['depth'], out_qos)
+        self.pub_mask = create_publisher(Image, out['mask'], out_qos)
+        self.pub_info = create_publisher(CameraInfo, out['camera_info'], out_qos)
+        self.pub_rollout = create_publisher(String, out['rollout_info'], out_qos)
+        self.outputs = [self.pub_image, self.pub_depth, self.pub_mask, self.pub_info, self.pub_rollout]
+
+    def _create_inputs(self) -> None:
+        p = self.p
         sensor = qos_profile_sensor_data
         image_cls = {'image': Image, 'compressed': CompressedImage}
         # camera_qos: large best-effort images are lost under CPU load, a reliable subscription is not served by
@@ -127,73 +283,33 @@ class PredictorNode(Node):
             ('camera_info', CameraInfo, p.camera_info_topic, self.on_info))}
         for name in self.camera_subs:
             self._subscribe_camera(name, RELIABLE if p.camera_qos == 'reliable' else BEST_EFFORT)
+        subs = self.inputs
         if p.camera_qos == 'auto':
-            self.create_timer(CAMERA_QOS_CHECK_S, self._match_camera_qos)
+            subs.append(self.create_timer(CAMERA_QOS_CHECK_S, self._match_camera_qos))
             self._match_camera_qos()
-        self.create_subscription(PoseStamped, p.ee_pose_topic, self.on_pose, sensor)
-        self.create_subscription(JointState, p.joint_state_topic, self.on_joints, sensor)
+        subs.append(self.create_subscription(PoseStamped, p.ee_pose_topic, self.on_pose, sensor))
+        subs.append(self.create_subscription(JointState, p.joint_state_topic, self.on_joints, sensor))
         plan_cls = Float32MultiArray if p.plan_type == 'float32_multiarray' else PoseArray
-        self.create_subscription(plan_cls, p.plan_topic, self.on_plan, 10)
+        subs.append(self.create_subscription(plan_cls, p.plan_topic, self.on_plan, 10))
         if p.mask_source == 'topic':
-            self.create_subscription(Image, p.mask_topic, self.on_mask, sensor)
-        depth = max(10, 2 * p.horizon * p.samples)
-        out_qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
-        self.topics = out = output_topics(p.output_prefix)
-        self.pub_image = self.create_publisher(Image, out['image'], out_qos)
-        self.pub_depth = self.create_publisher(Image, out['depth'], out_qos)
-        self.pub_mask = self.create_publisher(Image, out['mask'], out_qos)
-        self.pub_info = self.create_publisher(CameraInfo, out['camera_info'], out_qos)
-        self.pub_rollout = self.create_publisher(String, out['rollout_info'], out_qos)
-        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+            subs.append(self.create_subscription(Image, p.mask_topic, self.on_mask, sensor))
         if p.trigger in ('timer', 'both'):
-            self.create_timer(1.0 / p.rate_hz, lambda: self.request('timer'))
-        self.create_timer(p.diagnostics_period_s, self.publish_diagnostics)
-        self.worker = threading.Thread(target=self._serve, name='rodyn-worker', daemon=True)
-        self.worker.start()
-        timer = f'{p.rate_hz:g} Hz' if p.trigger != 'plan' else 'no timer'
-        self.get_logger().info(
-            f'ready: {self.model_info} | horizon {p.horizon} x {p.samples} samples, mask source '
-            f'{p.mask_source}, trigger {p.trigger} ({timer}), outputs under {p.output_prefix.rstrip("/")}/')
+            subs.append(self.create_timer(1.0 / p.rate_hz, lambda: self.request('timer')))
 
-    # -- start-up ------------------------------------------------------------------------------------------
-    def _load(self) -> str:
-        from ..model.checkpoint_kinds import load_world_model
+    def _destroy_inputs(self) -> None:
+        for entity in self.inputs:
+            (self.destroy_timer if hasattr(entity, 'timer_period_ns') else self.destroy_subscription)(entity)
+        for sub in self.camera_subs.values():
+            if sub.handle is not None:
+                self.destroy_subscription(sub.handle)
+        self.inputs, self.camera_subs = [], {}
 
-        p = self.p
-        if p.torch_threads > 0:
-            torch.set_num_threads(p.torch_threads)
-        ckpt = p.checkpoint or str(model_path('default/world_model'))
-        model = load_world_model(ckpt, p.device)
-        facts = ModelFacts.of(model, ckpt)
-        compat.check(p, facts)
-        mask_ckpt = p.mask_checkpoint or (str(model_path('default/mask_net')) if p.mask_source == 'learned'
-                                          else None)
-        masks = make_mask_source(p.mask_source, mask_ckpt, p.device, params=p)
-        passes = compat.decode_passes(p, facts)
-        runner = None
-        if p.inference_process:   # the rollout in a child process: no interpreter lock shared with the callbacks
-            runner = ProcessRunner(RunnerSpec(ckpt, p.device, p.torch_threads, p.samples, p.temperature,
-                                              p.top_k or None, passes, p.compiled_decode,
-                                              p.inference_nice))
-        self.core = PredictorCore(model, masks, p.horizon, p.samples, p.temperature, p.top_k or None, p.seed,
-                                  frame_dt_s=compat.frame_dt_s(facts), passes=passes, runner=runner)
-        res = facts.resolution
-        passes = self.core.passes
-        decode = 'token-by-token decode' if passes is None else f'{passes}-pass parallel decode'
-        if runner is not None:
-            decode += f', in inference process {runner.info["pid"]}'
-            if p.compiled_decode:
-                failed = runner.info.get('compile_failed')
-                decode += (f', compiled decode step ({runner.info["compile_s"]:.1f} s warm-up)' if failed is None
-                           else f', eager (compile failed: {failed[:200]})')
-        elif p.compiled_decode:
-            from ..model import fast_decode
-            secs = fast_decode.warm_up(model, p.samples, passes=passes)   # compile now, not in the first request
-            dec = fast_decode.get_decoder(model)
-            decode += (f', compiled decode step ({secs:.1f} s warm-up)' if dec.failed is None
-                       else f', eager (compile failed: {dec.failed[:200]})')
-        return (f'{ckpt} ({res}x{res}, {self.core.context_frames} context frames at '
-                f'{1 / self.core.dt_s:g} Hz, {decode})')
+    def _create_diagnostics(self) -> None:
+        """A plain publisher and its own callback group: /diagnostics reports in every state, also while a
+        lifecycle transition (configure: loading the model) holds the executor's other thread."""
+        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.create_timer(self.p.diagnostics_period_s, self.publish_diagnostics,
+                          callback_group=MutuallyExclusiveCallbackGroup())
 
     # -- camera subscriptions -------------------------------------------------------------------------------
     def _subscribe_camera(self, name: str, reliability: str) -> None:
@@ -229,12 +345,25 @@ class PredictorNode(Node):
 
     # -- input callbacks (light: decode, synchronize, remember) --------------------------------------------
     def _warn(self, key: str, text: str) -> None:
+        """A refused input: counted under `bad input: <key>` and logged (throttled per key)."""
         self.bad[key] += 1
         self.recent_bad.add(key)
+        self._log_throttled(key, text)
+
+    def _log_throttled(self, key: str, text: str) -> None:
         now = time.monotonic()          # throttled per kind (rclpy throttles per call site: one kind hid others)
         if now - self.last_logged.get(key, -math.inf) >= self.p.log_throttle_s:
             self.last_logged[key] = now
             self.get_logger().warning(text)
+
+    def _too_small(self, stream: str, src: tuple[int, int]) -> bool:
+        """True (counted, logged) for a frame whose shorter side is below min_frame_size: it would be upsampled
+        to the model input from next to nothing (a 1x1 frame), never predicted on."""
+        if not too_small(src, self.p.min_frame_size):
+            return False
+        self._warn(f'{stream}: too small', f'{stream} frame of {src[0]}x{src[1]} is too small for the model input '
+                   f'{self.size[0]}x{self.size[1]} (shorter side < min_frame_size {self.p.min_frame_size}): refused')
+        return True
 
     def _now_ns(self) -> int:
         return self.get_clock().now().nanoseconds
@@ -272,6 +401,8 @@ class PredictorNode(Node):
             rgb, src = (None, src) if src is not None else decode_color(msg, self.size)
         except MessageFormatError as exc:
             return self._warn('color: bad message', f'colour frame skipped: {exc}')
+        if self._too_small('color', src):
+            return
         if self.src_size is not None and src != self.src_size:
             self._warn('color: size changed', f'colour size changed {self.src_size} -> {src}: history reset')
             self.history.clear()
@@ -285,10 +416,14 @@ class PredictorNode(Node):
         try:
             src = self._lazy(msg, DEPTH_ENCODINGS)
             if src is not None:   # decoded (and checked for range / validity) when a request uses it
-                return self._add('depth', stamp_to_ns(msg.header.stamp), (None, src, msg))
+                if not self._too_small('depth', src):
+                    self._add('depth', stamp_to_ns(msg.header.stamp), (None, src, msg))
+                return
             depth, src = decode_depth(msg, self.size, self.p.depth_scale_m)
         except MessageFormatError as exc:
             return self._warn('depth: bad message', f'depth frame skipped: {exc}')
+        if self._too_small('depth', src):
+            return
         self._add('depth', stamp_to_ns(msg.header.stamp), (self._clean_depth(depth), src, None))
 
     def _clean_depth(self, depth: np.ndarray) -> np.ndarray:
@@ -315,9 +450,17 @@ class PredictorNode(Node):
             intr = camera_info_to_intrinsics(msg)
         except MessageFormatError as exc:
             return self._warn('camera_info: bad message', f'camera_info skipped: {exc}')
-        self.intrinsics[(intr.width, intr.height)] = intr
-        if hasattr(self.core.masks, 'add_intrinsics'):    # mask_source kinematic projects with them
-            self.core.masks.add_intrinsics(intr)
+        size = (intr.width, intr.height)
+        if self.src_size is not None and size != self.src_size:
+            return self._warn('camera_info: does not match the image',
+                              f'camera_info is {size[0]}x{size[1]} but the colour frames are '
+                              f'{self.src_size[0]}x{self.src_size[1]}: refused')
+        if self._too_small('camera_info', size):
+            return
+        self.intrinsics[size] = intr
+        masks = getattr(self.core, 'masks', None)
+        if hasattr(masks, 'add_intrinsics'):    # mask_source kinematic projects with them
+            masks.add_intrinsics(intr)
 
     def on_pose(self, msg) -> None:
         self.rates['ee_pose'].tick()
@@ -337,8 +480,9 @@ class PredictorNode(Node):
         if self._future('gripper', stamp):
             return
         self.last_gripper = g
-        if hasattr(self.core.masks, 'add_joint_state'):   # mask_source kinematic poses the arm with them
-            self.core.masks.add_joint_state(stamp, list(msg.name), list(msg.position))
+        masks = getattr(self.core, 'masks', None)
+        if hasattr(masks, 'add_joint_state'):   # mask_source kinematic poses the arm with them
+            masks.add_joint_state(stamp, list(msg.name), list(msg.position))
         self._add('gripper', stamp, g)
 
     def on_plan(self, msg) -> None:
@@ -382,30 +526,59 @@ class PredictorNode(Node):
 
     # -- requests and the worker ---------------------------------------------------------------------------
     def request(self, reason: str) -> None:
+        """Ask for a rollout: only the reason and the time go into the one-slot mailbox (a flood of plans costs
+        one assignment each); the worker builds the request from the newest inputs when it is free."""
+        if self.core is None:
+            return
         now = self._now_ns()
         with self.lock:
-            req = self.gate.request(now, self.history, self.plan, reason)
-            if isinstance(req, Skip):
-                self.dropped[req.reason] += 1
-                if req.detail:
-                    self.get_logger().warning(req.detail, throttle_duration_sec=self.p.log_throttle_s)
-                return
             if self.mailbox is not None:
-                self.dropped[SUPERSEDED] += 1
-            self.mailbox = req
+                self.dropped['coalesced (a newer request replaced it)'] += 1
+                self.coalesced.tick()
+            self.mailbox = (reason, now)
             self.cv.notify()
+
+    def _start_worker(self) -> None:
+        self.stop.clear()
+        self.worker = threading.Thread(target=self._serve, name='rodyn-worker', daemon=True)
+        self.worker.start()
+
+    def _stop_worker(self) -> None:
+        self.stop.set()
+        with self.cv:
+            self.cv.notify_all()
+            self.mailbox = None
+        if self.worker is not None:
+            self.worker.join(timeout=5.0)
+        self.worker = None
+
+    def _next_request(self):
+        """The mailbox's request built now from the newest history and plan, or None (counted why)."""
+        with self.cv:
+            self.cv.wait_for(lambda: self.mailbox is not None or self.stop.is_set(), timeout=0.5)
+            asked, self.mailbox = self.mailbox, None
+            if asked is None or self.stop.is_set():
+                return None
+            reason, asked_ns = asked
+            now = self._now_ns()
+            if now - asked_ns > self.p.max_request_age_s * 1e9:
+                self.dropped[TOO_OLD] += 1
+                return None
+            req = self.gate.request(now, self.history, self.plan, reason)
+        if isinstance(req, Skip):
+            self.dropped[req.reason] += 1
+            if req.detail:
+                ages = {k: self.rates[k].age() for k in SYNCED}
+                detail = stale_detail(req.detail, ages, self.p.max_obs_age_s, dict(self.sync.dropped))
+                self._log_throttled(f'skip: {req.reason}', detail)
+            return None
+        return req
 
     def _serve(self) -> None:
         while not self.stop.is_set():
-            with self.cv:
-                self.cv.wait_for(lambda: self.mailbox is not None or self.stop.is_set(), timeout=0.5)
-                req, self.mailbox = self.mailbox, None
-            if req is None or self.stop.is_set():
+            req = self._next_request()
+            if req is None:
                 continue
-            if not self.gate.still_fresh(req, self._now_ns()):
-                self.dropped[TOO_OLD] += 1
-                continue
-            req = self._refreshed(req)
             started = self._now_ns()
             try:
                 for o in req.context:    # decode_on_demand: only the frames this request uses, once each
@@ -432,18 +605,12 @@ class PredictorNode(Node):
                     break
                 self.get_logger().error(f'publishing rollout failed: {exc!r}',
                                         throttle_duration_sec=self.p.log_throttle_s)
+                continue
+            self.served.tick()
 
     def _shutting_down(self) -> bool:
         """Ctrl-C shuts the context down at once (rclpy's signal handler), while this worker may be publishing."""
         return self.stop.is_set() or not self.context.ok()
-
-    def _refreshed(self, req: Request) -> Request:
-        """The request rebuilt from the newest history and plan at the moment the worker starts it: frames that
-        arrived while it waited in the mailbox (up to a whole rollout) make a newer context, and so fresher
-        futures. The original request is kept when no newer one can be made."""
-        with self.lock:
-            newer = self.gate.request(self._now_ns(), self.history, self.plan, req.reason)
-        return newer if isinstance(newer, Request) and newer.context[-1].stamp >= req.context[-1].stamp else req
 
     def _publish(self, pred, req: Request, context_age_s: float) -> None:
         """The finished rollout: its rollout_info, and its frames unless they were streamed step by step."""
@@ -498,41 +665,160 @@ class PredictorNode(Node):
         self.pub_mask.publish(numpy_to_image(mask * np.uint8(255), 'mono8', Image, h))
         if small is not None:
             self.pub_info.publish(intrinsics_to_camera_info(small, CameraInfo, h))
+        if not self.first_frame_logged:
+            self.first_frame_logged = True
+            self.get_logger().info(f'first imagined frame published {time.monotonic() - self.started:.1f} s after '
+                                   'start')
 
     # -- health --------------------------------------------------------------------------------------------
     def publish_diagnostics(self) -> None:
+        if self.core is None or self.state != 'active':
+            health = state_health(self.state, self.phase, time.monotonic() - self.started, self.rates)
+        else:
+            health = self._serving_health()
+        status = DiagnosticStatus(level=bytes([int(health.level)]), name='rodyn_predictor', message=health.message,
+                                  hardware_id='rodyn',
+                                  values=[KeyValue(key=k, value=v) for k, v in health.values.items()])
+        arr = DiagnosticArray(status=[status])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(arr)
+
+    def _serving_health(self):
+        p = self.p
         latest = self.history.latest
+        plan_hz = self.rates['plan'].rate()
+        flood = None
+        if plan_hz > p.max_plan_rate_hz:
+            flood = (f'plan flood: {plan_hz:.0f} Hz on {p.plan_topic} (max_plan_rate_hz {p.max_plan_rate_hz:g}), '
+                     f'coalesced (the newest plan wins), {self.served.rate():.1f} rollouts/s served')
         health = assemble(HealthInputs(
             now_ns=self._now_ns(), latest_stamp_ns=None if latest is None else latest.stamp,
-            max_obs_age_s=self.p.max_obs_age_s, rates=self.rates, latency=self.latency,
-            mask_latency=self.core.masks.latency, rollouts=self.rollouts, has_camera_info=bool(self.intrinsics),
+            max_obs_age_s=p.max_obs_age_s, rates=self.rates, latency=self.latency,
+            mask_latency=self.core.masks.latency, rollouts=self.rollouts, has_camera_info=self._has_camera_info(),
             dropped=dict(self.dropped), sync_dropped=dict(self.sync.dropped), bad=dict(self.bad),
             clock_jumps=max(self.history.clock_jumps, self.sync.clock_jumps),
             camera_info_topic=self.topics['camera_info'], recent_bad=self.recent_bad.counts(),
-            window_s=self.p.health_window_s, failures=self.failures,
-            error_after_failures=self.p.error_after_failures))
-        values = dict(health.values)
+            window_s=p.health_window_s, failures=self.failures,
+            error_after_failures=p.error_after_failures, overload=flood))
+        values = health.values
+        values['state'] = self.state
+        values['rollouts served (per s)'] = f'{self.served.rate():.2f}'
+        values['requests coalesced (per s)'] = f'{self.coalesced.rate():.1f}'
         values['camera QoS'] = ', '.join(f'{name} {sub.reliability}' for name, sub in self.camera_subs.items()) + (
-            ' (auto)' if self.p.camera_qos == 'auto' else '')
+            ' (auto)' if p.camera_qos == 'auto' else '')
         runner = self.core.runner
         if isinstance(runner, ProcessRunner):   # a child that died is replaced by the next request: count it
             values['inference process'] = f'pid {runner.info.get("pid")}, {runner.restarts} restart(s)'
         if self.frames_published:   # imagined frames stamped later than the node clock when published
             values['frames in the future at publish'] = (
                 f'{100.0 * self.frames_ahead / self.frames_published:.1f}% of {self.frames_published}')
-        status = DiagnosticStatus(level=bytes([int(health.level)]), name='rodyn_predictor', message=health.message,
-                                  hardware_id='rodyn',
-                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
-        arr = DiagnosticArray(status=[status])
-        arr.header.stamp = self.get_clock().now().to_msg()
-        self.pub_diag.publish(arr)
+        return health
+
+    def _has_camera_info(self) -> bool:
+        """A camera_info of the colour frames' size is known (any, before the first colour frame)."""
+        return self.src_size in self.intrinsics if self.src_size is not None else bool(self.intrinsics)
 
     def shutdown(self) -> None:
-        self.stop.set()
-        with self.cv:
-            self.cv.notify_all()
-        self.worker.join(timeout=5.0)
-        self.core.close()
+        self._stop_worker()
+        self._unload()
+
+
+class PredictorNode(PredictorWiring, Node):
+    """The predictor as a plain node: topics at once, the model loading behind them (`ready` completes, or
+    fails with the start-up error, when it is loaded)."""
+
+    def __init__(self, early: EarlyChild | None = None, **kwargs: Any):
+        super().__init__('rodyn_predictor', automatically_declare_parameters_from_overrides=True, **kwargs)
+        self.early = early
+        self.p = declare_typed(self, PredictorParams, 'predictor.yaml')
+        self._init_state()
+        self._spawn_runner()          # first: the child imports torch while the topics are made
+        self._create_outputs(self.create_publisher)
+        self._create_diagnostics()
+        self._create_inputs()
+        self.ready = Future()
+        self.state = 'loading'
+        threading.Thread(target=self._load_then_serve, name='rodyn-loader', daemon=True).start()
+
+    def _load_then_serve(self) -> None:
+        try:
+            self._load()
+        except Exception as exc:  # noqa: BLE001 - main reports it (start-up errors in one line) and exits
+            self.ready.set_exception(exc)
+            return
+        self.state = 'active'
+        self._start_worker()
+        self.get_logger().info(self._ready_line())
+        self.ready.set_result(self.model_info)
+
+
+class ManagedPredictorNode(PredictorWiring, LifecycleNode):
+    """`lifecycle: true`: a managed node (lifecycle_msgs services). configure loads the model and masks,
+    activate subscribes and serves, deactivate stops serving (the model stays loaded), cleanup unloads,
+    shutdown stops everything. /diagnostics reports the state throughout."""
+
+    def __init__(self, early: EarlyChild | None = None, **kwargs: Any):
+        super().__init__('rodyn_predictor', automatically_declare_parameters_from_overrides=True, **kwargs)
+        self.early = early
+        self.p = declare_typed(self, PredictorParams, 'predictor.yaml')
+        self._init_state()
+        self.state, self.phase = 'unconfigured', 'waiting for configure (loads the model)'
+        self._create_diagnostics()
+        self.get_logger().info('unconfigured (lifecycle node): configure loads the model, activate serves')
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.state, self.started = 'configuring', time.monotonic()
+        try:
+            self._spawn_runner()
+            self._load()
+        except STARTUP_ERRORS as exc:
+            self.get_logger().error(f'configure failed: {exc}')
+            self._unload()
+            self.state, self.phase = 'unconfigured', f'configure failed: {exc}'[:300]
+            return TransitionCallbackReturn.FAILURE
+        self._create_outputs(self.create_lifecycle_publisher)
+        self.state, self.phase = 'inactive', 'configured: model loaded, not serving (activate to serve)'
+        self.get_logger().info(f'configured in {time.monotonic() - self.started:.1f} s: {self.model_info}')
+        return super().on_configure(state)
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        ret = super().on_activate(state)          # enables the lifecycle publishers
+        self._create_inputs()
+        self._start_worker()
+        self.state = 'active'
+        self.get_logger().info('active: ' + self._ready_line())
+        return ret
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_serving()
+        self.state, self.phase = 'inactive', 'deactivated: model loaded, not serving (activate to serve)'
+        self.get_logger().info('inactive: not serving, the model stays loaded')
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        self.state, self.phase = 'unconfigured', 'cleaned up: model unloaded (configure to load it)'
+        self.get_logger().info('unconfigured: model unloaded')
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_serving()
+        self._release()
+        self.state, self.phase = 'finalized', 'shut down'
+        return TransitionCallbackReturn.SUCCESS
+
+    def _stop_serving(self) -> None:
+        self._destroy_inputs()
+        self._stop_worker()
+        with self.lock:
+            self.history.clear()     # the inputs of before a pause are stale after it
+        self.sync.reset()
+
+    def _release(self) -> None:
+        for pub in self.outputs:
+            self.destroy_lifecycle_publisher(pub)
+        self.outputs = []
+        self._unload()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -547,22 +833,42 @@ def build_parser() -> argparse.ArgumentParser:
                'parameters:\n' + '\n'.join(rows).replace('%', '%%'))
 
 
+def wants_lifecycle() -> bool:
+    """The `lifecycle` parameter (it decides the node's class): read through a short-lived node of the same
+    name, so -p, --params-file and node-specific blocks apply as to the real one. Raises ParamError."""
+    probe = Node('rodyn_predictor', automatically_declare_parameters_from_overrides=True,
+                 start_parameter_services=False, enable_rosout=False)
+    try:
+        return declare_typed(probe, PredictorParams, 'predictor.yaml').lifecycle
+    finally:
+        probe.destroy_node()
+
+
 def main(args: list[str] | None = None) -> int:
     """args: the whole command line, program name first (default sys.argv), as for rclpy.init."""
     argv = sys.argv if args is None else args
     build_parser().parse_args(remove_ros_args(argv)[1:])   # --help / a stray argument: exits here
+    early = EarlyChild()    # imports torch meanwhile; given its spec by the node (closed if not used)
     rclpy.init(args=argv)
     node = None
     try:
-        node = PredictorNode()
-        rclpy.spin(node)
+        if wants_lifecycle():
+            node = ManagedPredictorNode(early=early)
+            executor = MultiThreadedExecutor(num_threads=2)   # diagnostics go on while configure loads
+            executor.add_node(node)
+            executor.spin()
+        else:
+            node = PredictorNode(early=early)
+            rclpy.spin_until_future_complete(node, node.ready)   # serving while it loads; a failure ends here
+            if node.ready.exception() is not None:
+                raise node.ready.exception()
+            rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception as exc:
         if node is not None and not rclpy.ok():   # raised by a callback as Ctrl-C closed the context: shutdown
             return 0
-        if isinstance(exc, (ParamError, IncompatibleCheckpoint, FileNotFoundError, CheckpointError, ValueError,
-                            InferenceProcessError)):
+        if isinstance(exc, STARTUP_ERRORS):
             print(f'rodyn predictor: cannot start: {exc}', flush=True)
             return 2
         raise
@@ -571,8 +877,9 @@ def main(args: list[str] | None = None) -> int:
             try:
                 node.shutdown()
             except KeyboardInterrupt:   # a second Ctrl-C while the worker finishes: stop waiting, still close
-                node.core.close()
+                node._unload()
             node.destroy_node()
+        early.close()           # a no-op once a node took it
         rclpy.try_shutdown()
     return 0
 

@@ -53,6 +53,7 @@ class HealthInputs:
     window_s: float = 10.0
     failures: RolloutHealth = field(default_factory=RolloutHealth)
     error_after_failures: int = 3             # ERROR once this many rollouts in a row failed
+    overload: str | None = None               # more asked of the node than it serves (a plan flood): WARN
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,8 @@ def assemble(h: HealthInputs, now_mono: float | None = None) -> Health:
         return Health(Level.ERROR, f'rollouts failing: the last {f.in_a_row} failed: {f.last_error}', kv)
     if age > h.max_obs_age_s:
         return Health(Level.WARN, 'inputs stale', kv)
+    if h.overload:
+        return Health(Level.WARN, h.overload, kv)
     if h.recent_bad:
         worst = sorted(h.recent_bad.items(), key=lambda kv_: -kv_[1])
         listing = ', '.join(f'{k} x{n}' for k, n in worst[:3]) + (', ...' if len(worst) > 3 else '')
@@ -102,3 +105,15 @@ def assemble(h: HealthInputs, now_mono: float | None = None) -> Health:
     if not h.has_camera_info:
         return Health(Level.WARN, f'camera_info missing: {h.camera_info_topic} not published', kv)
     return Health(Level.OK, 'predicting', kv)
+
+
+def state_health(state: str, phase: str, elapsed_s: float, rates: Mapping[str, RateMeter],
+                 now_mono: float | None = None) -> Health:
+    """The node while it does not serve: loading (WARN, with what it waits for), or a lifecycle state other
+    than active (unconfigured / inactive: WARN, saying which transition makes it serve)."""
+    kv = {'state': state, 'waiting for' if state in ('loading', 'configuring') else 'detail': phase,
+          'since start (s)': f'{elapsed_s:.1f}'}
+    kv.update({f'rate {k} (Hz)': f'{m.rate(now_mono):.1f}' for k, m in rates.items()})
+    if state in ('loading', 'configuring'):
+        return Health(Level.WARN, f'loading: {phase}', kv)
+    return Health(Level.WARN, f'{state}: {phase}', kv)

@@ -19,6 +19,7 @@ STALE = 'stale observations'
 NO_HISTORY = 'not enough history'
 NO_PLAN = 'no plan (no_plan: skip)'
 SUPERSEDED = 'superseded by a newer request'
+SYNC_NAMES = {'gripper': 'joint_state'}     # synchronizer stream -> the input it comes from
 TOO_OLD = 'request too old when served'
 
 
@@ -60,8 +61,7 @@ class RequestGate:
             return Skip(NO_OBSERVATION)
         age_ns = now_ns - latest.stamp
         if age_ns > self.max_obs_age_s * NS:
-            return Skip(STALE, f'newest synchronized observation is {age_ns / NS:.2f} s old: no rollout '
-                               '(camera, depth, pose or joint state missing?)')
+            return Skip(STALE, f'newest synchronized observation is {age_ns / NS:.2f} s old: no rollout')
         ctx = history.context(self.context_frames, self.frame_dt_s)
         if ctx is None:
             return Skip(NO_HISTORY)
@@ -77,3 +77,20 @@ class RequestGate:
     def still_fresh(self, req: Request, now_ns: int) -> bool:
         """False when the request waited longer than `max_request_age_s` (drop it, reason TOO_OLD)."""
         return now_ns - req.created_ns <= self.max_request_age_s * NS
+
+
+def stale_detail(head: str, arrival_age_s: dict[str, float | None], max_age_s: float,
+                 sync_dropped: dict[str, int]) -> str:
+    """Why observations are stale, naming the stream: those that stopped arriving (seconds since their last
+    message, or never), else -- every stream arrives -- that their stamps do not meet (the synchronizer's
+    drop reasons), so the colour frames find no partners."""
+    late = [f'{name} ({"never received" if age is None else f"last message {age:.1f} s ago"})'
+            for name, age in arrival_age_s.items() if age is None or age > max_age_s]
+    if late and len(late) == len(arrival_age_s):
+        return f'{head}: no input arrives (every stream stopped: {", ".join(late)})'
+    if late:
+        return f'{head}: missing or late: {", ".join(late)}'
+    if sync_dropped:
+        reasons = ', '.join(f'{k.replace("no gripper", "no joint_state")} x{n}' for k, n in sync_dropped.items())
+        return f'{head}: every input arrives, but their stamps do not match: frames dropped ({reasons})'
+    return f'{head}: every input arrives, but stamped {max_age_s:g} s or more behind the node clock'

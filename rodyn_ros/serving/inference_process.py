@@ -5,13 +5,15 @@ the rollout's thousands of small torch ops share one interpreter lock, and each 
 (bench/RESULTS.md, issue 13: the same rollout ran 31-34% slower beside the callbacks). A child process has its
 own interpreter, so the two compete only for CPU time.
 
-The child is started with `spawn` (never `fork`: the parent holds DDS and torch threads), loads the checkpoint
-itself and serves `LocalRunner.run` over a duplex pipe. Messages are pickled tuples; a request and its frames
-are tens of kB at 64x64.
+The child is started with `spawn` (never `fork`: the parent holds DDS threads), loads the checkpoint itself (and,
+with `mask_checkpoint`, the MaskNet: the parent then never imports torch) and serves `LocalRunner.run` over a
+duplex pipe. `ProcessRunner(spec, wait=False)` returns as soon as the child is spawned, so the node wires its
+topics while the child loads; `wait_ready()` then blocks until the child's 'ready' (with the model's facts).
+Messages are pickled tuples; a request and its frames are tens of kB at 64x64.
 
     parent -> child   ('run', ctx, plan, seed, stream)  |  ('close',)
-    child -> parent   ('ready', info)  |  ('step', j, rgb, depth, mask, reward)  |  ('done', rgb, depth, mask,
-                      reward)  |  ('error', text)
+    child -> parent   ('loading', what)  |  ('ready', info)  |  ('masked', seconds)  |  ('step', j, rgb, depth,
+                      mask, reward)  |  ('done', rgb, depth, mask, reward)  |  ('error', text)
 
 The child ignores SIGINT (a terminal's Ctrl-C reaches the whole process group; the parent closes the child
 when it shuts down) and exits when the pipe closes, so it never outlives a parent killed outright. A child
@@ -23,9 +25,11 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -40,9 +44,10 @@ class RunnerSpec:
     samples: int = 1
     temperature: float = 1.0
     top_k: int | None = 100
-    passes: int | None = None
+    passes: int | None = None      # -1: compat's auto rule on the loaded checkpoint
     compiled_decode: bool = False
     nice: int = 0                  # added to the child's scheduling niceness (> 0: the callbacks go first)
+    mask_checkpoint: str | None = None   # a MaskNet the child runs on contexts sent without 'robot_mask'
 
 
 class InferenceProcessError(RuntimeError):
@@ -50,31 +55,62 @@ class InferenceProcessError(RuntimeError):
 
 
 class ProcessRunner:
-    """`LocalRunner.run` in a child process. Start-up blocks until the child has loaded the model (and compiled
-    the decode step when asked); `info` then holds what the child reported ('compile_s', 'compile_failed')."""
+    """`LocalRunner.run` in a child process. Start-up (`wait=True`, or `wait_ready()`) blocks until the child has
+    loaded the model (and compiled the decode step when asked); `info` then holds what the child reported
+    ('pid', 'facts': the model's `compat.ModelFacts` as a dict, 'load_s', 'compile_s', 'compile_failed'), and
+    `phase` what it is doing meanwhile. `mask_latency` collects the child's mask extraction times."""
 
-    def __init__(self, spec: RunnerSpec, start_timeout_s: float = 600.0, rollout_timeout_s: float = 120.0):
+    def __init__(self, spec: RunnerSpec, start_timeout_s: float = 600.0, rollout_timeout_s: float = 120.0,
+                 wait: bool = True, early: EarlyChild | None = None):
+        from .stats import Latency
+
         self.spec, self.start_timeout_s, self.rollout_timeout_s = spec, start_timeout_s, rollout_timeout_s
         self.proc = self.conn = None
         self.info: dict[str, Any] = {}
+        self.phase = 'not started'
         self.restarts = 0
-        self._start()
+        self.mask_latency = Latency()
+        self._spawn(early)
+        if wait:
+            self.wait_ready()
+
+    def _spawn(self, early: EarlyChild | None = None) -> None:
+        early = early if early is not None and early.alive else EarlyChild()
+        early.conn.send(('spec', asdict(self.spec)))
+        self.proc, self.conn = early.proc, early.conn
+        early.proc = early.conn = None    # ours now
+        self.phase = f'starting the inference process (pid {self.proc.pid}, importing torch)'
+
+    def wait_ready(self, say: Callable[[str], None] | None = None) -> dict[str, Any]:
+        """Block until the spawned child has loaded the model; its info. `say(phase)` hears each step it
+        reports (importing torch, loading ...). InferenceProcessError if it fails or is closed meanwhile."""
+        end = time.monotonic() + self.start_timeout_s
+        while True:
+            conn = self.conn
+            try:
+                if conn is None or not conn.poll(max(0.0, end - time.monotonic())):
+                    self.close()
+                    raise InferenceProcessError('the inference process was closed while starting' if conn is None
+                                                else f'the inference process did not start within '
+                                                f'{self.start_timeout_s:g} s')
+            except OSError as exc:      # closed by another thread (shutting down) while polling
+                raise InferenceProcessError('the inference process was closed while starting') from exc
+            msg = self._recv()
+            if msg[0] == 'loading':
+                self.phase = f'inference process {self.proc.pid}: {msg[1]}'
+                if say is not None:
+                    say(self.phase)
+                continue
+            if msg[0] != 'ready':
+                self.close()
+                raise InferenceProcessError(f'the inference process failed to start: {msg[1]}')
+            self.info = msg[1]
+            self.phase = 'ready'
+            return self.info
 
     def _start(self) -> None:
-        ctx = mp.get_context('spawn')
-        parent, child = ctx.Pipe(duplex=True)
-        proc = ctx.Process(target=_child_main, args=(child, asdict(self.spec)), name='rodyn-inference', daemon=True)
-        proc.start()
-        child.close()            # ours: the parent's pipe end then sees EOF when the child exits
-        self.proc, self.conn = proc, parent
-        if not parent.poll(self.start_timeout_s):
-            self.close()
-            raise InferenceProcessError(f'the inference process did not start within {self.start_timeout_s:g} s')
-        msg = self._recv()
-        if msg[0] != 'ready':
-            self.close()
-            raise InferenceProcessError(f'the inference process failed to start: {msg[1]}')
-        self.info = msg[1]
+        self._spawn()
+        self.wait_ready()
 
     def _recv(self) -> tuple:
         try:
@@ -107,7 +143,9 @@ class ProcessRunner:
                 raise InferenceProcessError(f'the inference process sent nothing for {self.rollout_timeout_s:g} s '
                                             '(killed; the next request starts a new one)')
             msg = self._recv()
-            if msg[0] == 'step':
+            if msg[0] == 'masked':
+                self.mask_latency.add(msg[1])
+            elif msg[0] == 'step':
                 on_step(*msg[1:])
             elif msg[0] == 'done':
                 return msg[1:]
@@ -130,10 +168,58 @@ class ProcessRunner:
                 proc.join(timeout_s)
 
 
-def _child_main(conn, spec: dict[str, Any]) -> None:
+class EarlyChild:
+    """An inference process started before its RunnerSpec is known: it imports torch and the model code at
+    once (seconds on a small CPU) while the node starts ROS and reads its parameters; `ProcessRunner(...,
+    early=)` then sends it the spec. `close()` it when it is not used (it also exits when this process does)."""
+
+    def __init__(self):
+        ctx = mp.get_context('spawn')
+        self.conn, child = ctx.Pipe(duplex=True)
+        self.proc = ctx.Process(target=_child_main, args=(child,), name='rodyn-inference', daemon=True)
+        main = sys.modules.get('__main__')
+        hidden = {k: main.__dict__.pop(k) for k in ('__spec__', '__file__') if main is not None and k in main.__dict__}
+        try:   # spawn re-imports the parent's __main__ in the child (the node, rclpy ...): it needs none of it
+            if main is not None:
+                main.__spec__ = None
+            self.proc.start()
+        finally:
+            if main is not None:
+                main.__dict__.update(hidden)
+                if '__spec__' not in hidden:
+                    del main.__spec__
+        child.close()            # ours: the parent's pipe end then sees EOF when the child exits
+
+    @property
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.is_alive()
+
+    def close(self) -> None:
+        if self.conn is not None:
+            self.conn.close()     # the child, waiting for its spec, sees EOF and exits
+        if self.proc is not None:
+            self.proc.join(5.0)
+            if self.proc.is_alive():
+                self.proc.terminate()
+        self.proc = self.conn = None
+
+
+def _child_main(conn) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    t = time.perf_counter()
+    import torch  # noqa: F401 - the slow imports first, before the spec arrives
+
+    from ..model import checkpoint_kinds  # noqa: F401
+    from . import predictor_core  # noqa: F401
     try:
-        runner, info = _build(RunnerSpec(**spec))
+        msg = conn.recv()
+    except (EOFError, OSError):
+        return                   # not used: the parent closed it or is gone
+    spec = msg[1]
+    conn.send(('loading', f'torch imported in {time.perf_counter() - t:.1f} s; loading the world model '
+                          f'{spec["checkpoint"]}'))
+    try:
+        runner, info = _build(RunnerSpec(**spec), lambda what: conn.send(('loading', what)))
     except Exception as exc:  # noqa: BLE001 - every start-up failure goes back to the parent as text
         conn.send(('error', f'{type(exc).__name__}: {exc}'))
         return
@@ -148,6 +234,7 @@ def _child_main(conn, spec: dict[str, Any]) -> None:
         _, ctx, plan, seed, stream = msg
         try:
             send_step = (lambda *step: conn.send(('step', *step))) if stream else None
+            runner.on_masks = lambda seconds: conn.send(('masked', seconds))
             conn.send(('done', *runner.run(ctx, plan, seed, send_step)))
         except (BrokenPipeError, EOFError, OSError):
             return               # the parent closed the pipe mid-rollout (shutting down)
@@ -158,22 +245,34 @@ def _child_main(conn, spec: dict[str, Any]) -> None:
                 return
 
 
-def _build(spec: RunnerSpec):
-    import torch
-
-    from ..model.checkpoint_kinds import load_world_model
-    from .predictor_core import LocalRunner
-
+def _build(spec: RunnerSpec, say: Callable[[str], None]):
+    t = time.perf_counter()
     if spec.nice:
         os.nice(spec.nice)
+    import torch
+
+    from ..model.checkpoint_kinds import load_mask_net, load_world_model
+    from .compat import ModelFacts, decode_passes
+    from .predictor_core import LocalRunner
+
     if spec.torch_threads > 0:
         torch.set_num_threads(spec.torch_threads)
     model = load_world_model(spec.checkpoint, spec.device)
-    info: dict[str, Any] = {'pid': mp.current_process().pid}
+    masks = None
+    if spec.mask_checkpoint:
+        say(f'loading the MaskNet {spec.mask_checkpoint}')
+        masks = load_mask_net(spec.mask_checkpoint, spec.device)
+    facts = ModelFacts.of(model, spec.checkpoint)
+    if spec.passes == -1:
+        spec = replace(spec, passes=decode_passes(SimpleNamespace(decode_passes=-1), facts))
+    info: dict[str, Any] = {'pid': mp.current_process().pid, 'facts': asdict(facts), 'passes': spec.passes,
+                            'load_s': time.perf_counter() - t}
     if spec.compiled_decode:
         from ..model import fast_decode
+        say('compiling the decode step')
         t = time.perf_counter()
         fast_decode.warm_up(model, spec.samples, passes=spec.passes)
         info['compile_s'] = time.perf_counter() - t
         info['compile_failed'] = fast_decode.get_decoder(model).failed
-    return LocalRunner(model, spec.samples, spec.temperature, spec.top_k, spec.passes), info
+    return LocalRunner(model, spec.samples, spec.temperature, spec.top_k, spec.passes, mask_net=masks,
+                       device=spec.device), info

@@ -106,3 +106,9 @@ def too_far_ahead(stamp_ns: int, now_ns: int, lim: InputLimits) -> bool:
     """A stamp more than `max_future_stamp_s` ahead of the node clock (never when the clock is not running
     yet, e.g. use_sim_time before the first /clock)."""
     return now_ns > 0 and stamp_ns - now_ns > lim.max_future_stamp_s * NS
+
+
+def too_small(src: tuple[int, int], min_side: int) -> bool:
+    """A source frame (w, h) whose shorter side is below `min_side` pixels (min_frame_size): refused, never
+    upsampled to the model input from a few pixels (a 1x1 frame 'predicted on')."""
+    return min(src) < min_side

@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from .history import Observation
 from .stats import Latency
@@ -62,6 +61,8 @@ class LearnedMaskSource(MaskSource):
         self.device = device
 
     def _masks(self, obs):
+        import torch
+
         rgb = torch.from_numpy(np.stack([o.rgb for o in obs])).to(self.device)
         depth = torch.from_numpy(np.stack([o.depth for o in obs])).to(self.device)
         prob = self.net.predict(rgb, depth).cpu().numpy()

@@ -198,6 +198,13 @@ class PredictorParams:
                                       range=(1, 10000))
     diagnostics_period_s: float = param(1.0, 'period of /diagnostics (s)', range=(0.05, 60.0))
     log_throttle_s: float = param(5.0, 'minimum interval between repeated warnings (s)', range=(0.0, 600.0))
+    min_frame_size: int = param(32, 'colour / depth / camera_info whose shorter side is below this (pixels) are '
+                                'refused (upsampled to the model input from next to nothing)', range=(1, 100000))
+    max_plan_rate_hz: float = param(100.0, 'plans arriving faster than this are a flood: /diagnostics WARN with '
+                                    'the rate (they are coalesced either way: the newest plan wins)',
+                                    range=(0.1, 1e6))
+    lifecycle: bool = param(False, 'a managed (lifecycle) node: configure loads the model, activate serves, '
+                            'deactivate pauses, cleanup unloads (rclpy lifecycle services)')
 
 
 # -- the player ---------------------------------------------------------------------------------------------

@@ -1,17 +1,22 @@
-"""Run the world model for the node: context observations + a plan -> imagined frames with their stamps."""
+"""Run the world model for the node: context observations + a plan -> imagined frames with their stamps.
+
+torch is imported only where the model runs (`LocalRunner`): a node whose model lives in the inference process
+(serving/inference_process.py) never imports it."""
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from ..conventions import NS
-from ..model.world_model import WorldModel
 from .history import Observation
 from .masks import MaskSource
+
+if TYPE_CHECKING:
+    from ..model.world_model import WorldModel
 
 
 @dataclass
@@ -31,18 +36,25 @@ Frames = tuple[np.ndarray, np.ndarray, np.ndarray, 'np.ndarray | None']   # rgb,
 
 class LocalRunner:
     """The world model in this process: a context batch (numpy, one request) + a plan -> every sample's frames.
-    `serving.inference_process.ProcessRunner` runs one of these in a child process behind the same `run`."""
+    `serving.inference_process.ProcessRunner` runs one of these in a child process behind the same `run`.
+    With `mask_net` (a MaskNet), a context sent without 'robot_mask' gets its masks here, and `on_masks(seconds)`
+    (when set) hears how long they took."""
 
     def __init__(self, model: WorldModel, samples: int = 1, temperature: float = 1.0, top_k: int | None = 100,
-                 passes: int | None = None):
+                 passes: int | None = None, mask_net: Any = None, device: str = 'cpu'):
         self.model, self.samples, self.temperature, self.top_k = model, samples, temperature, top_k
-        self.passes = passes
+        self.passes, self.mask_net, self.device = passes, mask_net, device
+        self.on_masks: Callable[[float], None] | None = None
 
     def run(self, ctx: dict[str, np.ndarray], plan: np.ndarray, seed: int,
             on_step: Callable[..., None] | None = None) -> Frames:
         """ctx: the model's context arrays without the batch axis; plan (H, 8). With `on_step`, one action at a
         time (`WorldModel.start` + `RolloutSession.step`, the same tokens for a seed as one call), calling
         on_step(j, rgb, depth, mask, reward) with every sample's frame j as soon as it exists."""
+        import torch
+
+        if 'robot_mask' not in ctx:
+            ctx = {**ctx, **self._masks(ctx)}
         batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in ctx.items()}
         actions = torch.from_numpy(plan[None].astype(np.float32))
         size = ctx['rgb'].shape[1:3]
@@ -60,17 +72,34 @@ class LocalRunner:
                 steps.append(parts)
         return tuple(None if parts[0] is None else np.concatenate(parts, 1) for parts in zip(*steps))
 
+    def _masks(self, ctx: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The MaskNet's robot masks of the context frames (`LearnedMaskSource`, run where the model is)."""
+        import torch
+
+        if self.mask_net is None:
+            raise ValueError("the context has no 'robot_mask' and this runner has no mask_net")
+        t = time.perf_counter()
+        with torch.no_grad():
+            prob = self.mask_net.predict(torch.from_numpy(ctx['rgb']).to(self.device),
+                                         torch.from_numpy(ctx['depth']).to(self.device)).cpu().numpy()
+        if self.on_masks is not None:
+            self.on_masks(time.perf_counter() - t)
+        return {'robot_mask': (prob > 0.5).astype(np.uint8), 'robot_mask_valid': np.ones(len(prob), bool)}
+
 
 class PredictorCore:
     """Context observations + a plan -> a Prediction: the robot masks (here), the rollout (in `runner`: this
-    process by default, or a child process), the future stamps and the seed of each call."""
+    process by default, or a child process), the future stamps and the seed of each call. With a runner (the
+    inference process) `model` may be None: `frame_dt_s` and `context_frames` then come from the child's facts;
+    a `RemoteMasks` source leaves the masks to the runner."""
 
-    def __init__(self, model: WorldModel, masks: MaskSource, horizon: int, samples: int = 1,
+    def __init__(self, model: WorldModel | None, masks: MaskSource, horizon: int, samples: int = 1,
                  temperature: float = 1.0, top_k: int | None = 100, seed: int = 0, frame_dt_s: float | None = None,
-                 passes: int | None = None, runner=None):
+                 passes: int | None = None, runner=None, context_frames: int | None = None):
         self.model, self.masks, self.horizon, self.seed = model, masks, horizon, seed
         self.passes = passes or None     # parallel decoding passes per frame; None = token by token
         self.runner = runner if runner is not None else LocalRunner(model, samples, temperature, top_k, self.passes)
+        self._context_frames = context_frames if context_frames is not None else model.context_frames
         if frame_dt_s is None:
             rate = getattr(model, 'data_info', {}).get('rate_hz')
             if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0:
@@ -83,7 +112,7 @@ class PredictorCore:
 
     @property
     def context_frames(self) -> int:
-        return self.model.context_frames
+        return self._context_frames
 
     def predict(self, context: list[Observation], plan: np.ndarray,
                 on_step: Callable[[StepFrames], None] | None = None) -> Prediction:
@@ -91,11 +120,11 @@ class PredictorCore:
         frames are handed over as soon as they exist (`LocalRunner.run`), so a consumer can publish the near
         future while the far future is still being imagined."""
         t = time.perf_counter()
-        masks, valid = self.masks.masks(context)
         ctx = {'rgb': np.stack([o.rgb for o in context]), 'depth': np.stack([o.depth for o in context]),
-               'robot_mask': masks, 'robot_mask_valid': valid,
                'ee_pose': np.stack([o.ee_pose for o in context]).astype(np.float32),
                'gripper': np.array([o.gripper for o in context], np.float32)}
+        if not isinstance(self.masks, RemoteMasks):
+            ctx['robot_mask'], ctx['robot_mask_valid'] = self.masks.masks(context)
         seed = self.seed + self.calls
         base = context[-1].stamp
         stamps = [base + int(round((j + 1) * self.dt_s * NS)) for j in range(self.horizon)]
@@ -110,6 +139,17 @@ class PredictorCore:
     def close(self) -> None:
         if hasattr(self.runner, 'close'):
             self.runner.close()
+
+
+class RemoteMasks(MaskSource):
+    """mask_source learned with the inference process: the MaskNet runs in the child (`LocalRunner.mask_net`);
+    its times arrive in `latency` (the runner's)."""
+    name = 'learned'
+
+    def __init__(self, latency=None):
+        super().__init__()
+        if latency is not None:
+            self.latency = latency
 
 
 @dataclass
