@@ -69,6 +69,26 @@ def test_launch_file_parses_and_declares_what_it_documents():
     assert _declared_args() == documented
 
 
+def test_launch_file_starts_a_managed_predictor_and_takes_it_to_active():
+    """lifecycle:=true: the predictor as a launch_ros LifecycleNode with the parameter lifecycle true, a
+    configure event at start and an activate event once it reaches inactive; the plain Node otherwise."""
+    tree = _tree()
+    calls = [n for n in ast.walk(tree) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)]
+    names = {c.func.id for c in calls}
+    assert {'LifecycleNode', 'ChangeState', 'OnStateTransition', 'EmitEvent', 'UnlessCondition'} <= names
+    transitions = {n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute) and n.attr.startswith('TRANSITION_')}
+    assert transitions == {'TRANSITION_CONFIGURE', 'TRANSITION_ACTIVATE'}
+    managed = next(c for c in calls if c.func.id == 'LifecycleNode')
+    kw = {k.arg: k.value for k in managed.keywords}
+    assert ast.literal_eval(kw['name']) == 'rodyn_predictor' and 'namespace' in kw
+    assert any(isinstance(d, ast.Dict) and any(getattr(k, 'value', None) == 'lifecycle' and
+                                               getattr(v, 'value', None) is True for k, v in zip(d.keys, d.values))
+               for d in ast.walk(kw['parameters']))
+    goal = next(c for c in calls if c.func.id == 'OnStateTransition')
+    assert ast.literal_eval({k.arg: k.value for k in goal.keywords}['goal_state']) == 'inactive'
+    assert 'lifecycle' in _declared_args()
+
+
 def test_launch_topic_defaults_are_the_config_defaults():
     config = yaml.safe_load(paths.config_path('predictor.yaml').read_text())['/**']['ros__parameters']
     known = {s.name for s in specs(PredictorParams)}
