@@ -50,7 +50,7 @@ def test_reliable_camera_qos_warns_about_a_best_effort_camera(tiny):
     pred = T.spawn(T.predictor_args(*tiny, '-p', 'camera_qos:=reliable', '-p', 'mask_source:=none'), domain)
     try:
         color = col.publisher(Image, '/camera/camera/color/image_raw')    # sensor-data QoS: best effort
-        assert col.wait(lambda: bool(col.diagnostics()), 60), T.stop(pred)[1][-3000:]
+        assert col.wait(col.serving, 120), T.stop(pred)[1][-3000:]
         for _ in range(20):
             color.publish(Image())
             time.sleep(0.1)
@@ -74,7 +74,7 @@ def test_auto_camera_qos_follows_the_publishers(tiny, monkeypatch):
     reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
     qos = lambda: col.diagnostics().get('camera QoS', '')  # noqa: E731
     try:
-        assert col.wait(lambda: bool(col.diagnostics()), 60), T.stop(pred)[1][-3000:]
+        assert col.wait(col.serving, 120), T.stop(pred)[1][-3000:]
         assert qos() == 'color best effort, depth best effort, camera_info best effort (auto)'
         pubs = [col.node.create_publisher(cls, topic, reliable) for cls, topic in (
             (Image, '/camera/camera/color/image_raw'), (Image, '/camera/camera/aligned_depth_to_color/image_raw'),
@@ -116,7 +116,7 @@ def test_compiled_decode_warms_up_at_start_and_publishes(tiny):
     col = T.Collector(domain)
     pred = T.spawn(T.predictor_args(*tiny, '-p', 'compiled_decode:=true', '-p', 'mask_source:=none'), domain)
     try:
-        assert col.wait(lambda: bool(col.diagnostics()), 180), T.stop(pred)[1][-3000:]
+        assert col.wait(col.serving, 180), T.stop(pred)[1][-3000:]
     finally:
         time.sleep(0.5)
         code, out = T.stop(pred)

@@ -97,6 +97,11 @@ class Collector:
                                                                       '_message': st.message}
         return {}
 
+    def serving(self) -> bool:
+        """The predictor has loaded its model and serves (its /diagnostics no longer say 'loading')."""
+        d = self.diagnostics()
+        return bool(d) and d.get('state') == 'active'
+
     def close(self):
         self.running = False
         self.thread.join(timeout=2)
@@ -121,13 +126,14 @@ def test_player_to_predictor_to_subscriber(tiny):
     domain = next_domain()
     col = Collector(domain)
     pred = spawn(predictor_args(*tiny), domain)
+    player = None
     try:
         time.sleep(3)
         player = spawn(['rodyn_ros.nodes.player', str(SAMPLE_BAG), '--ros-args', '-p', 'loop:=true', '-p',
                         'start_delay_s:=0.5'], domain)
+        # and until the 1.3 s bag has looped twice (53 camera_info per play): no stale warning at a restart
         ok = col.wait(lambda: len(col.msgs['/rodyn/rollout_info']) >= 2 and
-                      len(col.msgs['/rodyn/future_image']) >= 16 and len(col.msgs[CAMERA_INFO_IN]) >= 1, 60)
-        stop(player)
+                      len(col.msgs['/rodyn/future_image']) >= 16 and len(col.msgs[CAMERA_INFO_IN]) >= 3 * 53, 90)
         assert ok, stop(pred)[1][-3000:]
         time.sleep(1.0)
         infos = [json.loads(m.data) for m in col.msgs['/rodyn/rollout_info']]
@@ -160,9 +166,12 @@ def test_player_to_predictor_to_subscriber(tiny):
         assert int(diag['rollouts published']) >= 2 and diag['inference latency p50 (s)'] != 'n/a'
         assert diag['camera_info'] == 'ok' and float(diag['rate color (Hz)']) > 0
     finally:
-        code, out = stop(pred)
+        code, out = stop(pred)     # before the player: the inputs stopping would be stale (and said so)
+        if player is not None:
+            stop(player)
         col.close()
     assert code == 0 and 'Traceback' not in out, out[-3000:]
+    assert 'synchronized observation is' not in out, out[-3000:]      # issue 25: the loop restart is not stale
 
 
 def test_bad_inputs_are_reported_and_never_crash(tiny):
@@ -183,7 +192,7 @@ def test_bad_inputs_are_reported_and_never_crash(tiny):
     try:
         # the node is up (its /diagnostics arrive) and has discovered our publishers: on a loaded machine a
         # fixed sleep was not enough and every frame went out before the node subscribed
-        assert col.wait(lambda: bool(col.diagnostics()), 60), stop(pred)[1][-3000:]
+        assert col.wait(col.serving, 120), stop(pred)[1][-3000:]
         assert col.wait(lambda: all(p.get_subscription_count() > 0 for p in (color, depth, pose, joints)), 20)
         time.sleep(0.5)
         rng = np.random.default_rng(0)
