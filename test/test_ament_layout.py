@@ -55,8 +55,8 @@ def test_colcon_style_install_layout(tmp_path):
     assert module.startswith(str(prefix)) and config == str(prefix / 'share/rodyn_ros/config/bag2dataset.yaml')
     assert model == str(prefix / 'share/rodyn_ros/models/default/world_model')
     assert sample == str(bag) and launch == str(prefix / 'share/rodyn_ros/launch/predictor.launch.py')
-    # `ros2 run rodyn_ros predictor` starts the installed executable, whose inference process (spawned: it
-    # re-runs that script as its main module) must start from the installed copy too, then stop on Ctrl-C
+    # `ros2 run rodyn_ros predictor` starts the installed executable, whose inference process (spawned with
+    # the node's sys.path, not re-running the script) must start from the installed copy too, then stop on Ctrl-C
     from test_nodes import next_domain
     from tiny_models import write_tiny_checkpoints
 
@@ -70,7 +70,7 @@ def test_colcon_style_install_layout(tmp_path):
     try:
         for line in pred.stdout:                  # until the ready line (or the process ends)
             lines.append(line)
-            if 'ready:' in line:
+            if 'ready in' in line:
                 break
     finally:
         time.sleep(1.0)        # into rclpy.spin: a SIGINT inside its executor's constructor makes rclpy print noise
@@ -78,7 +78,7 @@ def test_colcon_style_install_layout(tmp_path):
         rest, _ = pred.communicate(timeout=60)
     out = ''.join(lines) + rest
     assert pred.returncode == 0 and 'Traceback' not in out, out[-3000:]
-    assert re.search(r'ready: .* in inference process \d+', out), out[-3000:]
+    assert re.search(r'ready in [\d.]+ s: .* in inference process \d+', out), out[-3000:]
 
 
 def _setup_lists() -> dict[str, list[str]]:

@@ -18,6 +18,7 @@ import math
 import sys
 import threading
 import time
+import traceback
 from collections import Counter
 from dataclasses import dataclass
 from typing import Any
@@ -539,6 +540,8 @@ class PredictorWiring:
             self.cv.notify()
 
     def _start_worker(self) -> None:
+        if self.worker is not None:    # stopped mid-rollout and not done yet (re-activated at once): let it end
+            self.worker.join()         # bounded: a rollout ends, fails, or times out (rollout_timeout_s)
         self.stop.clear()
         self.worker = threading.Thread(target=self._serve, name='rodyn-worker', daemon=True)
         self.worker.start()
@@ -550,7 +553,8 @@ class PredictorWiring:
             self.mailbox = None
         if self.worker is not None:
             self.worker.join(timeout=5.0)
-        self.worker = None
+            if not self.worker.is_alive():
+                self.worker = None
 
     def _next_request(self):
         """The mailbox's request built now from the newest history and plan, or None (counted why)."""
@@ -752,6 +756,19 @@ class PredictorNode(PredictorWiring, Node):
         self.ready.set_result(self.model_info)
 
 
+def _logged(transition):
+    """A lifecycle callback whose exception is logged with its traceback (rclpy turns it into ERROR without a
+    word), then answered with ERROR."""
+    def run(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            return transition(self, state)
+        except Exception:  # noqa: BLE001 - reported here, rclpy only sees ERROR
+            self.get_logger().error(f'{transition.__name__} failed:\n{traceback.format_exc()}')
+            return TransitionCallbackReturn.ERROR
+    run.__name__ = transition.__name__
+    return run
+
+
 class ManagedPredictorNode(PredictorWiring, LifecycleNode):
     """`lifecycle: true`: a managed node (lifecycle_msgs services). configure loads the model and masks,
     activate subscribes and serves, deactivate stops serving (the model stays loaded), cleanup unloads,
@@ -766,6 +783,7 @@ class ManagedPredictorNode(PredictorWiring, LifecycleNode):
         self._create_diagnostics()
         self.get_logger().info('unconfigured (lifecycle node): configure loads the model, activate serves')
 
+    @_logged
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         self.state, self.started = 'configuring', time.monotonic()
         try:
@@ -781,6 +799,7 @@ class ManagedPredictorNode(PredictorWiring, LifecycleNode):
         self.get_logger().info(f'configured in {time.monotonic() - self.started:.1f} s: {self.model_info}')
         return super().on_configure(state)
 
+    @_logged
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         ret = super().on_activate(state)          # enables the lifecycle publishers
         self._create_inputs()
@@ -789,18 +808,21 @@ class ManagedPredictorNode(PredictorWiring, LifecycleNode):
         self.get_logger().info('active: ' + self._ready_line())
         return ret
 
+    @_logged
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._stop_serving()
         self.state, self.phase = 'inactive', 'deactivated: model loaded, not serving (activate to serve)'
         self.get_logger().info('inactive: not serving, the model stays loaded')
         return super().on_deactivate(state)
 
+    @_logged
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._release()
         self.state, self.phase = 'unconfigured', 'cleaned up: model unloaded (configure to load it)'
         self.get_logger().info('unconfigured: model unloaded')
         return super().on_cleanup(state)
 
+    @_logged
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._stop_serving()
         self._release()
