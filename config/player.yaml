@@ -9,7 +9,7 @@
     rate: 1.0                         # playback speed factor (1 = real time), 0.01 .. 100
     loop: false                       # play the source again and again until stopped
     restamp: true                     # shift header stamps to now (false: recorded stamps, stale for the predictor)
-    start_delay_s: 1.0                # wait this long for subscribers before the first message
+    start_delay_s: 1.0                # wait this long for subscribers before the first play (loops restart at once)
     wait_for_subscribers: 0           # then wait until every image topic and the plan topic have this many matched
                                       # subscriptions (0: do not wait); no message is lost to late discovery
     topics: ''                        # bag topics to play, comma or space separated ('' = all)

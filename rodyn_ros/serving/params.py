@@ -215,7 +215,8 @@ class PlayerParams:
     rate: float = param(1.0, 'playback speed factor (1 = real time)', range=(0.01, 100.0))
     loop: bool = param(False, 'play the source again and again until stopped')
     restamp: bool = param(True, 'shift header stamps to now (false: recorded stamps, stale for the predictor)')
-    start_delay_s: float = param(1.0, 'seconds to wait for subscribers before the first message', range=(0.0, 60.0))
+    start_delay_s: float = param(1.0, 'seconds to wait for subscribers before the first play (a loop restarts at '
+                                 'once)', range=(0.0, 60.0))
     wait_for_subscribers: int = param(0, 'then wait until every image topic and the plan topic have this many '
                                          'matched subscriptions (0: do not wait)', range=(0, 1000))
     topics: str = param('', "bag topics to play, comma or space separated ('' = all)")
