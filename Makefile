@@ -73,7 +73,7 @@ default-checkpoint: setup
 	$(R) train-ar --data $(DATA) --tokenizer out/runs/tok_rd/tokenizer --init out/runs/ar_full/world_model \
 	  --out out/runs/ar_par --steps 400 --set model.parallel_decoding=true --set train.lr=4.0e-4
 	# then the many-task fine-tune (46 tasks, object-weighted tokenizer loss) from those fp32 run folders: the
-	# shipped default since session 6 (docs/model.md "Many tasks")
+	# shipped default since a7084d8 (2026-12-15) (docs/model.md "Many tasks")
 	$(MAKE) many-task MT=out/runs/many_task MT_TOK_INIT=out/runs/tok_rd/tokenizer MT_AR_INIT=out/runs/ar_par/world_model
 	$(R) export out/runs/many_task/ar/world_model models/default/world_model --half --force
 	$(R) export out/runs/mask/mask_net models/default/mask_net --force
@@ -104,7 +104,7 @@ ablation: setup
 
 # Many tasks (issue 10 item 5): fine-tune a world model on the 46 training tasks (family:train), evaluate on
 # the held-out family (family:heldout, never trained on) and on the default data's validation layouts. Starts
-# from MT_TOK_INIT / MT_AR_INIT: by default the shipped model (itself this recipe's output since session 6, so
+# from MT_TOK_INIT / MT_AR_INIT: by default the shipped model (itself this recipe's output since a7084d8 (2026-12-15), so
 # this fine-tunes it further); make default-checkpoint passes its 4-task fp32 run folders instead
 # (MT_TOK_INIT=out/runs/tok_rd/tokenizer MT_AR_INIT=out/runs/ar_par/world_model), as the measured run did.
 # About an hour on 2 cores; every step resumes.
