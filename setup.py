@@ -18,7 +18,7 @@ CORE = [
     'numcodecs==0.15.2',
     'rosbags==0.11.9',   # rosbag2 (mcap + sqlite3) reading/writing without a ROS install
     'mcap==1.6.0',       # streaming reader to salvage truncated / corrupt mcap files
-    'torch==2.13.0',     # CPU build on local disk; see README for GPU machines
+    'torch==2.13.0',     # CPU build on local disk; see docs/install.md for GPU machines
     'safetensors==0.8.0',
     'pillow==13.0.0',    # GIFs of imagined rollouts
 ]

@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         ckpt = args.checkpoint or str(model_path('default/world_model'))
         mask_ckpt = str(model_path('default/mask_net'))
     except FileNotFoundError as exc:
-        print(f'demo: {exc}\nTrain one with the commands in README.md ("Default checkpoint").', file=sys.stderr)
+        print(f'demo: {exc}\nTrain one with the commands in docs/guide.md ("Default checkpoint").', file=sys.stderr)
         return 2
 
     from .config import load_config
