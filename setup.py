@@ -61,7 +61,7 @@ setup(
         'console_scripts': [
             'rodyn = rodyn_ros.cli:main',
             'bag2dataset = rodyn_ros.data.bag2dataset:main',
-            'predictor = rodyn_ros.nodes.predictor:main',
+            'predictor = rodyn_ros.nodes.launch_predictor:main',
             'player = rodyn_ros.nodes.player:main',
         ],
     },

@@ -866,11 +866,17 @@ def wants_lifecycle() -> bool:
         probe.destroy_node()
 
 
-def main(args: list[str] | None = None) -> int:
-    """args: the whole command line, program name first (default sys.argv), as for rclpy.init."""
+def main(args: list[str] | None = None, early: EarlyChild | None = None) -> int:
+    """args: the whole command line, program name first (default sys.argv), as for rclpy.init. early: an
+    inference process already started (`launch_predictor`, the executable), else one is started here."""
     argv = sys.argv if args is None else args
-    build_parser().parse_args(remove_ros_args(argv)[1:])   # --help / a stray argument: exits here
-    early = EarlyChild()    # imports torch meanwhile; given its spec by the node (closed if not used)
+    try:
+        build_parser().parse_args(remove_ros_args(argv)[1:])   # --help / a stray argument: exits here
+    except SystemExit:
+        if early is not None:
+            early.close()
+        raise
+    early = early or EarlyChild()   # imports torch meanwhile; given its spec by the node (closed if not used)
     rclpy.init(args=argv)
     node = None
     try:

@@ -30,9 +30,10 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from types import SimpleNamespace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
+if TYPE_CHECKING:      # light on purpose: `rodyn_ros.nodes.launch_predictor` starts the child before numpy loads
+    import numpy as np
 
 
 @dataclass(frozen=True)
