@@ -2,12 +2,14 @@
 
     .venv/bin/python bench/startup.py [--runs 3] [--load] [--set NAME:=VALUE ...]
 
-Starts the predictor (default parameters: the bundled checkpoint, the inference process) and the player with
-the sample bag in a loop at the same moment, as `ros2 launch rodyn_ros predictor.launch.py player:=true` does,
-and listens here with a real rclpy node. Per run, seconds after the launch: the output topic discoverable
-(what `ros2 topic echo /rodyn/future_depth` without a type needs), the first /diagnostics, the node's log
-lines (inference process spawned, torch imported, model loaded, ready, first imagined frame published) and the first
-/rodyn/future_depth message received here. --load keeps one core busy (a spinning process) meanwhile.
+Starts the predictor as the `predictor` executable does (`python -m rodyn_ros.nodes.launch_predictor`; default
+parameters: the bundled checkpoint, the inference process) and the player with the sample bag in a loop at the
+same moment, as `ros2 launch rodyn_ros predictor.launch.py player:=true` does, and listens here with a real
+rclpy node. Per run, seconds after the launch: the output topic discoverable (what `ros2 topic echo
+/rodyn/future_depth` without a type needs), the first /diagnostics, the node's log lines (node up and the spec
+sent to the inference process, which was started before the node's imports; torch imported; model loaded;
+ready; first imagined frame published) and the first /rodyn/future_depth message received here. --load keeps
+one core busy (a spinning process) meanwhile. --module rodyn_ros.nodes.predictor measures an older checkout.
 """
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-STEPS = (('spawned', 'starting the inference process'), ('torch imported', 'torch imported'),
+STEPS = (('node up, spec sent', 'starting the inference process'), ('torch imported', 'torch imported'),
          ('model loaded', 'world model loaded'), ('ready', 'ready in'),
          ('first frame published', 'first imagined frame published'))
 
@@ -33,7 +35,7 @@ def cpu_model() -> str:
     return 'unknown'
 
 
-def one_run(domain: int, extra: list[str], timeout_s: float) -> dict[str, float]:
+def one_run(domain: int, extra: list[str], timeout_s: float, module: str) -> dict[str, float]:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
@@ -55,7 +57,7 @@ def one_run(domain: int, extra: list[str], timeout_s: float) -> dict[str, float]
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     t0 = time.monotonic()
-    pred = subprocess.Popen([sys.executable, '-m', 'rodyn_ros.nodes.predictor', '--ros-args', *extra], env=env,
+    pred = subprocess.Popen([sys.executable, '-m', module, '--ros-args', *extra], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     player = subprocess.Popen([sys.executable, '-m', 'rodyn_ros.nodes.player', '--ros-args', '-p', 'loop:=true'],
                               env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -99,6 +101,9 @@ def main() -> None:
     p.add_argument('--load', action='store_true', help='keep one core busy meanwhile')
     p.add_argument('--timeout', type=float, default=120.0)
     p.add_argument('--set', action='append', default=[], metavar='NAME:=VALUE', help='a predictor parameter')
+    p.add_argument('--module', default='rodyn_ros.nodes.launch_predictor',
+                   help="what starts the node (default: the `predictor` executable's module; an older checkout: "
+                        "rodyn_ros.nodes.predictor)")
     args = p.parse_args()
     extra = [x for s in args.set for x in ('-p', s)]
     when = time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())
@@ -108,7 +113,7 @@ def main() -> None:
     runs = []
     try:
         for i in range(args.runs):
-            r = one_run(170 + (os.getpid() + i) % 50, extra, args.timeout)
+            r = one_run(170 + (os.getpid() + i) % 50, extra, args.timeout, args.module)
             runs.append(r)
             print(f'run {i + 1}: ' + ', '.join(f'{k} {v:.2f} s' for k, v in sorted(r.items(), key=lambda kv: kv[1])),
                   flush=True)
