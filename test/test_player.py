@@ -105,3 +105,53 @@ def test_player_exits_2_on_an_episode_the_store_does_not_have():
 
     code, out = play(SAMPLE_DATASET, '-p', 'episode:=999')
     assert code == 2 and 'episode 999 does not exist' in out and 'Traceback' not in out, out[-3000:]
+
+
+def test_a_looping_player_restarts_without_its_start_delay(tmp_path):
+    """Issue 25 item 4: start_delay_s applies before the first play only. A 3 s delay at every restart of a
+    short bag once left the predictor's newest observation stale at each loop of the sample bag."""
+    import threading
+    import time
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import qos_profile_sensor_data
+    from sample_paths import SAMPLE_BAG
+    from sensor_msgs.msg import Image
+
+    _domain[0] += 1
+    env = {**os.environ, 'ROS_DOMAIN_ID': str(_domain[0]), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+           'PYTHONPATH': str(REPO), 'PYTHONUNBUFFERED': '1'}
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=_domain[0])
+    node = rclpy.create_node('loop_probe', context=ctx)
+    arrivals: list[float] = []
+    node.create_subscription(Image, '/camera/camera/color/image_raw', lambda _m: arrivals.append(time.monotonic()),
+                             qos_profile_sensor_data)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    stop = threading.Event()
+
+    def spin_until_stopped() -> None:
+        while not stop.is_set():
+            ex.spin_once(timeout_sec=0.05)
+    spin = threading.Thread(target=spin_until_stopped, daemon=True)
+    spin.start()
+    proc = subprocess.Popen([sys.executable, '-m', 'rodyn_ros.nodes.player', str(SAMPLE_BAG), '--ros-args', '-p',
+                             'loop:=true', '-p', 'start_delay_s:=3.0'], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, preexec_fn=restore_sigint)
+    try:
+        end = time.monotonic() + 120
+        while time.monotonic() < end and len(arrivals) < 3 * 53 + 5:    # 53 colour frames per 1.3 s play
+            assert proc.poll() is None, proc.stdout.read()
+            time.sleep(0.1)
+    finally:
+        proc.send_signal(2)
+        proc.communicate(timeout=30)
+        stop.set()
+        spin.join(timeout=5)
+        node.destroy_node()
+        ctx.try_shutdown()
+    assert len(arrivals) >= 3 * 53, len(arrivals)
+    gaps = np.diff(arrivals)
+    assert gaps.max() < 1.5, f'a pause of {gaps.max():.2f} s between colour frames (loop restart)'

@@ -463,3 +463,35 @@ def test_streamed_prediction_equals_one_call_and_hands_over_each_step(tmp_path):
         if a is not None:
             np.testing.assert_array_equal(a, b, err_msg=key)
     assert streamed.seed == whole.seed == 7
+
+
+def test_stale_detail_names_the_streams_that_stopped_or_the_stamps_that_do_not_meet():
+    """Issue 25 item 4: the stale warning says which stream is missing or late, that all stopped, or that
+    everything arrives but the synchronizer finds no partners."""
+    from rodyn_ros.serving.gating import stale_detail
+
+    head = 'newest synchronized observation is 1.40 s old: no rollout'
+    some = stale_detail(head, {'color': 0.02, 'depth': 0.03, 'ee_pose': 3.1, 'joint_state': None}, 1.0, {})
+    assert some == (head + ': missing or late: ee_pose (last message 3.1 s ago), joint_state (never received)')
+    every = stale_detail(head, {'color': 2.0, 'depth': 2.0}, 1.0, {})
+    assert 'no input arrives (every stream stopped: color (last message 2.0 s ago)' in every
+    sync = stale_detail(head, {'color': 0.02, 'joint_state': 0.01}, 1.0, {'no gripper within 50 ms': 7})
+    assert sync.endswith('stamps do not match: frames dropped (no joint_state within 50 ms x7)'), sync
+    assert 'stamped 1 s or more behind the node clock' in stale_detail(head, {'color': 0.02}, 1.0, {})
+
+
+def test_too_small_frames_and_health_while_not_serving_and_under_a_plan_flood():
+    from rodyn_ros.serving.diagnostics import HealthInputs, Level, assemble, state_health
+    from rodyn_ros.serving.limits import too_small
+    from rodyn_ros.serving.stats import Latency, RateMeter
+
+    assert too_small((1, 1), 32) and too_small((640, 20), 32) and not too_small((80, 60), 32)
+    loading = state_health('loading', 'inference process 12: loading the world model m', 3.2, {'color': RateMeter()})
+    assert (loading.level, loading.message) == (Level.WARN, 'loading: inference process 12: loading the world model m')
+    assert loading.values['state'] == 'loading' and loading.values['waiting for'].startswith('inference process')
+    inactive = state_health('inactive', 'configured: model loaded, not serving', 9.0, {})
+    assert inactive.level == Level.WARN and inactive.message.startswith('inactive: ')
+    flood = assemble(HealthInputs(now_ns=10_000 * MS, latest_stamp_ns=9_900 * MS, max_obs_age_s=1.0, rates={},
+                                  latency=Latency(), mask_latency=Latency(), rollouts=3, has_camera_info=True,
+                                  overload='plan flood: 980 Hz on /rodyn/action_plan'))
+    assert (flood.level, flood.message) == (Level.WARN, 'plan flood: 980 Hz on /rodyn/action_plan')
