@@ -28,9 +28,8 @@ import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseArray, PoseStamped
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -306,11 +305,9 @@ class PredictorWiring:
         self.inputs, self.camera_subs = [], {}
 
     def _create_diagnostics(self) -> None:
-        """A plain publisher and its own callback group: /diagnostics reports in every state, also while a
-        lifecycle transition (configure: loading the model) holds the executor's other thread."""
+        """A plain publisher (not a lifecycle one): /diagnostics reports in every state."""
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self.create_timer(self.p.diagnostics_period_s, self.publish_diagnostics,
-                          callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_timer(self.p.diagnostics_period_s, self.publish_diagnostics)
 
     # -- camera subscriptions -------------------------------------------------------------------------------
     def _subscribe_camera(self, name: str, reliability: str) -> None:
@@ -551,9 +548,10 @@ class PredictorWiring:
         with self.cv:
             self.cv.notify_all()
             self.mailbox = None
-        if self.worker is not None:
-            self.worker.join(timeout=5.0)
-            if not self.worker.is_alive():
+        worker = self.worker
+        if worker is not None:
+            worker.join(timeout=5.0)
+            if not worker.is_alive():
                 self.worker = None
 
     def _next_request(self):
@@ -786,6 +784,9 @@ class ManagedPredictorNode(PredictorWiring, LifecycleNode):
     @_logged
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         self.state, self.started = 'configuring', time.monotonic()
+        loaded = threading.Event()      # the executor is busy with this transition: diagnostics from a thread
+        ticker = threading.Thread(target=self._diagnostics_until, args=(loaded,), daemon=True)
+        ticker.start()
         try:
             self._spawn_runner()
             self._load()
@@ -794,6 +795,9 @@ class ManagedPredictorNode(PredictorWiring, LifecycleNode):
             self._unload()
             self.state, self.phase = 'unconfigured', f'configure failed: {exc}'[:300]
             return TransitionCallbackReturn.FAILURE
+        finally:
+            loaded.set()
+            ticker.join()
         self._create_outputs(self.create_lifecycle_publisher)
         self.state, self.phase = 'inactive', 'configured: model loaded, not serving (activate to serve)'
         self.get_logger().info(f'configured in {time.monotonic() - self.started:.1f} s: {self.model_info}')
@@ -828,6 +832,10 @@ class ManagedPredictorNode(PredictorWiring, LifecycleNode):
         self._release()
         self.state, self.phase = 'finalized', 'shut down'
         return TransitionCallbackReturn.SUCCESS
+
+    def _diagnostics_until(self, done: threading.Event) -> None:
+        while not done.wait(self.p.diagnostics_period_s):
+            self.publish_diagnostics()
 
     def _stop_serving(self) -> None:
         self._destroy_inputs()
@@ -882,9 +890,9 @@ def main(args: list[str] | None = None, early: EarlyChild | None = None) -> int:
     try:
         if wants_lifecycle():
             node = ManagedPredictorNode(early=early)
-            executor = MultiThreadedExecutor(num_threads=2)   # diagnostics go on while configure loads
-            executor.add_node(node)
-            executor.spin()
+            # one thread: (de)activation destroys subscriptions, which another executor thread could be
+            # adding to its wait set at that moment (rclpy raises InvalidHandle there and the executor dies)
+            rclpy.spin(node)
         else:
             node = PredictorNode(early=early)
             rclpy.spin_until_future_complete(node, node.ready)   # serving while it loads; a failure ends here
