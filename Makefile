@@ -147,8 +147,8 @@ motion: setup
 	$(R) sim --config config/sim_long.yaml --episodes 0 --val-episodes 5 --seed 1 --out out/data/long.zarr
 	$(R) sim --config config/sim_long.yaml --tasks family:heldout --episodes 0 --val-episodes 5 --seed 7 \
 	  --out out/data/long_heldout.zarr
-	$(R) train-tokenizer $(MO_TOK) --out $(MO)/tok_motion --set model.motion=true --set loss.warp=0.5 \
-	  --set loss.flow_object=0.1
+	$(R) train-tokenizer $(MO_TOK) --out $(MO)/tok_motion --set model.motion=true --set model.motion_gate=true \
+	  --set loss.warp=0.5 --set loss.flow_object=0.1
 	$(R) train-tokenizer $(MO_TOK) --out $(MO)/tok_blend
 	$(R) train-ar $(MO_AR) --tokenizer $(MO)/tok_motion/tokenizer --out $(MO)/ar_motion
 	$(R) train-ar $(MO_AR) --tokenizer $(MO)/tok_blend/tokenizer --out $(MO)/ar_blend

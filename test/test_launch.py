@@ -202,7 +202,8 @@ def test_impossible_numbers_and_devices_are_refused_before_any_work(tmp_path, ca
         assert done.value.code == 2
     capsys.readouterr()
     (tmp_path / 'a_file').write_text('x\n')
-    for cmd, expect in ((ev + ['--horizon', '9'], 'exceeds RoDyn max_future_frames (8)'),
+    # past max_future_frames evaluate slides its context (a long-horizon curve); past the episodes it cannot
+    for cmd, expect in ((ev + ['--horizon', '999'], 'no window of 1001 frames'),
                         (['eval-rewards', '--checkpoint', wm, '--data', data, '--horizon', '99'],
                          "exceeds the checkpoint's max_future_frames (8)"),
                         (ev[:-1] + [str(tmp_path / 'a_file'), '--max-windows', '1'], 'File exists'),
@@ -212,6 +213,7 @@ def test_impossible_numbers_and_devices_are_refused_before_any_work(tmp_path, ca
         assert cli.main(cmd) == 2, cmd
         err = capsys.readouterr().err
         assert expect in err and 'Traceback' not in err, (cmd, err)
+    assert not (tmp_path / 'ev').exists()        # a refused evaluation leaves no empty --out behind
 
 
 def test_config_checkpoints_resolve_from_any_directory_and_tasks_are_checked_first(tmp_path, monkeypatch):

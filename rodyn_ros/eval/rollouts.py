@@ -155,6 +155,10 @@ def imagine(model, ctx: dict[str, torch.Tensor], plan: torch.Tensor, **kwargs):
         return getattr(self.model, name)
 
 
+class EvaluationInputError(ValueError):
+    """The models and the data cannot be evaluated together (a one-line error, exit 2)."""
+
+
 @torch.no_grad()
 def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horizon: int = 8, samples: int = 4,
              temperature: float = 1.0, top_k: int | None = None, seed: int = 0, max_windows: int | None = None,
@@ -168,10 +172,11 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
     t0 = first.context_frames
     for name, m in models.items():
         if m.context_frames != t0:
-            raise ValueError(f'{name}: {m.context_frames} context frames, the others {t0}')
+            raise EvaluationInputError(f'{name}: {m.context_frames} context frames, the others {t0}')
     ds = ClipDataset(data, t0, horizon, split=split, keys=keys_for(data, KEYS), stride=stride or (t0 + horizon))
     if len(ds) == 0:
-        raise ValueError(f'no window of {t0 + horizon} frames in the {split} split of {data}')
+        raise EvaluationInputError(f'no window of {t0 + horizon} frames ({t0} context + {horizon} imagined) in the '
+                                   f'{split} split of {data}: a shorter --horizon, or longer episodes')
     idx = list(range(len(ds)))
     if max_windows is not None and len(idx) > max_windows:
         idx = [idx[round(i * (len(idx) - 1) / max(1, max_windows - 1))] for i in range(max_windows)]
@@ -456,6 +461,7 @@ def run(args: argparse.Namespace) -> int:
         print(f'error: {exc}', file=sys.stderr)
         return 2
     out = Path(args.out)
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)   # before the rollouts: a bad --out fails now, not after them
     i3d = None
     if args.i3d_weights:
@@ -469,9 +475,15 @@ def run(args: argparse.Namespace) -> int:
     if args.lpips_vgg and args.lpips_lin:
         from .lpips import LPIPS
         lpips_fn = LPIPS(args.lpips_vgg, args.lpips_lin)
-    report = evaluate(models, args.data, args.split, args.horizon, args.samples, args.temperature, args.top_k,
-                      args.seed, args.max_windows, lpips_fn=lpips_fn, progress=not args.no_progress,
-                      action_following=not args.no_action_following, i3d=i3d)
+    try:
+        report = evaluate(models, args.data, args.split, args.horizon, args.samples, args.temperature, args.top_k,
+                          args.seed, args.max_windows, lpips_fn=lpips_fn, progress=not args.no_progress,
+                          action_following=not args.no_action_following, i3d=i3d)
+    except EvaluationInputError as exc:
+        if created and not any(out.iterdir()):
+            out.rmdir()                      # refused: leave no empty folder behind
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
     png, gif = save_visuals(report, out)
     if report.get('horizon_curve'):
         save_horizon_plot(report, out / 'horizon.png')
