@@ -23,7 +23,8 @@ model:
                                    #   (needs reference; a fine-tune from a checkpoint without it adds it at the
                                    #   identity; docs/model.md "Objects that move")
   max_flow: 0.25                   # largest displacement, as a fraction of the frame side
-  motion_gate: false               # per pixel: the moved or the unmoved reference (still objects copied exactly)
+  motion_gate: false               # per pixel: the moved or the unmoved reference (still objects copied
+                                   #   exactly); starts at "unmoved", i.e. as the plain blend
 loss:
   rgb_l1: 1.0
   depth_l1: 1.0

@@ -501,6 +501,10 @@ def test_motion_gate_copies_the_unmoved_reference_where_it_says_stay():
     gated = Tokenizer(TokenizerConfig(**base, motion_gate=True)).eval()
     load_init(gated, {f'model.{k}': v for k, v in Tokenizer(TokenizerConfig(**base)).state_dict().items()})
     dec = gated.dynamics_decoder
+    # added by the fine-tune, the gate starts at 'unmoved' (the plain blend), the flow at zero
+    from rodyn_ros.model.tokenizer import MOTION_STAY_LOGIT
+    assert torch.all(dec.flow_stay.bias == MOTION_STAY_LOGIT) and not dec.flow_stay.weight.any()
+    assert torch.sigmoid(torch.tensor(MOTION_STAY_LOGIT)) < 0.02
     torch.nn.init.constant_(dec.flow_coarse.bias, 0.3)            # a flow that is not zero anywhere
     batch = sample_batch()
     inputs = gated.prepare(batch)

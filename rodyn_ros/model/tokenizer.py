@@ -32,6 +32,7 @@ MODALITIES = ('rgb', 'depth', 'mask')
 IN_CHANNELS = {'rgb': 3, 'depth': 2, 'mask': 2}     # depth: value + valid flag; mask: mask + mask-present flag
 OUT_CHANNELS = {'rgb': 3, 'depth': 2, 'mask': 1}    # depth: value + valid logit; mask: logit
 REFERENCE_LOGIT = 6.0   # a reference frame's 0/1 validity or mask bit, as a decoder logit (sigmoid 0.9975)
+MOTION_STAY_LOGIT = -4.0   # motion_gate's initial logit: the unmoved reference (see Decoder)
 
 
 @dataclass
@@ -283,12 +284,15 @@ class Decoder(nn.Module):
             for head in (self.flow_coarse, self.flow_fine):
                 nn.init.zeros_(head.weight)
                 nn.init.zeros_(head.bias)
-            # motion_gate: one logit per pixel, moved (1) vs unmoved (0) reference, shared by the modalities;
-            # starts undecided (the flow starts at zero, so both are the same frame then)
+            # motion_gate: one logit per pixel, moved (1) vs unmoved (0) reference, shared by the modalities.
+            # It starts at 'stay' (sigmoid(-4) = 0.018), i.e. as the plain blend, and takes moved content only
+            # where that lowers the loss: without the gate, the warp by a small but non-zero flow blurred still
+            # objects (object-still PSNR 26 dB after 100 steps, the blend's 92; docs/model.md "Objects that
+            # move"). loss.warp trains the flow on the warped frame itself, so it learns while the gate stays.
             self.flow_stay = nn.Linear(cfg.width, p2) if cfg.motion_gate else None
             if self.flow_stay is not None:
                 nn.init.zeros_(self.flow_stay.weight)
-                nn.init.zeros_(self.flow_stay.bias)
+                nn.init.constant_(self.flow_stay.bias, MOTION_STAY_LOGIT)
 
     def _unpatchify(self, x: torch.Tensor, ch: int) -> torch.Tensor:
         b, g, p = x.shape[0], self.cfg.context_grid, self.cfg.patch

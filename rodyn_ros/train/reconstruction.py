@@ -287,7 +287,8 @@ def init_from(init: str) -> tuple[TokenizerConfig, dict[str, torch.Tensor], dict
 
 def load_init(model: Tokenizer, tensors: dict[str, torch.Tensor]) -> None:
     """Load `init_from`'s weights; only the motion path's heads (which a fine-tune may add) may be missing, and
-    they keep their zero initialization, so the first step starts from the checkpoint's exact outputs."""
+    they keep their initialization (zero flow, so the moved reference is the unmoved one; motion_gate at
+    'unmoved'), and the first step starts from the checkpoint's exact outputs."""
     own = {'model.' + k: v for k, v in model.state_dict().items()}
     added = {k: v for k, v in own.items() if k not in tensors and '.flow_' in k}
     ckpt.load_into(model, {**tensors, **added}, 'model.')
