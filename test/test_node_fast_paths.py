@@ -222,3 +222,24 @@ def test_inference_process_serves_restarts_after_it_dies_and_reports_start_failu
     assert not child.is_alive()
     with pytest.raises(InferenceProcessError, match='failed to start: CheckpointError'):
         ProcessRunner(RunnerSpec(str(tiny[1])))      # a mask net is not a world model
+
+
+def test_inference_process_ends_quietly_when_the_node_stops_while_it_loads(tiny, capfd):
+    """Ctrl-C before the first rollout (the node serves topics while the model loads): the node closes its
+    pipe end while the child is still starting; the child's next message then has nowhere to go, and it
+    exits 0 without a BrokenPipeError traceback in the node's log (its stderr is the node's)."""
+    import multiprocessing as mp
+    from dataclasses import asdict
+
+    from rodyn_ros.serving.inference_process import RunnerSpec, _child_main
+
+    ctx = mp.get_context('spawn')
+    ours, theirs = ctx.Pipe(duplex=True)
+    proc = ctx.Process(target=_child_main, args=(theirs,), name='rodyn-inference', daemon=True)
+    proc.start()
+    theirs.close()
+    ours.send(('spec', asdict(RunnerSpec(str(tiny[0])))))   # read by the child after the pipe is closed
+    ours.close()
+    proc.join(120)
+    assert proc.exitcode == 0, capfd.readouterr().err[-3000:]
+    assert 'Traceback' not in capfd.readouterr().err

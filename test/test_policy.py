@@ -174,7 +174,8 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path, head):
     m = json.loads(side.read_text())
     m['config']['model']['head_width'] = 4096
     side.write_text(json.dumps(m))
-    with pytest.raises(CheckpointError, match='does not match'):
+    # (a model far larger than the file: refused by the element budget, before its tensors are allocated)
+    with pytest.raises(CheckpointError, match='implies more than .* the file holds'):
         load_policy(tmp_path / 'p')
 
 

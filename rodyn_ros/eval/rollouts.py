@@ -122,6 +122,12 @@ class PassesDecoding:
     def start(self, *args, **kwargs):
         return self.model.start(*args, passes=self.passes, **kwargs)
 
+    def __getattr__(self, name: str):
+        # everything else (context_frames, transformer, tokenizer, tokenizer_sha256) is the model's
+        if name == 'model':
+            raise AttributeError(name)
+        return getattr(self.model, name)
+
 
 HORIZON_EDGES = (8, 16, 32, 64, 128, 256, 512)
 

@@ -217,14 +217,21 @@ def _child_main(conn) -> None:
     except (EOFError, OSError):
         return                   # not used: the parent closed it or is gone
     spec = msg[1]
-    conn.send(('loading', f'torch imported in {time.perf_counter() - t:.1f} s; loading the world model '
-                          f'{spec["checkpoint"]}'))
+    # The parent may stop while the model loads (Ctrl-C before the first rollout): its pipe end is then
+    # closed, and the child ends quietly instead of printing a BrokenPipeError traceback into the node's log.
     try:
-        runner, info = _build(RunnerSpec(**spec), lambda what: conn.send(('loading', what)))
-    except Exception as exc:  # noqa: BLE001 - every start-up failure goes back to the parent as text
-        conn.send(('error', f'{type(exc).__name__}: {exc}'))
+        conn.send(('loading', f'torch imported in {time.perf_counter() - t:.1f} s; loading the world model '
+                              f'{spec["checkpoint"]}'))
+        try:
+            runner, info = _build(RunnerSpec(**spec), lambda what: conn.send(('loading', what)))
+        except (EOFError, ConnectionError):   # BrokenPipeError among them
+            raise
+        except Exception as exc:  # noqa: BLE001 - every start-up failure goes back to the parent as text
+            conn.send(('error', f'{type(exc).__name__}: {exc}'))
+            return
+        conn.send(('ready', info))
+    except (EOFError, ConnectionError):   # BrokenPipeError among them
         return
-    conn.send(('ready', info))
     while True:
         try:
             msg = conn.recv()
