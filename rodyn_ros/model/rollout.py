@@ -37,10 +37,14 @@ CacheMode = Literal['persistent', 'reprefill', 'none']
 CACHE_MODES = ('persistent', 'reprefill', 'none')
 
 
+Outputs = Literal['frames', 'scores']
+OUTPUTS = ('frames', 'scores')
+
+
 @dataclass
 class RolloutResult:
-    rgb: torch.Tensor          # (B, N, H, h, w, 3) uint8
-    depth: torch.Tensor | None  # (B, N, H, h, w) metres, NaN invalid
+    rgb: torch.Tensor | None   # (B, N, H, h, w, 3) uint8 (None: a scores-only session)
+    depth: torch.Tensor | None  # (B, N, H, h, w) metres, NaN invalid (None: no depth, or scores only)
     mask: torch.Tensor | None   # (B, N, H, h, w) robot-mask probability
     tokens: torch.Tensor       # (B, N, H, Nd) dynamic token ids
     reward: torch.Tensor | None  # (B, N, H) predicted reward of each planned action
@@ -79,8 +83,11 @@ class RolloutSession:
 
     def __init__(self, model: torch.nn.Module, context: dict[str, torch.Tensor], n_samples: int = 1,
                  temperature: float = 1.0, top_k: int | None = None, seed: int | None = 0,
-                 cache_mode: CacheMode = 'persistent', compiled: bool | None = None, passes: int | None = None):
+                 cache_mode: CacheMode = 'persistent', compiled: bool | None = None, passes: int | None = None,
+                 outputs: Outputs = 'frames'):
         cfg = model.transformer.cfg
+        if outputs not in OUTPUTS:
+            raise ValueError(f'outputs {outputs!r} is not one of {OUTPUTS}')
         if passes is not None:
             if not cfg.parallel_decoding:
                 raise ValueError('passes needs a model trained with parallel_decoding (this one decodes token by '
@@ -104,6 +111,10 @@ class RolloutSession:
         self.batch, self.samples = context['rgb'].shape[0], n_samples
         self.temperature, self.top_k, self.cache_mode = temperature, top_k, cache_mode
         self.passes = passes
+        # 'scores': only the robot mask is decoded per imagined frame (what mask guidance and a planner need;
+        # the tokens, so the rewards and masks, are the full rollout's); colour and depth are decoded only
+        # when a slide past max_future_frames must re-encode frames as a context.
+        self.heads = ('mask',) if outputs == 'scores' else None
         # The single-token steps: eager `WorldTransformer.step`, or the compiled fixed-shape step
         # (`fast_decode`): compiled=None follows `fast_decode.enable(model)`, True / False force it.
         from . import fast_decode
@@ -145,13 +156,13 @@ class RolloutSession:
             tokens.append(ids)
             rewards.append(reward)
             if self.cfg.mask_guidance:   # the next transition needs this frame's predicted mask
-                frame = self._decode(ids[:, None], self.memory)
+                frame = self._decode(ids[:, None], self.memory, self.heads)
                 decoded.append(frame)
-                self._frame_done(frame, acts[:, k])
+                self._frame_done(frame, acts[:, k], ids)
             else:
                 pending_decode.append((ids[:, None], self.memory))
                 self._frame_done(None, acts[:, k], ids)
-        decoded += self._decode_many(pending_decode)
+        decoded += self._decode_many(pending_decode, self.heads)
         return self._result(decoded, torch.stack(tokens, 1), rewards, k_total)
 
     # -- context windows -------------------------------------------------------------------------------------
@@ -197,12 +208,13 @@ class RolloutSession:
 
     def _frame_done(self, frame: dict[str, torch.Tensor] | None, action: torch.Tensor,
                     ids: torch.Tensor | None = None) -> None:
-        """Book-keeping after a frame: its mask feeds the next transition; it joins the newest T0 frames."""
+        """Book-keeping after a frame: its mask feeds the next transition; it joins the newest T0 frames
+        (as token ids, decoded at a slide, when the frame was not decoded or only its mask was)."""
         self.frames_done += 1
         self.window_frames += 1
-        if frame is not None:
-            if 'mask' in frame:
-                self.next_mask = pooled_mask(frame['mask'], None, self.cfg.mask_size)[:, 0]
+        if frame is not None and 'mask' in frame:
+            self.next_mask = pooled_mask(frame['mask'], None, self.cfg.mask_size)[:, 0]
+        if frame is not None and 'rgb' in frame:
             entry = self._as_context(frame, action)
         else:
             entry = {'ids': ids[:, None], 'memory': self.memory, 'action': action}
@@ -313,18 +325,18 @@ class RolloutSession:
                                  generator=gen).squeeze(-1).to(probs.device)
 
     # -- frames ------------------------------------------------------------------------------------------
-    def _decode(self, ids: torch.Tensor, memory) -> dict[str, torch.Tensor]:
+    def _decode(self, ids: torch.Tensor, memory, outputs=None) -> dict[str, torch.Tensor]:
         tok = self.model.tokenizer
-        return tok.to_physical(tok.decode_dynamics(tok.dynamics_embed(ids), memory))
+        return tok.to_physical(tok.decode_dynamics(tok.dynamics_embed(ids), memory, outputs=outputs))
 
-    def _decode_many(self, pending: list[tuple[torch.Tensor, object]]) -> list[dict[str, torch.Tensor]]:
+    def _decode_many(self, pending: list[tuple[torch.Tensor, object]], outputs=None) -> list[dict[str, torch.Tensor]]:
         """Frames of one context window decode together (one batched decoder call per window)."""
         out, i = [], 0
         while i < len(pending):
             j = i
             while j < len(pending) and pending[j][1] is pending[i][1]:
                 j += 1
-            out.append(self._decode(torch.cat([p[0] for p in pending[i:j]], 1), pending[i][1]))
+            out.append(self._decode(torch.cat([p[0] for p in pending[i:j]], 1), pending[i][1], outputs))
             i = j
         return out
 
@@ -357,8 +369,6 @@ class RolloutSession:
         phys = {key: torch.cat([f[key] for f in decoded], dim=1) for key in decoded[0]}
         shape = (self.batch, self.samples, k)
         reward = torch.stack(rewards, 1).view(*shape) if rewards[0] is not None else None
-        return RolloutResult(
-            rgb=phys['rgb'].view(*shape, *phys['rgb'].shape[2:]),
-            depth=phys['depth'].view(*shape, *phys['depth'].shape[2:]) if 'depth' in phys else None,
-            mask=phys['mask'].view(*shape, *phys['mask'].shape[2:]) if 'mask' in phys else None,
-            tokens=tokens.view(*shape, self.cfg.dynamics_tokens), reward=reward)
+        view = lambda key: phys[key].view(*shape, *phys[key].shape[2:]) if key in phys else None  # noqa: E731
+        return RolloutResult(rgb=view('rgb'), depth=view('depth'), mask=view('mask'),
+                             tokens=tokens.view(*shape, self.cfg.dynamics_tokens), reward=reward)

@@ -19,6 +19,7 @@ context memory, tokenizer.
 """
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -310,11 +311,14 @@ class Decoder(nn.Module):
         return 2.0 * self.cfg.max_flow * torch.tanh(raw)
 
     def forward(self, z_q: torch.Tensor, memory: torch.Tensor | None = None,
-                reference: dict[str, torch.Tensor] | None = None, return_content: bool = False):
+                reference: dict[str, torch.Tensor] | None = None, return_content: bool = False,
+                outputs: Collection[str] | None = None):
         """reference: per modality (B, OUT_CHANNELS, H, W) in decoder-output space (see `reference_outputs`),
         required when this decoder blends (a dynamics decoder with cfg.reference). With return_content, also
         the new content before the blend (for the training loss that keeps that path learning) and, with
-        cfg.motion, the moved reference ('warped', per modality) and the displacement field ('flow')."""
+        cfg.motion, the moved reference ('warped', per modality) and the displacement field ('flow').
+        outputs: only these modalities' pixel heads run (a scores-only rollout needs the mask alone); the
+        trunk, and so every output it gives, is the same as with all of them."""
         cfg = self.cfg
         if self.blend and reference is None:
             raise ValueError('this dynamics decoder blends with the newest context frame and needs its reference')
@@ -333,6 +337,9 @@ class Decoder(nn.Module):
             chunks = {m: x[:, i] for i, m in enumerate(cfg.modalities)}
         else:
             chunks = {m: x for m in cfg.modalities}
+        heads = [m for m in chunks if outputs is None or m in outputs]
+        if reference is not None and outputs is not None:
+            reference = {m: reference[m] for m in heads}   # only those are blended (and moved)
         out, content = {}, {}
         if self.motion:   # fused: one grid; per modality otherwise, the rgb stream's motion moves every modality
             flow = self.flow(chunks['rgb'])
@@ -344,7 +351,8 @@ class Decoder(nn.Module):
                              for m in reference}
             else:
                 reference = warped
-        for m, xm in chunks.items():
+        for m in heads:
+            xm = chunks[m]
             img = self._unpatchify(self.heads[m](xm), OUT_CHANNELS[m])
             img = img + self.refine[m](img) if self.refine is not None else img
             content[m] = img
@@ -494,11 +502,14 @@ class Tokenizer(nn.Module):
         z_e, _ = self.dynamics_encoder(x, self._expand_memory(memory, k))
         return self._encoded(self.dynamics_vq(z_e), b, k)
 
-    def decode_dynamics(self, z_q: torch.Tensor, memory: ContextMemory, return_content: bool = False):
-        """Future frames (B, K, ...) per modality; with return_content also the pre-blend content."""
+    def decode_dynamics(self, z_q: torch.Tensor, memory: ContextMemory, return_content: bool = False,
+                        outputs: Collection[str] | None = None):
+        """Future frames (B, K, ...) per modality (`outputs`: only those); with return_content also the
+        pre-blend content."""
         b, k = z_q.shape[:2]
         out, content = self.dynamics_decoder(self._streams(z_q), self._expand_memory(memory, k),
-                                             self._expand_reference(memory, k), return_content=True)
+                                             self._expand_reference(memory, k), return_content=True,
+                                             outputs=outputs)
         per_frame = lambda d: {m: v.view(b, k, *v.shape[1:]) for m, v in d.items()}  # noqa: E731
         out = per_frame(out)
         if return_content:
@@ -555,9 +566,12 @@ class Tokenizer(nn.Module):
         return out
 
     def to_physical(self, out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Decoder outputs -> rgb uint8 (B,T,H,W,3), depth metres NaN invalid (B,T,H,W), mask prob (B,T,H,W)."""
+        """Decoder outputs -> rgb uint8 (B,T,H,W,3), depth metres NaN invalid (B,T,H,W), mask prob (B,T,H,W)
+        (each one that `out` has)."""
         cfg = self.cfg
-        res = {'rgb': ((out['rgb'].clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).permute(0, 1, 3, 4, 2)}
+        res = {}
+        if 'rgb' in out:
+            res['rgb'] = ((out['rgb'].clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).permute(0, 1, 3, 4, 2)
         if 'depth' in out:
             d = out['depth'][:, :, 0].float() * cfg.depth_std + cfg.depth_mean
             valid = out['depth'][:, :, 1] > 0

@@ -1,13 +1,14 @@
 """`WorldModel`: the tokenizer and the mask-guided transformer together, with the rollouts the node, the
 evaluation and the downstream wings use: `start(...)` + `RolloutSession.step(actions)` (stepwise, slides
-past max_future_frames) and `rollout(context, plan)` (one call, a loop over the session).
+past max_future_frames), `rollout(context, plan)` (one call, a loop over the session) and `score(context,
+plans)` (K candidate plans from one context: rewards and robot masks only, for a planner).
 """
 from __future__ import annotations
 
 import torch
 from torch import nn
 
-from .rollout import CacheMode, RolloutResult, RolloutSession, context_actions, pooled_mask
+from .rollout import CacheMode, Outputs, RolloutResult, RolloutSession, context_actions, pooled_mask
 from .tokenizer import Tokenizer
 from .transformer import WorldTransformer
 
@@ -30,11 +31,13 @@ class WorldModel(nn.Module):
 
     def start(self, context: dict[str, torch.Tensor], n_samples: int = 1, temperature: float = 1.0,
               top_k: int | None = None, seed: int | None = 0, cache_mode: CacheMode = 'persistent',
-              passes: int | None = None) -> RolloutSession:
+              passes: int | None = None, outputs: Outputs = 'frames') -> RolloutSession:
         """Begin a stepwise rollout from T0 observed frames (B contexts x n_samples imagined futures each);
         `RolloutSession.step` then imagines one frame per action. passes=P decodes each frame in P parallel
-        passes (models trained with parallel_decoding); None token by token. See `rodyn_ros.model.rollout`."""
-        return RolloutSession(self, context, n_samples, temperature, top_k, seed, cache_mode, passes=passes)
+        passes (models trained with parallel_decoding); None token by token. outputs='scores' decodes only the
+        robot mask of each imagined frame (rewards and masks; no rgb / depth). See `rodyn_ros.model.rollout`."""
+        return RolloutSession(self, context, n_samples, temperature, top_k, seed, cache_mode, passes=passes,
+                              outputs=outputs)
 
     @torch.no_grad()
     def rollout(self, context: dict[str, torch.Tensor], plan: torch.Tensor, n_samples: int = 1,
@@ -55,3 +58,29 @@ class WorldModel(nn.Module):
                              '(max_future_frames)')
         session = self.start(context, n_samples, temperature, top_k, seed, cache_mode, passes)
         return session.step(plan)
+
+    @torch.no_grad()
+    def score(self, context: dict[str, torch.Tensor], plans: torch.Tensor, n_samples: int = 1,
+              temperature: float = 1.0, top_k: int | None = None, seed: int | None = 0,
+              passes: int | None = None) -> RolloutResult:
+        """Imagine K candidate plans from one observed context, n_samples futures each, and return only what a
+        planner scores them by: `reward` (1, K * n_samples, H) and the robot `mask` (1, K * n_samples, H, h, w),
+        row k * n_samples + n = sample n of plan k (rgb and depth are None: never decoded).
+
+        context: one context (B = 1), as in `rollout`; plans: (K, H, 8), H <= max_future_frames. The K plans are
+        the samples of one session (the context is encoded and prefilled once), so the tokens, rewards and
+        masks are those of `rollout(context, plans per sample)` with the same seed.
+        """
+        if context['rgb'].shape[0] != 1:
+            raise ValueError(f'score takes one context (B = 1), got {context["rgb"].shape[0]}')
+        if plans.dim() != 3:
+            raise ValueError(f'plans must be (K, H, {self.transformer.cfg.action_dim}), got {tuple(plans.shape)}')
+        k, horizon = plans.shape[:2]
+        if not 1 <= horizon <= self.transformer.cfg.max_future_frames:
+            raise ValueError(f'horizon {horizon} outside 1..{self.transformer.cfg.max_future_frames} '
+                             '(max_future_frames)')
+        if n_samples < 1:
+            raise ValueError(f'n_samples must be >= 1, got {n_samples}')
+        session = self.start(context, k * n_samples, temperature, top_k, seed, passes=passes, outputs='scores')
+        return session.step(plans.repeat_interleave(n_samples, 0)[None])
+
