@@ -2,13 +2,15 @@
 
     .venv/bin/python bench/rollout.py [--checkpoint runs/ar/world_model] [--repeats 10] [--device cpu|cuda]
     .venv/bin/python bench/rollout.py --checkpoint models/default/world_model --compiled both --threads 2
+    .venv/bin/python bench/rollout.py --checkpoint A --against "blend=B" --threads 2 --skip-variants
 
 --compiled both: eager vs the compiled fixed-shape decode step (rodyn_ros.model.fast_decode), batch 1 and 4
 samples, interleaved repeat by repeat in this one process (ratios are what to compare on a loaded machine);
 the compile (warm-up) time is printed. --compiled on / off: only that step. --skip-variants: no cache /
 fusion variant rows (the quick latency run). --passes 2,4: token-by-token decoding vs P parallel passes per
 frame (a checkpoint trained with parallel_decoding), batch 1 and 4 samples, interleaved; with --compiled on /
-both also the compiled fixed-shape passes.
+both also the compiled fixed-shape passes. --against NAME=CHECKPOINT: other checkpoints timed interleaved with
+--checkpoint (4 samples x 8 frames, the node's default passes), for design comparisons.
 
     .venv/bin/python bench/rollout.py --checkpoint models/default/world_model --passes 2,4 --threads 2 --skip-variants
 
@@ -132,6 +134,21 @@ def fmt(ts: list[float]) -> str:
     return f'p50 {statistics.median(ts) * 1e3:7.1f} ms  p95 {np.percentile(ts, 95) * 1e3:7.1f} ms'
 
 
+def compare_checkpoints(models: dict[str, WorldModel], repeats: int, samples: int = 4, horizon: int = 8) -> None:
+    """p50 / p95 of one rollout per model (the node's decode passes), interleaved call by call."""
+    from rodyn_ros.serving.compat import AUTO_PASSES
+
+    def timed(wm: WorldModel):
+        ctx, plan = inputs(wm.tokenizer.cfg.resolution, horizon, next(wm.parameters()).device)
+        passes = AUTO_PASSES if wm.transformer.cfg.parallel_decoding else None
+        return lambda r: wm.rollout(ctx, plan, n_samples=samples, top_k=100, seed=max(r, 0), passes=passes)
+
+    fns = {name: timed(wm) for name, wm in models.items()}
+    res = interleaved(fns, next(next(iter(models.values())).parameters()).device, repeats)
+    for name, ts in res.items():
+        print(f'  {name}: {samples} samples x {horizon} frames: {fmt(ts)}')
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('--checkpoint')
@@ -145,6 +162,9 @@ def main() -> None:
     p.add_argument('--skip-variants', action='store_true', help='skip the cache-mode and fusion rows')
     p.add_argument('--passes', help='comma-separated parallel decoding passes to compare with token-by-token '
                                     '(a checkpoint trained with parallel_decoding)')
+    p.add_argument('--against', action='append', default=[], metavar='NAME=CHECKPOINT',
+                   help='also time these checkpoints, interleaved with --checkpoint (4 samples x 8 frames, the '
+                        "node's default passes): design comparisons such as the motion path vs the blend")
     args = p.parse_args()
     device = setup(args.device, args.threads)
     default = load_world_model(args.checkpoint, device) if args.checkpoint else build('rd', device=device)
@@ -160,6 +180,11 @@ def main() -> None:
         with torch.inference_mode():
             compare_passes(default, [int(v) for v in args.passes.split(',')], args.repeats,
                            compiled=args.compiled in ('on', 'both'))
+        print(f'load after: {os.getloadavg()[0]:.2f}')
+    if args.against:
+        with torch.inference_mode():
+            compare_checkpoints({'--checkpoint': default, **{spec.split('=', 1)[0]: load_world_model(
+                spec.split('=', 1)[1], device) for spec in args.against}}, args.repeats)
         print(f'load after: {os.getloadavg()[0]:.2f}')
     if args.skip_variants:
         return
