@@ -76,6 +76,9 @@ default-checkpoint: setup
 	# shipped default since a7084d8 (2026-12-15) (docs/model.md "Many tasks")
 	$(MAKE) many-task MT=out/runs/many_task MT_TOK_INIT=out/runs/tok_rd/tokenizer MT_AR_INIT=out/runs/ar_par/world_model
 	$(R) export out/runs/many_task/ar/world_model models/default/world_model --half --force
+	# then the motion-path fine-tune of that model (docs/model.md "Objects that move"): the default since 2026-12-22
+	$(MAKE) motion
+	$(R) export out/motion/ar_motion/world_model models/default/world_model --half --force
 	$(R) export out/runs/mask/mask_net models/default/mask_net --force
 	$(R) evaluate --checkpoint models/default/world_model --data $(DATA) --split val --samples 4 \
 	  --max-windows 40 --passes 1 --out out/eval_default
@@ -130,7 +133,8 @@ many-task: setup
 # motion path (model.motion: a displacement field moves the reference frame before the gate), and beside it the
 # same fine-tune without it, at one identical budget; then each one's world model, and one table of both on
 # held-out layouts (the four default tasks and the held-out family), the long-horizon curve and the clouds.
-# The context pair stays frozen (its tokens are the default's). Every step resumes.
+# The context pair stays frozen (its tokens are the default's). Every step resumes. The measured run started from
+# the 46-task default; the shipped default is now this recipe's output, so rerunning it fine-tunes that further.
 MO := out/motion
 MO_TOK_STEPS ?= 160
 MO_AR_STEPS ?= 300
