@@ -39,6 +39,12 @@ class WorldModel(nn.Module):
         return RolloutSession(self, context, n_samples, temperature, top_k, seed, cache_mode, passes=passes,
                               outputs=outputs)
 
+    def _check_horizon(self, horizon: int) -> None:
+        """One call imagines 1..max_future_frames frames (a `start` session slides past that)."""
+        if not 1 <= horizon <= self.transformer.cfg.max_future_frames:
+            raise ValueError(f'horizon {horizon} outside 1..{self.transformer.cfg.max_future_frames} '
+                             '(max_future_frames)')
+
     @torch.no_grad()
     def rollout(self, context: dict[str, torch.Tensor], plan: torch.Tensor, n_samples: int = 1,
                 temperature: float = 1.0, top_k: int | None = None, seed: int | None = 0,
@@ -52,10 +58,7 @@ class WorldModel(nn.Module):
         Deterministic for a given seed (and device). `cache_mode` exists to measure and test the cache;
         `passes` as in `start`.
         """
-        horizon = plan.shape[1]
-        if not 1 <= horizon <= self.transformer.cfg.max_future_frames:
-            raise ValueError(f'horizon {horizon} outside 1..{self.transformer.cfg.max_future_frames} '
-                             '(max_future_frames)')
+        self._check_horizon(plan.shape[1])
         session = self.start(context, n_samples, temperature, top_k, seed, cache_mode, passes)
         return session.step(plan)
 
@@ -75,10 +78,8 @@ class WorldModel(nn.Module):
             raise ValueError(f'score takes one context (B = 1), got {context["rgb"].shape[0]}')
         if plans.dim() != 3:
             raise ValueError(f'plans must be (K, H, {self.transformer.cfg.action_dim}), got {tuple(plans.shape)}')
-        k, horizon = plans.shape[:2]
-        if not 1 <= horizon <= self.transformer.cfg.max_future_frames:
-            raise ValueError(f'horizon {horizon} outside 1..{self.transformer.cfg.max_future_frames} '
-                             '(max_future_frames)')
+        k = plans.shape[0]
+        self._check_horizon(plans.shape[1])
         if n_samples < 1:
             raise ValueError(f'n_samples must be >= 1, got {n_samples}')
         session = self.start(context, k * n_samples, temperature, top_k, seed, passes=passes, outputs='scores')
