@@ -30,3 +30,22 @@ chunk_frames: 16              # zarr chunk length (frames) of image arrays: the 
 workers: 2                    # bags converted in parallel processes
 allow_duplicates: false       # true (or --allow-duplicates): a bag already in the store is converted and committed
                               # again as a new copy (own uid and `copy` id, the original's split); false: skipped
+robot:                        # the arm's own model: robot masks for bags without a mask topic, FK for the EE pose
+  masks: auto                 # auto: render masks where the bag has no robot_mask topic | always: render them even
+                              #   where it has one | never: masks absent without a topic (the converter before this)
+  model: null                 # URDF or MJCF file of the arm; null: the bag's robot_description topic
+  description_topic: /robot_description   # std_msgs/String URDF (robot_state_publisher latches it: record it)
+  tf_static_topic: /tf_static # tf2_msgs/TFMessage: the chain from the model's root link to the camera frame
+  joint_states: null          # JointState topic with the arm's joints; null: topics.gripper (the A1 driver's
+                              #   /joint_states_host carries arm joints and gripper in one message)
+  joint_name_map: ''          # 'state_name:model_joint, ...' where the JointState names differ from the model's
+  root_body: ''               # body whose subtree is the robot ('' = every body of the model)
+  package_path: []            # folders holding ROS packages (for package:// meshes), searched first; then the
+                              #   bag's description/ folder, the bag folder and its parent, $AMENT_PREFIX_PATH/share,
+                              #   $ROS_PACKAGE_PATH
+  mesh_dir: null              # a folder to look up mesh files by name first (a URDF whose meshes moved)
+  camera_frame: null          # camera optical frame; null: the colour images' header.frame_id
+  camera_pose: null           # 'x y z qx qy qz qw' of the optical frame in the model's root frame; null: /tf_static
+  ee_link: null               # link whose pose is the EE pose where topics.ee_pose is not recorded (forward
+                              #   kinematics from the joint states); null: a bag without the pose topic is an error
+  occlusion_m: 0.03           # drop rendered robot pixels the observed depth puts this much nearer (an occluder)

@@ -16,7 +16,7 @@ import pytest
 
 from msg_adapters import Intrinsics
 from rodyn_ros.serving.history import Observation
-from rodyn_ros.serving.kinematic_mask import KinematicMask, KinematicMaskError, parse_joint_map, parse_pose
+from rodyn_ros.robot.mask import KinematicMask, KinematicMaskError, parse_joint_map, parse_pose
 from rodyn_ros.serving.masks import KinematicMaskSource
 
 os.environ.setdefault('MUJOCO_GL', 'egl')   # before mujoco is imported: the simulator renders offscreen

@@ -49,10 +49,11 @@ from ..config import ConfigError, load_config
 from ..paths import config_path
 from . import sync
 from .actions import ACTION_DEFINITION, ACTION_NAMES, continuous_quaternions, make_actions
+from .bag_kinematics import BagKinematics, RobotConfig, RobotModelError, load_kinematics
 from .bag_source import BagError, BagSource, MissingTopicError, RawMessage
 from .clip_store import DEFAULT_LOCK_TIMEOUT_S, ClipStore, ClipStoreError, EpisodeData
 from .decode import _raw, decode_image
-from .resize import resize_depth
+from .resize import resize_depth, sample_depth
 
 log = logging.getLogger(__name__)
 IMAGE_ROLES = ('color', 'depth', 'robot_mask', 'object_mask')
@@ -65,7 +66,11 @@ ROLE_TYPES = {
     'ee_pose': ('geometry_msgs/msg/PoseStamped', 'geometry_msgs/msg/Pose', 'geometry_msgs/msg/TransformStamped',
                 'geometry_msgs/msg/Transform'),
     'gripper': ('sensor_msgs/msg/JointState',),
+    'joint_states': ('sensor_msgs/msg/JointState',),
+    'robot_description': ('std_msgs/msg/String',),
+    'tf_static': ('tf2_msgs/msg/TFMessage',),
 }
+ROBOT_ROLES = ('joint_states', 'robot_description', 'tf_static')   # read only for the kinematics
 
 
 # -- configuration ---------------------------------------------------------------------------------------
@@ -127,6 +132,7 @@ class Bag2DatasetConfig:
     chunk_frames: int = 16
     workers: int = 2
     limits: LimitsConfig = field(default_factory=LimitsConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
     lock_timeout_s: float = DEFAULT_LOCK_TIMEOUT_S   # how long to wait for another writer's commit
     allow_duplicates: bool = False   # a bag already in the store is converted and committed again (a new copy)
 
@@ -166,6 +172,8 @@ class BagReport:
     damage: str | None = None
     lost_messages: dict[str, int] = field(default_factory=dict)
     rejected: dict[str, int] = field(default_factory=dict)   # values outside the limits (pixels / messages)
+    sources: dict[str, str] = field(default_factory=dict)    # where each derived stream came from
+    kinematic_masks: int = 0                                 # frames whose robot mask was rendered from the model
     error: str | None = None
 
     def drop(self, reason: str, n: int = 1) -> None:
@@ -194,6 +202,7 @@ class BagReport:
             lines.append(f'  rejected {n} x {reason}')
         if self.clock_jumps:
             lines.append(f'  clock jumps: {self.clock_jumps} (split into separate episodes)')
+        lines.extend(f'  {role}: {how}' for role, how in self.sources.items())
         lines.append(f'  frames: {self.grid_slots} slots at the target rate -> kept {self.frames_kept} '
                      f'in {self.episodes} episode(s)')
         for reason, n in sorted(self.frames_dropped.items(), key=lambda kv: -kv[1]):
@@ -222,6 +231,7 @@ class Stream:
     malformed: Counter = field(default_factory=Counter)
     fallback: int = 0
     read: int = 0
+    frame_id: str = ''                                   # the first message's header.frame_id
 
 
 def _header_stamp(msg: Any) -> int:
@@ -231,6 +241,10 @@ def _header_stamp(msg: Any) -> int:
 
 def _resolve_topics(src: BagSource, cfg: Bag2DatasetConfig, report: BagReport) -> dict[str, str]:
     wanted = {k: v for k, v in asdict(cfg.topics).items() if v}
+    rc = cfg.robot
+    if rc.masks == 'always':
+        wanted.pop('robot_mask', None)     # rendered from the model even where a mask topic was recorded
+    required = set(REQUIRED_ROLES) - ({'ee_pose'} if rc.ee_link else set())
     roles: dict[str, str] = {}
     for role, topic in wanted.items():
         candidates = [topic]
@@ -240,9 +254,16 @@ def _resolve_topics(src: BagSource, cfg: Bag2DatasetConfig, report: BagReport) -
             candidates.append(topic.rstrip('/') + '/compressedDepth')
         found = next((t for t in candidates if t in src.topics), None)
         if found is None:
-            if role in REQUIRED_ROLES:
+            if role in required:
                 raise MissingTopicError(role, topic, src.topics)
-            report.notes.append(f'no {role} topic {topic!r}: {role} marked absent')
+            if role == 'ee_pose':
+                report.notes.append(f'no ee_pose topic {topic!r}: the EE pose is link {rc.ee_link!r} by forward '
+                                    'kinematics')
+            elif role == 'robot_mask' and rc.masks != 'never':
+                report.notes.append(f'no robot_mask topic {topic!r}: masks rendered from the robot model where it '
+                                    'can be built (robot_mask line above)')
+            else:
+                report.notes.append(f'no {role} topic {topic!r}: {role} marked absent')
             continue
         if found != topic:
             report.notes.append(f'{role}: {topic!r} not recorded, using {found!r}')
@@ -250,12 +271,27 @@ def _resolve_topics(src: BagSource, cfg: Bag2DatasetConfig, report: BagReport) -
         if msgtype not in ROLE_TYPES[role]:
             problem = (f'{role} topic {found!r} has type {msgtype}, expected '
                        + ' or '.join(ROLE_TYPES[role]))
-            if role in REQUIRED_ROLES:
+            if role in required:
                 raise BagError(problem)
             report.notes.append(f'{problem}: {role} marked absent')
             continue
         roles[role] = found
+    if _wants_kinematics(cfg, roles):
+        robot_topics = {'joint_states': rc.joint_states or roles.get('gripper'),
+                        'robot_description': None if rc.model else rc.description_topic,
+                        'tf_static': None if rc.camera_pose else rc.tf_static_topic}
+        for role, topic in robot_topics.items():
+            if topic and topic in src.topics and src.topics[topic] in ROLE_TYPES[role]:
+                roles[role] = topic
+            elif topic and topic in src.topics:
+                report.notes.append(f'{role} topic {topic!r} has type {src.topics[topic]}, expected '
+                                    f'{ROLE_TYPES[role][0]}: not used')
     return roles
+
+
+def _wants_kinematics(cfg: Bag2DatasetConfig, roles: dict[str, str]) -> bool:
+    masks = cfg.robot.masks == 'always' or (cfg.robot.masks == 'auto' and 'robot_mask' not in roles)
+    return masks or 'ee_pose' not in roles
 
 
 def _index_value(role: str, msg: Any, cfg: Bag2DatasetConfig) -> Any:
@@ -286,6 +322,17 @@ def _index_value(role: str, msg: Any, cfg: Bag2DatasetConfig) -> Any:
             raise MessageFormatError('position', f'beyond the workspace bound of {lim.max_position_m:g} m per axis '
                                      '(limits.max_position_m)')
         return np.concatenate([pos, quat])
+    if role == 'joint_states':
+        names, pos = [str(n) for n in msg.name], np.asarray(msg.position, np.float64).ravel()
+        if len(pos) != len(names):
+            raise MessageFormatError('position', f'{len(pos)} positions for {len(names)} names')
+        if not np.isfinite(pos).all():
+            raise MessageFormatError('position', 'non-finite joint position')
+        return names, pos
+    if role == 'robot_description':
+        return str(msg.data)
+    if role == 'tf_static':
+        return msg
     if role == 'gripper':
         value = joint_value(msg, cfg.gripper_joint, cfg.gripper_field)
         if abs(value) > lim.max_abs_gripper:
@@ -320,7 +367,11 @@ def _index_one(stream: Stream, role: str, raw: RawMessage, n: int, src: BagSourc
     except Exception as exc:  # noqa: BLE001 - a CDR payload that does not deserialize is malformed data
         stream.malformed[f'does not deserialize as {raw.msgtype}: {type(exc).__name__}'] += 1
         return
+    if role == 'color' and not stream.frame_id and getattr(msg, 'header', None) is not None:
+        stream.frame_id = str(msg.header.frame_id)
     stamp = raw.recv_ns if cfg.sync.stamp_source == 'receive' else _header_stamp(msg)
+    if role in ('robot_description', 'tf_static') and stamp == 0:
+        stamp = raw.recv_ns         # latched, unstamped messages: their time does not matter
     if stamp == 0:
         if not cfg.sync.receive_time_fallback:
             stream.malformed['header stamp is zero (receive_time_fallback is off)'] += 1
@@ -364,9 +415,11 @@ class PlannedFrame:
     gripper: float
     masks: dict[str, int]      # role -> ordinal, only where matched
     segment: int
+    joints: tuple | None = None   # (names, positions) of the nearest joint state, where the kinematics need it
 
 
-def _plan(streams: dict[str, Stream], cfg: Bag2DatasetConfig, report: BagReport) -> list[PlannedFrame]:
+def _plan(streams: dict[str, Stream], cfg: Bag2DatasetConfig, report: BagReport,
+          kin: BagKinematics | None = None) -> list[PlannedFrame]:
     s = cfg.sync
     color = streams['color']
     jumps = sync.clock_jumps(np.asarray(color.stamp, np.int64), int(s.clock_jump_s * sync.NS))
@@ -378,16 +431,17 @@ def _plan(streams: dict[str, Stream], cfg: Bag2DatasetConfig, report: BagReport)
     run_id = 0
     for seg in range(len(bounds) - 1):
         lo, hi = bounds[seg], bounds[seg + 1]
-        part = {role: _segment(st, lo, hi, report) for role, st in streams.items() if role != 'camera_info'}
+        part = {role: _segment(st, lo, hi, report) for role, st in streams.items()
+                if role not in ('camera_info', 'robot_description', 'tf_static')}
         # A pause in the recording starts a new episode before resampling, so it never counts as drops.
         for a, b in sync.split_on_gaps(part['color'].stamp, gap):
-            frames.extend(_plan_run(part, slice(a, b), run_id, cfg, report))
+            frames.extend(_plan_run(part, slice(a, b), run_id, cfg, report, kin))
             run_id += 1
     return frames
 
 
-def _plan_run(part: dict[str, Sorted], run: slice, run_id: int, cfg: Bag2DatasetConfig, report: BagReport
-              ) -> list[PlannedFrame]:
+def _plan_run(part: dict[str, Sorted], run: slice, run_id: int, cfg: Bag2DatasetConfig, report: BagReport,
+              kin: BagKinematics | None = None) -> list[PlannedFrame]:
     s = cfg.sync
     c = part['color']
     res = sync.resample(c.stamp[run], cfg.rate_hz)
@@ -397,11 +451,16 @@ def _plan_run(part: dict[str, Sorted], run: slice, run_id: int, cfg: Bag2Dataset
     report.drop('colour stream slower than rate_hz (frame already used)', res.repeats)
     frames: list[PlannedFrame] = []
     t = c.stamp[res.index]
-    match = {
-        'depth': sync.nearest(part['depth'].stamp, t, int(s.depth_tolerance_s * sync.NS)),
-        'ee_pose': sync.nearest(part['ee_pose'].stamp, t, int(s.state_tolerance_s * sync.NS)),
-        'gripper': sync.nearest(part['gripper'].stamp, t, int(s.state_tolerance_s * sync.NS)),
-    }
+    state_tol = int(s.state_tolerance_s * sync.NS)
+    fk = 'ee_pose' not in part       # the EE pose from the joint states (forward kinematics)
+    match = {'depth': sync.nearest(part['depth'].stamp, t, int(s.depth_tolerance_s * sync.NS)),
+             'gripper': sync.nearest(part['gripper'].stamp, t, state_tol)}
+    if not fk:
+        match['ee_pose'] = sync.nearest(part['ee_pose'].stamp, t, state_tol)
+    joints = (sync.nearest(part['joint_states'].stamp, t, state_tol) if kin is not None and 'joint_states' in part
+              else np.full(len(t), -1))
+    if fk:
+        match['joint_states'] = joints
     masks = {role: sync.nearest(part[role].stamp, t, int(s.mask_tolerance_s * sync.NS))
              for role in ('robot_mask', 'object_mask') if role in part}
     for k, ci in enumerate(res.index):
@@ -410,10 +469,13 @@ def _plan_run(part: dict[str, Sorted], run: slice, run_id: int, cfg: Bag2Dataset
             tol = s.depth_tolerance_s if missing[0] == 'depth' else s.state_tolerance_s
             report.drop(f'no {missing[0]} within {tol * 1e3:.0f} ms')
             continue
+        js = part['joint_states'].value[joints[k]] if joints[k] >= 0 else None
+        pose = kin.pose_at(js) if fk else part['ee_pose'].value[match['ee_pose'][k]]
         frames.append(PlannedFrame(
             stamp=int(t[k]), color=int(c.ordinal[ci]), depth=int(part['depth'].ordinal[match['depth'][k]]),
-            pose=part['ee_pose'].value[match['ee_pose'][k]], gripper=part['gripper'].value[match['gripper'][k]],
-            masks={r: int(part[r].ordinal[m[k]]) for r, m in masks.items() if m[k] >= 0}, segment=run_id))
+            pose=pose, gripper=part['gripper'].value[match['gripper'][k]],
+            masks={r: int(part[r].ordinal[m[k]]) for r, m in masks.items() if m[k] >= 0}, segment=run_id,
+            joints=js))
     return frames
 
 
@@ -427,7 +489,8 @@ def _decode_depth(msg: Any, cfg: Bag2DatasetConfig) -> tuple[tuple[np.ndarray, t
     n_bad = int(np.count_nonzero(bad))
     if n_bad:
         depth = np.where(bad, np.float32(np.nan), depth)
-    return (resize_depth(depth, cfg.size, cfg.depth_min_valid_fraction), (arr.shape[1], arr.shape[0])), n_bad
+    return (resize_depth(depth, cfg.size, cfg.depth_min_valid_fraction), (arr.shape[1], arr.shape[0]),
+            sample_depth(depth, cfg.size)), n_bad
 
 
 def _decode(src: BagSource, streams: dict[str, Stream], frames: list[PlannedFrame], cfg: Bag2DatasetConfig,
@@ -475,7 +538,7 @@ def _intrinsics_for(infos: Sorted, stamp: int, size: tuple[int, int]):
 
 
 def _assemble(frames: list[PlannedFrame], decoded: dict, streams: dict[str, Stream], cfg: Bag2DatasetConfig,
-              report: BagReport, source: Path) -> list[EpisodeData]:
+              report: BagReport, source: Path, kin: BagKinematics | None = None) -> list[EpisodeData]:
     infos = _segment(streams['camera_info'], np.iinfo(np.int64).min, np.iinfo(np.int64).max, BagReport(''))
     rows: list[dict[str, Any]] = []
     for f in frames:
@@ -486,7 +549,7 @@ def _assemble(frames: list[PlannedFrame], decoded: dict, streams: dict[str, Stre
         if isinstance(depth, str) or depth is None:
             report.drop('depth frame does not decode')
             continue
-        (rgb, csize), (dep, dsize) = color, depth
+        (rgb, csize), (dep, dsize, dep_centres) = color, depth
         if csize != dsize:
             report.drop(f'depth {dsize[0]}x{dsize[1]} is not aligned to colour {csize[0]}x{csize[1]}')
             continue
@@ -502,6 +565,11 @@ def _assemble(frames: list[PlannedFrame], decoded: dict, streams: dict[str, Stre
         for role in ('robot_mask', 'object_mask'):
             m = decoded[role].get(f.masks.get(role, -1)) if role in f.masks else None
             row[role] = m[0] if isinstance(m, tuple) and m[1] == csize else None
+        if kin is not None:
+            row['camera_pose'] = kin.camera_pose_row
+            if row['robot_mask'] is None and kin.renderer is not None and f.joints is not None:
+                row['robot_mask'] = kin.mask(f.joints, row['intr'], dep_centres)
+                report.kinematic_masks += 1
         rows.append(row)
     if frames and not rows and report.frames_dropped.get('depth all invalid'):
         raise BagError(f'{source}: depth is invalid (no data) in every frame: check the depth topic, its '
@@ -539,6 +607,8 @@ def _episode(rows: list[dict[str, Any]], cfg: Bag2DatasetConfig, report: BagRepo
         'timestamp': np.array([r['stamp'] for r in rows], np.int64),
         'intrinsics': np.stack([r['intr'].as_array() for r in rows]),
     }
+    if all('camera_pose' in r for r in rows):
+        arrays['camera_pose'] = np.stack([r['camera_pose'] for r in rows]).astype(np.float32)
     for role in ('robot_mask', 'object_mask'):
         valid = np.array([r[role] is not None for r in rows], bool)
         arrays[role] = np.stack([r[role] if r[role] is not None else np.zeros((h, w), np.uint8) for r in rows])
@@ -577,15 +647,20 @@ def convert_bag(path: str | Path, cfg: Bag2DatasetConfig, report: BagReport | No
                 report.malformed[st.topic] = dict(st.malformed)
             if st.fallback:
                 report.receive_time_fallback[st.topic] = st.fallback
+        kin = _kinematics(path, streams, roles, cfg, report)
         for role in REQUIRED_ROLES:
+            if role == 'ee_pose' and role not in roles:
+                continue
             if not streams[role].stamp:
                 raise BagError(f'{path}: no usable {role} message on {roles[role]!r} '
                                f'({streams[role].read} read, {sum(streams[role].malformed.values())} malformed)')
-        frames = _plan(streams, cfg, report)
+        frames = _plan(streams, cfg, report, kin)
         decoded = _decode(src, streams, frames, cfg, report)
         report.damage = src.status.damage
         report.lost_messages = dict(src.status.lost)
-        episodes = _assemble(frames, decoded, streams, cfg, report, path)
+        episodes = _assemble(frames, decoded, streams, cfg, report, path, kin)
+        if kin is not None and kin.renderer is not None:
+            report.sources['robot_mask'] += f'; {report.kinematic_masks} frame(s) rendered'
     if not episodes:
         dropped = '; '.join(f'{n} x {reason}' for reason, n in sorted(report.frames_dropped.items(),
                                                                     key=lambda kv: -kv[1])) or 'none'
@@ -594,6 +669,44 @@ def convert_bag(path: str | Path, cfg: Bag2DatasetConfig, report: BagReport | No
     for ep in episodes:
         ep.info['report'] = asdict(report)
     return BagResult(report, episodes)
+
+
+def _kinematics(path: Path, streams: dict[str, Stream], roles: dict[str, str], cfg: Bag2DatasetConfig,
+                report: BagReport) -> BagKinematics | None:
+    """The bag's kinematics where the masks or the EE pose need them; None (with the reason in the report)
+    where they cannot be built and only the masks wanted them. Records where each stream comes from."""
+    rc = cfg.robot
+    fk = 'ee_pose' not in roles
+    report.sources['ee_pose'] = f'forward kinematics of link {rc.ee_link!r}' if fk else f'topic {roles["ee_pose"]}'
+    if 'robot_mask' in roles:
+        report.sources['robot_mask'] = f'topic {roles["robot_mask"]}'
+    if not _wants_kinematics(cfg, roles):
+        return None
+    masks = rc.masks != 'never' and 'robot_mask' not in roles
+    try:
+        js = streams.get('joint_states')
+        if js is None or not js.value:
+            raise RobotModelError(f'no joint states on {rc.joint_states or roles.get("gripper")!r}')
+        desc = streams.get('robot_description')
+        tf = streams.get('tf_static')
+        kin = load_kinematics(rc, path, desc.value[0] if desc is not None and desc.value else None,
+                              tf.value if tf is not None else [], streams['color'].frame_id)
+        kin.check_joints(js.value[0][0])
+        if not masks:
+            kin.renderer = None
+    except RobotModelError as exc:
+        if fk:
+            raise BagError(f'{path}: no EE pose: {roles.get("ee_pose") or cfg.topics.ee_pose!r} is not recorded and '
+                           f'forward kinematics is unavailable: {exc}') from exc
+        report.sources['robot_mask'] = f'absent (kinematic masks unavailable: {exc})'
+        report.notes.append(f'robot masks marked absent: {exc}')
+        return None
+    if masks:
+        how = ', '.join(f'{k} from {v}' for k, v in kin.sources.items())
+        report.sources['robot_mask'] = f'kinematic ({how})'
+    elif 'robot_mask' not in roles:
+        report.sources['robot_mask'] = 'absent (robot.masks: never)'
+    return kin
 
 
 def _convert_safe(path: str, cfg: Bag2DatasetConfig) -> BagResult:

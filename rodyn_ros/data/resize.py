@@ -47,3 +47,14 @@ def resize_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if crop.shape[1] == size[0] and crop.shape[0] == size[1]:
         return np.ascontiguousarray(crop)
     return cv2.resize(crop, size, interpolation=cv2.INTER_NEAREST)
+
+
+def sample_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(H, W) metres -> (size[1], size[0]): the source pixel under each output pixel's centre, unaveraged.
+    The kinematic mask's occlusion test reads this: an averaged edge pixel mixes the arm with what is
+    behind or in front of it, a point sample says which surface the pixel's centre ray meets."""
+    crop = _crop(depth, size)
+    ch, cw = crop.shape[:2]
+    cols = np.minimum(((np.arange(size[0]) + 0.5) * cw / size[0]).astype(np.int64), cw - 1)
+    rows = np.minimum(((np.arange(size[1]) + 0.5) * ch / size[1]).astype(np.int64), ch - 1)
+    return np.ascontiguousarray(crop[np.ix_(rows, cols)], dtype=np.float32)

@@ -3,7 +3,7 @@
 - `topic`: masks from an external segmentation node, synchronized with the colour frames like any input;
 - `learned`: the small MaskNet trained by `rodyn train-mask` (shipped with the default checkpoint);
 - `kinematic`: the arm's own model posed by its joint states and seen from the camera's extrinsics and
-  intrinsics (`kinematic_mask.KinematicMask`; needs mujoco): exact, no learning, any arm with a URDF / MJCF;
+  intrinsics (`robot.mask.KinematicMask`; needs mujoco): exact, no learning, any arm with a URDF / MJCF;
 - `none`: the documented fallback when neither is available: masks are marked absent (mask_valid = false),
   exactly as for bags without a mask topic; the tokenizer then sees no mask and P_mask an empty one.
 """
@@ -77,7 +77,7 @@ class KinematicMaskSource(MaskSource):
 
     def __init__(self, renderer: Any, tolerance_s: float = 0.05, occlusion_m: float = 0.03):
         super().__init__()
-        self.renderer = renderer            # a kinematic_mask.KinematicMask
+        self.renderer = renderer            # a robot.mask.KinematicMask
         self.tol_ns = int(tolerance_s * 1e9)
         self.occlusion_m = occlusion_m
         self.lock = threading.Lock()
@@ -113,7 +113,7 @@ class KinematicMaskSource(MaskSource):
 def kinematic_source(params: Any) -> KinematicMaskSource:
     """The kinematic source from PredictorParams (robot_model, robot_root_body, robot_mesh_dir, joint_name_map,
     camera_pose, state_tolerance_s, mask_occlusion_m); KinematicMaskError says what is wrong."""
-    from .kinematic_mask import KinematicMask, KinematicMaskError, parse_joint_map, parse_pose
+    from ..robot.mask import KinematicMask, KinematicMaskError, parse_joint_map, parse_pose
 
     if not params.robot_model:
         raise KinematicMaskError("mask_source 'kinematic' needs robot_model (a URDF or MJCF file)")

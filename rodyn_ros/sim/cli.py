@@ -40,15 +40,21 @@ def episode_specs(cfg: SimConfig) -> list[EpisodeSpec]:
 def _record(spec: EpisodeSpec, cfg: SimConfig, bag_dir: str | None) -> EpisodeData:
     """Worker: record one episode; write its bag atomically (a temporary folder renamed when complete),
     unless the episode is unsolved and unsolved episodes are dropped."""
-    rec = record_episode(spec, cfg, with_bag=bag_dir is not None)
-    if bag_dir is not None and (cfg.keep_unsolved or rec.episode.info['solved']):
-        from .sim_bag import write_sim_bag
-
-        final = Path(bag_dir) / bag_name(spec, cfg.seed)
-        staging = final.with_name(f'.{final.name}.partial')   # same name inside, so the .mcap is named right
+    final = Path(bag_dir) / bag_name(spec, cfg.seed) if bag_dir is not None else None
+    staging = final.with_name(f'.{final.name}.partial') if final is not None else None  # same name inside
+    if staging is not None:
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir()
+    # the arm's description package travels inside the bag folder (bag2dataset looks there for package://)
+    rec = record_episode(spec, cfg, with_bag=bag_dir is not None,
+                         description_dir=staging / 'description' if staging is not None else None)
+    if staging is not None and not (cfg.keep_unsolved or rec.episode.info['solved']):
+        shutil.rmtree(staging, ignore_errors=True)
+    elif staging is not None:
+        from .sim_bag import write_sim_bag
+
         write_sim_bag(staging / final.name, rec.bag_samples, cfg.bag)
+        (staging / 'description').rename(staging / final.name / 'description')
         shutil.rmtree(final, ignore_errors=True)
         (staging / final.name).rename(final)
         staging.rmdir()

@@ -15,10 +15,15 @@ import numpy as np
 
 from ..data.actions import continuous_quaternions, make_actions
 from ..data.clip_store import EpisodeData
+from ..robot.urdf_export import export_urdf, link_transforms, robot_links
 from .camera import CameraConfig, rotation_to_quat_xyzw
 from .scene import SIM_DT_S, TASK_FAMILIES, SceneRenderer, make_env, make_policy, sync_kinematics
 
 START_NS = 1_700_000_000 * 1_000_000_000
+ROBOT_ROOT = 'base'                        # the Sawyer's root body: its subtree is the robot (scene._body_sets)
+DESCRIPTION_PACKAGE = 'sawyer_description'
+# the arm's joints as its joint states name them: 7 revolute, then the two slide fingers
+ARM_JOINTS = tuple(f'right_j{i}' for i in range(7)) + ('r_close', 'l_close')
 
 
 @dataclass
@@ -92,7 +97,8 @@ class Recording:
     bag_samples: dict | None   # high-rate samples for the bag writer
 
 
-def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False) -> Recording:
+def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False,
+                   description_dir: str | Path | None = None) -> Recording:
     seed = spec.seed(cfg.seed)
     env = make_env(spec.task, seed)
     policy = make_policy(spec.task)
@@ -104,11 +110,12 @@ def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False) ->
     bag_renderer = (SceneRenderer(env, cfg.bag.width, cfg.bag.height, cfg.camera, cfg.max_depth_m)
                     if with_bag else None)
     bag_stride = round(1 / (cfg.bag.camera_rate_hz * SIM_DT_S))
-    joint_names = [f'right_j{i}' for i in range(7)]
+    joint_names = list(ARM_JOINTS)
+    links = robot_links(env.model, ROBOT_ROOT) if with_bag else None
     frames, steps, poses, grippers, success = [], [], [], [], []
     mw_action, reward = [], []
-    bag = {'frames': [], 'frame_steps': [], 'state_steps': [], 'ee': [], 'gripper': [], 'joints': []} \
-        if with_bag else None
+    bag = {'frames': [], 'frame_steps': [], 'state_steps': [], 'ee': [], 'gripper': [], 'joints': [],
+           'link_tf': []} if with_bag else None
 
     def ee_state():
         hand = env.data.body('hand')
@@ -129,6 +136,7 @@ def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False) ->
         bag['ee'].append(pose)
         bag['gripper'].append(grip)
         bag['joints'].append([float(env.data.joint(n).qpos[0]) for n in joint_names])
+        bag['link_tf'].append(link_transforms(env.data, links))
         if k % bag_stride == 0:
             bag['frames'].append(bag_renderer.render())
             bag['frame_steps'].append(k)
@@ -159,6 +167,10 @@ def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False) ->
                     break
         cam_pos, cam_rot = renderer.camera_pose()
         bag_intr = bag_renderer.intrinsics if with_bag else None
+        if with_bag:   # the arm's URDF (and, given a folder, its description package), as a real robot has it
+            exported = export_urdf(env.model, ROBOT_ROOT, description_dir, DESCRIPTION_PACKAGE)
+            root = env.data.body(ROBOT_ROOT)
+            root_pose = np.r_[root.xpos, root.xquat[1:], root.xquat[:1]].astype(np.float64)
     finally:
         renderer.close()
         if bag_renderer is not None:
@@ -213,7 +225,8 @@ def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False) ->
     }
     if with_bag:
         bag.update(start_ns=start_ns, step_ns=step_ns, intrinsics=bag_intr, plan=pose, plan_gripper=gripper,
-                   plan_steps=np.asarray(steps))
+                   plan_steps=np.asarray(steps), joint_names=joint_names, links=links, camera=(cam_pos, cam_rot),
+                   urdf=exported.urdf, fixed_tf=exported.fixed, root_pose=root_pose)
     return Recording(EpisodeData(arrays, info), bag)
 
 

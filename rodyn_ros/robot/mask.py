@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import re
-import xml.etree.ElementTree as ET
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -19,13 +18,15 @@ import numpy as np
 
 from msg_adapters import Intrinsics
 
+from .description import RobotModel, RobotModelError, parse_joint_map  # noqa: F401 - parse_joint_map re-exported
+from .tf_tree import quat_to_matrix
+
 log = logging.getLogger(__name__)
 
 VISIBLE_GROUPS = (0, 1, 2)     # MuJoCo's default visible geom groups (group 3+: collision-only by convention)
 
 
-class KinematicMaskError(ValueError):
-    """The robot model, the joint map or the camera pose cannot be used."""
+KinematicMaskError = RobotModelError    # the name the node's mask source reports under
 
 
 def parse_pose(text: str | Iterable[float]) -> tuple[np.ndarray, np.ndarray]:
@@ -38,60 +39,25 @@ def parse_pose(text: str | Iterable[float]) -> tuple[np.ndarray, np.ndarray]:
     n = float(np.linalg.norm(q))
     if not np.isfinite(vals).all() or abs(n - 1.0) > 0.01:
         raise KinematicMaskError(f'camera pose: the quaternion (qx qy qz qw) must be unit, got norm {n:.4f}')
-    x, y, z, w = q / n
-    rot = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                    [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                    [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    rot = quat_to_matrix(q)
     return np.asarray(vals[:3], np.float64), rot
-
-
-def parse_joint_map(text: str) -> dict[str, str]:
-    """'msg_name:model_joint, ...' -> {JointState name: model joint}; '' = the names are the model's."""
-    out = {}
-    for item in filter(None, (s.strip() for s in re.split(r'[,\s]+', text.strip()))):
-        src, sep, dst = item.partition(':')
-        if not sep or not src or not dst:
-            raise KinematicMaskError(f'joint map: expected "state_name:model_joint" items, got {item!r}')
-        out[src] = dst
-    return out
-
-
-def _load(path: Path, mesh_dir: str | Path | None):
-    import mujoco
-
-    if not path.is_file():
-        raise KinematicMaskError(f'robot model {path} does not exist')
-    try:
-        if path.suffix.lower() != '.urdf':
-            return mujoco.MjModel.from_xml_path(str(path))
-        # URDF: MuJoCo keeps only mesh file names (package:// and folders stripped) and looks them up in meshdir
-        root = ET.parse(path).getroot()
-        meshes = Path(mesh_dir) if mesh_dir else next(
-            (d for d in (path.parent / 'meshes', path.parent.parent / 'meshes') if d.is_dir()), path.parent)
-        for old in root.findall('mujoco'):
-            root.remove(old)
-        ext = ET.SubElement(root, 'mujoco')
-        ET.SubElement(ext, 'compiler', meshdir=str(meshes.resolve()), strippath='true', discardvisual='false',
-                      balanceinertia='true', fusestatic='false')
-        return mujoco.MjModel.from_xml_string(ET.tostring(root, encoding='unicode'))
-    except (ValueError, ET.ParseError) as exc:   # mujoco reports compile errors (missing meshes ...) as ValueError
-        raise KinematicMaskError(f'cannot load robot model {path}: {exc}') from exc
 
 
 class KinematicMask:
     """One robot model loaded once; `set_joints` from joint states, `render` a mask for given intrinsics."""
 
-    def __init__(self, model_path: str | Path, camera_pose: tuple[np.ndarray, np.ndarray],
+    def __init__(self, model: RobotModel | str | Path, camera_pose: tuple[np.ndarray, np.ndarray],
                  joint_map: Mapping[str, str] | None = None, root_body: str = '', mesh_dir: str | Path | None = None,
-                 max_range_m: float = 20.0):
-        import mujoco
-
-        self.mj = mujoco
-        self.model = m = _load(Path(model_path), mesh_dir)
-        self.data = mujoco.MjData(m)
-        bodies = [m.body(i).name for i in range(m.nbody)]
+                 max_range_m: float = 20.0, package_path: Iterable[str | Path] = ()):
+        if not isinstance(model, RobotModel):
+            model = RobotModel.from_file(model, mesh_dir, package_path, joint_map)
+        self.robot = model
+        self.mj = model.mj
+        m = self.model = model.model
+        self.data = model.data
+        bodies = model.body_names()
         if root_body and root_body not in bodies:
-            raise KinematicMaskError(f'root_body {root_body!r} is not a body of {model_path} (bodies: '
+            raise KinematicMaskError(f'root_body {root_body!r} is not a body of {model.what} (bodies: '
                                      f'{", ".join(b for b in bodies if b)})')
         root = bodies.index(root_body) if root_body else 0
 
@@ -104,36 +70,18 @@ class KinematicMask:
         visible = np.isin(m.geom_group, VISIBLE_GROUPS) & (m.geom_rgba[:, 3] > 0)
         self.robot_geom = robot_body[m.geom_bodyid] & visible
         if not self.robot_geom.any():
-            raise KinematicMaskError(f'{model_path}: no visible geom under body {root_body or "world"!r}')
+            raise KinematicMaskError(f'{model.what}: no visible geom under body {root_body or "world"!r}')
         # cast rays at the robot's geoms only: they go to group 0, everything else to group 5 (masked out)
         m.geom_group[:] = np.where(self.robot_geom, 0, 5)
         self.geomgroup = np.array([1, 0, 0, 0, 0, 0], np.uint8)
-        joints = {m.joint(i).name: i for i in range(m.njnt)
-                  if m.jnt_type[i] in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)}
-        jmap = dict(joint_map or {})
-        missing = sorted(set(jmap.values()) - set(joints))
-        if missing:
-            raise KinematicMaskError(f'joint map names model joints that do not exist: {missing} '
-                                     f'(model joints: {", ".join(joints)})')
-        self.qpos_of = {src: int(m.jnt_qposadr[joints[dst]]) for src, dst in jmap.items()}
-        for name, j in joints.items():       # unmapped model joints match state names equal to theirs
-            self.qpos_of.setdefault(name, int(m.jnt_qposadr[j]))
-        self.joint_names = list(joints)
+        self.joint_names = model.joint_names
         self.cam_pos, self.cam_rot = (np.asarray(camera_pose[0], np.float64), np.asarray(camera_pose[1], np.float64))
         self.max_range_m = max_range_m
         self._rays: tuple[tuple, np.ndarray] | None = None
-        mujoco.mj_kinematics(m, self.data)
 
     def set_joints(self, names: Iterable[str], positions: Iterable[float]) -> int:
-        """Set the joints named in a JointState (unknown names are ignored); returns how many were set."""
-        n = 0
-        for name, value in zip(names, positions):
-            adr = self.qpos_of.get(name)
-            if adr is not None and np.isfinite(value):
-                self.data.qpos[adr] = float(value)
-                n += 1
-        self.mj.mj_kinematics(self.model, self.data)
-        return n
+        """Pose the arm from a JointState (see RobotModel.set_joints); returns how many joints were set."""
+        return self.robot.set_joints(names, positions)
 
     def _directions(self, intr: Intrinsics) -> np.ndarray:
         key = (intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy)
