@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from msg_adapters import Intrinsics
-from rodyn_ros.serving.history import Observation
 from rodyn_ros.robot.mask import KinematicMask, KinematicMaskError, parse_joint_map, parse_pose
+from rodyn_ros.serving.history import Observation
 from rodyn_ros.serving.masks import KinematicMaskSource
 
 os.environ.setdefault('MUJOCO_GL', 'egl')   # before mujoco is imported: the simulator renders offscreen

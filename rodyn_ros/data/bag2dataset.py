@@ -453,10 +453,10 @@ def _plan_run(part: dict[str, Sorted], run: slice, run_id: int, cfg: Bag2Dataset
     t = c.stamp[res.index]
     state_tol = int(s.state_tolerance_s * sync.NS)
     fk = 'ee_pose' not in part       # the EE pose from the joint states (forward kinematics)
-    match = {'depth': sync.nearest(part['depth'].stamp, t, int(s.depth_tolerance_s * sync.NS)),
-             'gripper': sync.nearest(part['gripper'].stamp, t, state_tol)}
+    match = {'depth': sync.nearest(part['depth'].stamp, t, int(s.depth_tolerance_s * sync.NS))}
     if not fk:
         match['ee_pose'] = sync.nearest(part['ee_pose'].stamp, t, state_tol)
+    match['gripper'] = sync.nearest(part['gripper'].stamp, t, state_tol)
     joints = (sync.nearest(part['joint_states'].stamp, t, state_tol) if kin is not None and 'joint_states' in part
               else np.full(len(t), -1))
     if fk:
@@ -680,6 +680,8 @@ def _kinematics(path: Path, streams: dict[str, Stream], roles: dict[str, str], c
     report.sources['ee_pose'] = f'forward kinematics of link {rc.ee_link!r}' if fk else f'topic {roles["ee_pose"]}'
     if 'robot_mask' in roles:
         report.sources['robot_mask'] = f'topic {roles["robot_mask"]}'
+    elif rc.masks == 'never':
+        report.sources['robot_mask'] = 'absent (robot.masks: never)'
     if not _wants_kinematics(cfg, roles):
         return None
     masks = rc.masks != 'never' and 'robot_mask' not in roles
@@ -704,8 +706,6 @@ def _kinematics(path: Path, streams: dict[str, Stream], roles: dict[str, str], c
     if masks:
         how = ', '.join(f'{k} from {v}' for k, v in kin.sources.items())
         report.sources['robot_mask'] = f'kinematic ({how})'
-    elif 'robot_mask' not in roles:
-        report.sources['robot_mask'] = 'absent (robot.masks: never)'
     return kin
 
 

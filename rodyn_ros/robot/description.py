@@ -84,15 +84,21 @@ def _prepare_urdf(root: ET.Element, base_dir: Path | None, search: Sequence[Path
         raise RobotModelError('the URDF has no <link>')
     for link in links:
         name = link.get('name') or '?'
-        usable = []
+        usable, unreadable = [], []
         for vis in link.findall('visual'):
             mesh = vis.find('geometry/mesh')
             if mesh is not None and Path(urlparse(mesh.get('filename', '')).path).suffix.lower() not in MESH_FORMATS:
-                log.warning('link %s: visual mesh %s is not a format MuJoCo reads (%s): its collision geometry '
-                            'stands in for it', name, mesh.get('filename'), '/'.join(MESH_FORMATS))
+                unreadable.append(mesh.get('filename', ''))
                 link.remove(vis)
                 continue
             usable.append(vis)
+        if unreadable and not usable:
+            if not link.findall('collision'):
+                raise RobotModelError(f'link {name}: mesh {unreadable[0]!r} is not a format MuJoCo reads '
+                                      f'({", ".join(MESH_FORMATS)}) and the link has no collision geometry to stand '
+                                      'in for it; convert it (e.g. to STL)')
+            log.warning('link %s: visual mesh %s is not a format MuJoCo reads (%s): its collision geometry '
+                        'stands in for it', name, unreadable[0], '/'.join(MESH_FORMATS))
         if usable:
             for col in link.findall('collision'):
                 link.remove(col)
