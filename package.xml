@@ -15,6 +15,8 @@
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>trajectory_msgs</exec_depend>
+  <exec_depend>tf2_msgs</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <!-- rosdep keys (rosdistro rosdep/python.yaml). In the documented venv (requirements/ros.txt) its pinned
        wheels shadow these Ubuntu packages; zarr, numcodecs, rosbags, mcap, safetensors and torch 2.13 have no

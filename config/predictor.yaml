@@ -19,20 +19,36 @@
     joint_state_topic: /joint_states_host  # sensor_msgs/JointState with the gripper
     gripper_joint: gripper            # name of the gripper joint in that JointState
     plan_topic: /rodyn/action_plan    # the actions about to be taken (plan_type)
-    plan_type: float32_multiarray     # float32_multiarray ([H, 8] in the dataset action space) | pose_array
+    plan_type: float32_multiarray     # float32_multiarray ([H, 8] in the dataset action space) | pose_array |
+                                      # joint_trajectory (trajectory_msgs/JointTrajectory, MoveIt / ros2_control:
+                                      # positions at time_from_start (j + 1) / rate for future frame j, to EE
+                                      # poses by forward kinematics of ee_link; the gripper from gripper_joint
+                                      # where the trajectory has it, else held)
     mask_topic: /rodyn/robot_mask     # used when mask_source is topic (mono8)
     output_prefix: /rodyn             # publishes <prefix>/future_image, future_depth, future_mask, camera_info,
                                       # rollout_info; diagnostics go to /diagnostics
     checkpoint: ''                    # world-model checkpoint prefix; '' = the bundled default
     mask_checkpoint: ''               # MaskNet checkpoint prefix; '' = the bundled default
     mask_source: learned              # learned | topic | kinematic | none (masks marked absent)
-    # mask_source kinematic (docs/node.md): the arm's model posed by joint_state_topic, seen from camera_pose
-    robot_model: ''                   # URDF or MJCF file of the arm (MuJoCo compiles both; meshes STL / OBJ)
+    # the arm's own model (docs/node.md): mask_source kinematic, ee_pose_source kinematic, plan_type
+    # joint_trajectory. Posed by joint_state_topic, seen from camera_pose or the /tf_static chain
+    robot_model: ''                   # URDF or MJCF file of the arm (MuJoCo compiles both; meshes STL / OBJ);
+                                      # '' = the URDF robot_state_publisher latches on robot_description_topic
+    robot_description_topic: /robot_description  # std_msgs/String, subscribed transient local
+    robot_package_path: ''            # ':'-separated folders holding ROS packages, searched first for package://
+                                      # meshes; then $AMENT_PREFIX_PATH (share/) and $ROS_PACKAGE_PATH
     robot_mesh_dir: ''                # URDF meshes ('' = meshes/ beside or above the URDF, else the URDF's folder)
     robot_root_body: ''               # body whose subtree is the robot ('' = all bodies of the model)
     joint_name_map: ''                # 'state_name:model_joint, ...' ('' = the JointState uses the model's names)
     camera_pose: ''                   # 'x y z qx qy qz qw': camera optical frame (x right, y down, z forward) in
-                                      # the model's root frame: the numbers of a static transform root -> optical
+                                      # the model's root frame: the numbers of a static transform root -> optical;
+                                      # '' = looked up on tf_static_topic (needs tf2_msgs, as a ROS install has)
+    tf_static_topic: /tf_static       # tf2_msgs/TFMessage, subscribed transient local
+    camera_frame: ''                  # optical frame for that lookup ('' = the colour images' header.frame_id)
+    ee_pose_source: topic             # topic (ee_pose_topic) | kinematic (forward kinematics of ee_link from the
+                                      # joint states: no EE pose topic needed)
+    ee_link: ''                       # the end-effector link of the model (ee_pose_source kinematic,
+                                      # plan_type joint_trajectory)
     mask_occlusion_m: 0.03            # drop robot pixels the observed depth puts this much nearer (0 = off)
     device: cpu                       # cpu | cuda
     torch_threads: 1                  # intra-op threads of the model (0 = torch default); 1 leaves a core to the

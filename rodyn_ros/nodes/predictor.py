@@ -32,11 +32,17 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, JointState
 from std_msgs.msg import Float32MultiArray, Header, String
+from trajectory_msgs.msg import JointTrajectory
+
+try:     # a ROS install has it; the PyPI wheels do not: camera_pose must then be given
+    from tf2_msgs.msg import TFMessage
+except ImportError:
+    TFMessage = None
 
 from msg_adapters import (
     MessageFormatError,
@@ -71,6 +77,7 @@ from ..serving.masks import make_mask_source
 from ..serving.params import ParamError, PredictorParams, output_topics, specs
 from ..serving.plan import plan_from_array, plan_from_pose_array
 from ..serving.predictor_core import PredictorCore, RemoteMasks
+from ..serving.robot_kinematics import RobotKinematics, needs_kinematics
 from ..serving.stats import EventWindow, Latency, RateMeter
 from ..serving.synchronizer import ApproximateSync, predictor_streams
 from .params import declare_typed
@@ -149,6 +156,8 @@ class PredictorWiring:
         self.inputs: list[Any] = []     # subscriptions and timers of activate / the plain node
         self.outputs: list[Any] = []
         self.camera_subs: dict[str, CameraSubscription] = {}
+        self.kin: RobotKinematics | None = None       # the arm's own model, where a parameter asks for it
+        self.kin_pending: dict[str, Any] = {'description': None, 'tf': []}   # what arrived before it existed
 
     def _say(self, what: str) -> None:
         """A start-up step: logged with the seconds since the node started, and shown by /diagnostics."""
@@ -193,10 +202,11 @@ class PredictorWiring:
             model, facts = self._load_here(ckpt)
         compat.check(p, facts)
         passes = compat.decode_passes(p, facts)
+        self._make_kinematics()
         if self.runner is not None and p.mask_source == 'learned':
             masks = RemoteMasks(self.runner.mask_latency)      # the MaskNet runs beside the model
         else:
-            masks = make_mask_source(p.mask_source, mask_ckpt, p.device, params=p)
+            masks = make_mask_source(p.mask_source, mask_ckpt, p.device, params=p, kinematics=self.kin)
         core = PredictorCore(model, masks, p.horizon, p.samples, p.temperature, p.top_k or None, p.seed,
                              frame_dt_s=compat.frame_dt_s(facts), passes=passes, runner=self.runner,
                              context_frames=facts.context_frames)
@@ -221,6 +231,48 @@ class PredictorWiring:
         self.model_info = (f'{ckpt} ({res}x{res}, {core.context_frames} context frames at {1 / dt:g} Hz, '
                            f'{decode})')
         self.core = core     # last: the callbacks and the worker see a complete node
+
+    def _make_kinematics(self) -> None:
+        """The arm's model where mask_source / ee_pose_source kinematic or joint-space plans need it (a bad
+        robot_model file, a missing ee_link, no way to get the camera pose: a start-up error)."""
+        p = self.p
+        if not needs_kinematics(p):
+            return
+        if (p.ee_pose_source == 'kinematic' or p.plan_type == 'joint_trajectory') and not p.ee_link:
+            who = 'ee_pose_source kinematic' if p.ee_pose_source == 'kinematic' else 'plan_type joint_trajectory'
+            raise StartupError(f'{who} needs ee_link (the end-effector link of the robot model)')
+        if p.mask_source == 'kinematic' and not p.camera_pose and TFMessage is None:
+            raise StartupError('mask_source kinematic needs the camera pose: camera_pose is empty and tf2_msgs is '
+                               f'not installed here, so {p.tf_static_topic} cannot be read; set camera_pose '
+                               "('x y z qx qy qz qw' of the optical frame in the model's root frame)")
+        source = p.robot_model or p.robot_description_topic
+        self._say(f'loading the robot model from {source}')
+        kin = RobotKinematics(p, needs_camera=p.mask_source == 'kinematic')
+        with self.lock:
+            pending, self.kin_pending = self.kin_pending, {'description': None, 'tf': []}
+            self.kin = kin
+        for msg in pending['tf']:
+            kin.add_static_transforms(msg)
+        if pending['description'] is not None:
+            self.on_robot_description(pending['description'])
+
+    def on_robot_description(self, msg) -> None:
+        with self.lock:
+            if self.kin is None:
+                self.kin_pending['description'] = msg
+                return
+        err = self.kin.set_description(str(msg.data))
+        if err:
+            self._warn('robot_description: unusable', f'robot description refused: {err}')
+        else:
+            self.get_logger().info(f'robot model: {self.kin.status()}')
+
+    def on_static_transforms(self, msg) -> None:
+        with self.lock:
+            if self.kin is None:
+                self.kin_pending['tf'].append(msg)
+                return
+        self.kin.add_static_transforms(msg)
 
     def _load_here(self, ckpt: str):
         """inference_process false: the model in this process (imports torch)."""
@@ -284,10 +336,23 @@ class PredictorWiring:
         if p.camera_qos == 'auto':
             subs.append(self.create_timer(CAMERA_QOS_CHECK_S, self._match_camera_qos))
             self._match_camera_qos()
-        subs.append(self.create_subscription(PoseStamped, p.ee_pose_topic, self.on_pose, sensor))
+        if p.ee_pose_source == 'topic':
+            subs.append(self.create_subscription(PoseStamped, p.ee_pose_topic, self.on_pose, sensor))
         subs.append(self.create_subscription(JointState, p.joint_state_topic, self.on_joints, sensor))
-        plan_cls = Float32MultiArray if p.plan_type == 'float32_multiarray' else PoseArray
+        plan_cls = {'float32_multiarray': Float32MultiArray, 'pose_array': PoseArray,
+                    'joint_trajectory': JointTrajectory}[p.plan_type]
         subs.append(self.create_subscription(plan_cls, p.plan_topic, self.on_plan, 10))
+        if needs_kinematics(p):    # latched topics: transient local, as their publishers offer them
+            latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            if not p.robot_model:
+                subs.append(self.create_subscription(String, p.robot_description_topic, self.on_robot_description,
+                                                     latched))
+            if p.mask_source == 'kinematic' and not p.camera_pose and TFMessage is not None:
+                tf_qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                                    durability=DurabilityPolicy.TRANSIENT_LOCAL)
+                subs.append(self.create_subscription(TFMessage, p.tf_static_topic, self.on_static_transforms,
+                                                     tf_qos))
         if p.mask_source == 'topic':
             subs.append(self.create_subscription(Image, p.mask_topic, self.on_mask, sensor))
         if p.trigger in ('timer', 'both'):
@@ -478,13 +543,34 @@ class PredictorWiring:
         masks = getattr(self.core, 'masks', None)
         if hasattr(masks, 'add_joint_state'):   # mask_source kinematic poses the arm with them
             masks.add_joint_state(stamp, list(msg.name), list(msg.position))
+        if self.p.ee_pose_source == 'kinematic':
+            self._pose_from_joints(msg, stamp)
         self._add('gripper', stamp, g)
+
+    def _pose_from_joints(self, msg, stamp: int) -> None:
+        """ee_pose_source kinematic: the EE pose of this joint state by forward kinematics of ee_link."""
+        self.rates['ee_pose'].tick()
+        if self.kin is None:
+            return self._log_throttled('ee_pose: loading', 'EE pose by forward kinematics waits for the robot model')
+        try:
+            pose = self.kin.ee_pose(list(msg.name), list(msg.position))
+            if not np.all(np.abs(pose[:3]) <= self.limits.max_position_m):
+                raise MessageFormatError('position', f'forward kinematics puts {self.p.ee_link} beyond the '
+                                         f'workspace bound of {self.limits.max_position_m:g} m')
+        except MessageFormatError as exc:
+            return self._warn(f'ee_pose: {_reason(exc)}', f'EE pose by forward kinematics skipped: {exc}')
+        self._add('ee_pose', stamp, pose.astype(np.float32))
 
     def on_plan(self, msg) -> None:
         self.rates['plan'].tick()
         try:
             if self.p.plan_type == 'float32_multiarray':
                 plan = plan_from_array(msg)
+            elif self.p.plan_type == 'joint_trajectory':
+                if self.kin is None or self.core is None:
+                    raise MessageFormatError('robot_description', 'the robot model is not loaded yet')
+                plan = self.kin.plan_from_trajectory(msg, self.core.dt_s, self.p.horizon, self.last_gripper,
+                                                     self.p.gripper_joint)
             else:
                 plan = plan_from_pose_array(msg, self.last_gripper, self.limits.quat_norm_tol)
             plan = check_plan(plan, self.limits)
@@ -621,7 +707,8 @@ class PredictorWiring:
                 'order': ('step-major: step 1 of samples 0..N-1, then step 2 ...' if streamed else
                           'sample-major: sample 0 steps 1..H, then sample 1 ...'),
                 'streamed': streamed, 'context_age_s': round(context_age_s, 6), 'latency_s': pred.latency_s,
-                'frame_dt_s': self.core.dt_s, 'seed': pred.seed}
+                'frame_dt_s': self.core.dt_s, 'seed': pred.seed,
+                'context_masks_valid': pred.context_masks_valid}
         if pred.reward is not None:
             info['reward'] = pred.reward.round(4).tolist()
         self.pub_rollout.publish(String(data=json.dumps(info)))
@@ -705,6 +792,8 @@ class PredictorWiring:
         values['requests coalesced (per s)'] = f'{self.coalesced.rate():.1f}'
         values['camera QoS'] = ', '.join(f'{name} {sub.reliability}' for name, sub in self.camera_subs.items()) + (
             ' (auto)' if p.camera_qos == 'auto' else '')
+        if self.kin is not None:
+            values['robot model'] = self.kin.status()
         runner = self.core.runner
         if isinstance(runner, ProcessRunner):   # a child that died is replaced by the next request: count it
             values['inference process'] = f'pid {runner.info.get("pid")}, {runner.restarts} restart(s)'

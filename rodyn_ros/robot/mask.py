@@ -79,9 +79,21 @@ class KinematicMask:
         self.max_range_m = max_range_m
         self._rays: tuple[tuple, np.ndarray] | None = None
 
+    def set_camera(self, camera_pose: tuple[np.ndarray, np.ndarray]) -> None:
+        """A new camera pose (camera-to-model position, rotation); the cached rays follow it."""
+        pos, rot = (np.asarray(camera_pose[0], np.float64), np.asarray(camera_pose[1], np.float64))
+        if not (np.array_equal(pos, self.cam_pos) and np.array_equal(rot, self.cam_rot)):
+            self.cam_pos, self.cam_rot, self._rays = pos, rot, None
+
     def set_joints(self, names: Iterable[str], positions: Iterable[float]) -> int:
         """Pose the arm from a JointState (see RobotModel.set_joints); returns how many joints were set."""
         return self.robot.set_joints(names, positions)
+
+    def pose_and_render(self, names: Iterable[str], positions: Iterable[float], intr: Intrinsics,
+                        depth: np.ndarray | None = None, occlusion_m: float = 0.0, frame_id: str = '') -> np.ndarray:
+        """set_joints then render: the mask alone (the interface serving.masks.KinematicMaskSource uses)."""
+        self.set_joints(names, positions)
+        return self.render(intr, depth, occlusion_m)[0]
 
     def _directions(self, intr: Intrinsics) -> np.ndarray:
         key = (intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy)

@@ -77,7 +77,7 @@ class KinematicMaskSource(MaskSource):
 
     def __init__(self, renderer: Any, tolerance_s: float = 0.05, occlusion_m: float = 0.03):
         super().__init__()
-        self.renderer = renderer            # a robot.mask.KinematicMask
+        self.renderer = renderer            # robot.mask.KinematicMask or serving.robot_kinematics.RobotKinematics
         self.tol_ns = int(tolerance_s * 1e9)
         self.occlusion_m = occlusion_m
         self.lock = threading.Lock()
@@ -104,29 +104,24 @@ class KinematicMaskSource(MaskSource):
             joints, intr = self._nearest(o.stamp), self.intrinsics.get(tuple(o.src_size))
             if joints is None or intr is None:
                 continue
-            self.renderer.set_joints(*joints)
-            masks[i] = self.renderer.render(intr.center_crop_resize(w, h), o.depth, self.occlusion_m)[0]
-            valid[i] = True
+            mask = self.renderer.pose_and_render(*joints, intr.center_crop_resize(w, h), o.depth, self.occlusion_m,
+                                                 o.frame_id)
+            if mask is not None:         # None: the robot model or the camera pose is not known yet
+                masks[i], valid[i] = mask, True
         return masks, valid
 
 
-def kinematic_source(params: Any) -> KinematicMaskSource:
-    """The kinematic source from PredictorParams (robot_model, robot_root_body, robot_mesh_dir, joint_name_map,
-    camera_pose, state_tolerance_s, mask_occlusion_m); KinematicMaskError says what is wrong."""
-    from ..robot.mask import KinematicMask, KinematicMaskError, parse_joint_map, parse_pose
+def kinematic_source(params: Any, kinematics: Any = None) -> KinematicMaskSource:
+    """The kinematic source from PredictorParams (robot_model or /robot_description, camera_pose or
+    /tf_static, joint_name_map, state_tolerance_s, mask_occlusion_m); RobotModelError says what is wrong."""
+    from .robot_kinematics import RobotKinematics
 
-    if not params.robot_model:
-        raise KinematicMaskError("mask_source 'kinematic' needs robot_model (a URDF or MJCF file)")
-    if not params.camera_pose:
-        raise KinematicMaskError("mask_source 'kinematic' needs camera_pose ('x y z qx qy qz qw' of the camera's "
-                                 'optical frame in the robot model root frame)')
-    renderer = KinematicMask(params.robot_model, parse_pose(params.camera_pose), parse_joint_map(params.joint_name_map),
-                             params.robot_root_body, params.robot_mesh_dir or None)
-    return KinematicMaskSource(renderer, params.state_tolerance_s, params.mask_occlusion_m)
+    kin = kinematics if kinematics is not None else RobotKinematics(params)
+    return KinematicMaskSource(kin, params.state_tolerance_s, params.mask_occlusion_m)
 
 
 def make_mask_source(kind: str, checkpoint: str | Path | None = None, device: str = 'cpu',
-                     params: Any = None) -> MaskSource:
+                     params: Any = None, kinematics: Any = None) -> MaskSource:
     if kind == 'topic':
         return TopicMaskSource()
     if kind == 'learned':
@@ -136,7 +131,7 @@ def make_mask_source(kind: str, checkpoint: str | Path | None = None, device: st
     if kind == 'kinematic':
         if params is None:
             raise ValueError("mask_source 'kinematic' needs the predictor parameters (robot_model, camera_pose ...)")
-        return kinematic_source(params)
+        return kinematic_source(params, kinematics)
     if kind == 'none':
         return MaskSource()
     raise ValueError(f'mask_source must be one of {SOURCES}, got {kind!r}')

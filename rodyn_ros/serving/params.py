@@ -19,6 +19,7 @@ from .masks import SOURCES
 
 # The predictor's outputs are the conventions' topics under `output_prefix` (default: their common namespace).
 OUTPUT_PREFIX = C.OUTPUT_CAMERA_INFO_TOPIC.rsplit('/', 1)[0]                          # '/rodyn'
+PLAN_TYPES = ('float32_multiarray', 'pose_array', 'joint_trajectory')
 ACTION_SPACES = {'ee_pose_gripper': ['x', 'y', 'z', 'qx', 'qy', 'qz', 'qw', 'gripper']}
 T = TypeVar('T')
 
@@ -131,18 +132,34 @@ class PredictorParams:
     joint_state_topic: str = param(C.JOINT_STATE_TOPIC, 'JointState carrying the gripper joint')
     gripper_joint: str = param(C.GRIPPER_JOINT, 'name of the gripper joint in the JointState')
     plan_topic: str = param(C.ACTION_PLAN_TOPIC, 'action plan topic')
-    plan_type: str = param('float32_multiarray', 'float32_multiarray ([H, 8]) | pose_array',
-                           choices=('float32_multiarray', 'pose_array'))
+    plan_type: str = param('float32_multiarray', 'float32_multiarray ([H, 8]) | pose_array | joint_trajectory '
+                           '(trajectory_msgs/JointTrajectory: joint positions at time_from_start (j + 1) / rate of '
+                           'future frame j, to EE poses by forward kinematics of ee_link)',
+                           choices=PLAN_TYPES)
     mask_topic: str = param(C.ROBOT_MASK_TOPIC, 'robot mask topic (mono8), for mask_source topic')
     output_prefix: str = param(OUTPUT_PREFIX, 'namespace of the imagined streams')
     checkpoint: str = param('', "world-model checkpoint prefix ('' = bundled default)")
     mask_checkpoint: str = param('', "MaskNet checkpoint prefix ('' = bundled default)")
     mask_source: str = param('learned', 'learned | topic | kinematic | none', choices=SOURCES)
-    robot_model: str = param('', 'URDF or MJCF of the arm (mask_source kinematic)')
+    robot_model: str = param('', "URDF or MJCF file of the arm ('' = the URDF on robot_description_topic); for "
+                             'mask_source kinematic, ee_pose_source kinematic and plan_type joint_trajectory')
+    robot_description_topic: str = param(C.ROBOT_DESCRIPTION_TOPIC, 'std_msgs/String URDF (transient local, as '
+                                         'robot_state_publisher publishes it), read where robot_model is empty')
+    robot_package_path: str = param('', "':'-separated folders holding ROS packages, searched first for package:// "
+                                    'meshes (then $AMENT_PREFIX_PATH share/ folders and $ROS_PACKAGE_PATH)')
     robot_mesh_dir: str = param('', "URDF mesh folder ('' = meshes/ beside or above the URDF, else its folder)")
     robot_root_body: str = param('', "body whose subtree is the robot ('' = every body of the model)")
     joint_name_map: str = param('', "JointState name -> model joint, 'state:model, ...' ('' = same names)")
-    camera_pose: str = param('', "'x y z qx qy qz qw': camera optical frame in the robot model's root frame")
+    camera_pose: str = param('', "'x y z qx qy qz qw': camera optical frame in the robot model's root frame ('' = "
+                             'from tf_static_topic, where tf2_msgs is installed)')
+    tf_static_topic: str = param(C.TF_STATIC_TOPIC, 'tf2_msgs/TFMessage static transforms: the chain from the '
+                                 "model's root link to the camera frame (camera_pose '')")
+    camera_frame: str = param('', "camera optical frame for the /tf_static lookup ('' = the colour images' "
+                              'header.frame_id)')
+    ee_pose_source: str = param('topic', 'topic (ee_pose_topic) | kinematic (forward kinematics of ee_link from the '
+                                'joint states; no ee_pose topic needed)', choices=('topic', 'kinematic'))
+    ee_link: str = param('', 'link of the robot model that is the end effector (ee_pose_source kinematic, plan_type '
+                         'joint_trajectory)')
     mask_occlusion_m: float = param(0.03, 'kinematic mask: drop robot pixels the observed depth puts this much '
                                     'nearer (something in front of the arm); 0 = off', range=(0.0, 10.0))
     device: str = param('cpu', 'cpu | cuda', choices=('cpu', 'cuda'))

@@ -29,6 +29,7 @@ class Prediction:
     reward: np.ndarray | None  # (N, H)
     latency_s: float
     seed: int = 0              # the sampling seed of this rollout (seed parameter + call index)
+    context_masks_valid: int | None = None   # context frames with a robot mask (None: counted in the child)
 
 
 Frames = tuple[np.ndarray, np.ndarray, np.ndarray, 'np.ndarray | None']   # rgb, depth, mask, reward: (N, k, ...)
@@ -123,8 +124,10 @@ class PredictorCore:
         ctx = {'rgb': np.stack([o.rgb for o in context]), 'depth': np.stack([o.depth for o in context]),
                'ee_pose': np.stack([o.ee_pose for o in context]).astype(np.float32),
                'gripper': np.array([o.gripper for o in context], np.float32)}
+        valid = None
         if not isinstance(self.masks, RemoteMasks):
             ctx['robot_mask'], ctx['robot_mask_valid'] = self.masks.masks(context)
+            valid = int(np.count_nonzero(ctx['robot_mask_valid']))
         seed = self.seed + self.calls
         base = context[-1].stamp
         stamps = [base + int(round((j + 1) * self.dt_s * NS)) for j in range(self.horizon)]
@@ -134,7 +137,7 @@ class PredictorCore:
                 on_step(StepFrames(j, stamps[j], rgb, depth, mask, reward, time.perf_counter() - t))
         rgb, depth, mask, reward = self.runner.run(ctx, plan, seed, step_cb)
         self.calls += 1      # after success: the seed of rollout i is seed + i (docs/node.md)
-        return Prediction(base, stamps, rgb, depth, mask, reward, time.perf_counter() - t, seed)
+        return Prediction(base, stamps, rgb, depth, mask, reward, time.perf_counter() - t, seed, valid)
 
     def close(self) -> None:
         if hasattr(self.runner, 'close'):

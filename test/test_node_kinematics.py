@@ -1,0 +1,128 @@
+"""The predictor with the arm's own description, the ROS way, over real DDS: no robot_model parameter (the
+URDF arrives on the latched /robot_description, published before the node starts), no EE pose topic (forward
+kinematics of ee_link from the joint states), joint-space plans (trajectory_msgs/JointTrajectory), and the
+context's robot masks rendered from the model. Bad trajectories are refused and counted."""
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+from test_nodes import Collector, next_domain, predictor_args, spawn, stop
+from tiny_models import write_tiny_checkpoints
+
+pytest.importorskip('mujoco')
+
+URDF = """<?xml version="1.0"?>
+<robot name="two_link">
+  <link name="base_link"><visual><geometry><box size="0.1 0.1 0.1"/></geometry></visual></link>
+  <link name="arm">
+    <visual><origin xyz="0.25 0 0"/><geometry><box size="0.5 0.05 0.05"/></geometry></visual>
+    <inertial><mass value="1"/><inertia ixx="0.01" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial>
+  </link>
+  <link name="tip"/>
+  <joint name="joint1" type="revolute">
+    <parent link="base_link"/><child link="arm"/><origin xyz="0 0 0.05"/><axis xyz="0 0 1"/>
+    <limit lower="-3.14" upper="3.14" effort="1" velocity="1"/>
+  </joint>
+  <joint name="tip_joint" type="fixed"><parent link="arm"/><child link="tip"/><origin xyz="0.5 0 0"/></joint>
+</robot>
+"""
+
+
+@pytest.fixture(scope='module')
+def tiny(tmp_path_factory):
+    return write_tiny_checkpoints(tmp_path_factory.mktemp('models'))
+
+
+def test_robot_description_topic_fk_poses_and_joint_trajectory_plans(tiny):
+    from builtin_interfaces.msg import Duration, Time
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import CameraInfo, Image, JointState
+    from std_msgs.msg import Header, String
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    from msg_adapters import Intrinsics, intrinsics_to_camera_info, make_header, numpy_to_image
+
+    domain = next_domain()
+    col = Collector(domain)
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    desc = col.node.create_publisher(String, '/robot_description', latched)
+    desc.publish(String(data=URDF))          # before the node exists: it must get it as a late joiner
+    pred = spawn(predictor_args(*tiny, '-p', 'mask_source:=kinematic', '-p', 'ee_pose_source:=kinematic',
+                                '-p', 'ee_link:=tip', '-p', 'plan_type:=joint_trajectory', '-p', 'trigger:=plan',
+                                '-p', 'plan_topic:=/arm/joint_plan', '-p', 'camera_pose:=0 0 1.5 1 0 0 0',
+                                '-p', 'joint_name_map:=arm_joint1:joint1'), domain)
+    color = col.publisher(Image, '/camera/camera/color/image_raw')
+    depth = col.publisher(Image, '/camera/camera/aligned_depth_to_color/image_raw')
+    info = col.publisher(CameraInfo, '/camera/camera/color/camera_info')
+    joints = col.publisher(JointState, '/joint_states_host')
+    plans = col.node.create_publisher(JointTrajectory, '/arm/joint_plan', 10)
+    intr = Intrinsics(64, 64, 60.0, 60.0, 31.5, 31.5)
+
+    def frame(t_ns: int, angle: float) -> None:
+        h = make_header(Header, Time, t_ns, 'camera_color_optical_frame')
+        color.publish(numpy_to_image(np.full((64, 64, 3), 120, np.uint8), 'rgb8', Image, h))
+        depth.publish(numpy_to_image(np.full((64, 64), 1500, np.uint16), '16UC1', Image, h))
+        info.publish(intrinsics_to_camera_info(intr, CameraInfo, h))
+        joints.publish(JointState(header=make_header(Header, Time, t_ns, ''), name=['arm_joint1', 'gripper'],
+                                  position=[angle, 0.5]))
+
+    def trajectory(names, rows) -> JointTrajectory:
+        return JointTrajectory(joint_names=names, points=[
+            JointTrajectoryPoint(positions=list(r), time_from_start=Duration(sec=0, nanosec=int(0.1 * (i + 1) * 1e9)))
+            for i, r in enumerate(rows)])
+
+    try:
+        assert col.wait(col.serving, 120), stop(pred)[1][-3000:]
+        assert col.wait(lambda: all(p.get_subscription_count() > 0 for p in (color, depth, joints, plans)), 20)
+        assert col.wait(lambda: col.diagnostics().get('robot model', '').startswith(
+            'topic /robot_description, 1 joints; camera pose from camera_pose'), 20), col.diagnostics()
+
+        def served() -> list[dict]:
+            return [json.loads(m.data) for m in col.msgs['/rodyn/rollout_info']]
+
+        end = time.time() + 60
+        while time.time() < end and not served():
+            for _ in range(4):
+                frame(time.time_ns(), 0.3)
+                time.sleep(0.05)
+            plans.publish(trajectory(['arm_joint1', 'gripper'], [[0.3 + 0.1 * i, 0.5] for i in range(8)]))
+        infos = served()
+        assert infos, stop(pred)[1][-3000:]
+        # every context frame had a mask: the kinematic source rendered it from the URDF the topic carried
+        assert infos[0]['context_masks_valid'] >= 1
+        masks = col.msgs['/rodyn/future_mask']
+        assert masks and masks[0].encoding == 'mono8'
+        # bad trajectories: refused and counted, never a crash
+        plans.publish(trajectory(['elbow'], [[0.1]]))                      # a joint the model does not have
+        plans.publish(trajectory(['arm_joint1'], [[float('nan')]]))
+        plans.publish(JointTrajectory(joint_names=['arm_joint1'], points=[]))
+        assert col.wait(lambda: int(col.diagnostics().get('bad input: plan: bad message', 0)) >= 3, 20), \
+            col.diagnostics()
+        assert pred.poll() is None
+    finally:
+        code, out = stop(pred)
+        col.close()
+    assert code == 0, out[-3000:]
+    assert 'Traceback' not in out
+    assert 'joints joint1 of the robot model are not in the joint state' in out
+
+
+def test_kinematic_startup_checks_fail_clearly(tiny, tmp_path):
+    from test_nodes import stop_after
+
+    domain = next_domain()
+    code, out = stop_after(spawn(predictor_args(*tiny, '-p', 'ee_pose_source:=kinematic'), domain))
+    assert code == 2 and 'ee_pose_source kinematic needs ee_link' in out and 'Traceback' not in out, out
+    bad = tmp_path / 'bad.urdf'
+    bad.write_text(URDF.replace('<child link="arm"/>', '<child link="nowhere"/>'))
+    code, out = stop_after(spawn(predictor_args(*tiny, '-p', 'mask_source:=kinematic', '-p', f'robot_model:={bad}',
+                                                '-p', 'camera_pose:=0 0 1.5 1 0 0 0'), domain))
+    assert code == 2 and f'cannot compile {bad}' in out and 'Traceback' not in out, out
+    try:
+        import tf2_msgs  # noqa: F401
+    except ImportError:      # the PyPI wheels: /tf_static cannot be read, so the pose must be a parameter
+        code, out = stop_after(spawn(predictor_args(*tiny, '-p', 'mask_source:=kinematic'), domain))
+        assert code == 2 and 'camera_pose is empty and tf2_msgs is not installed here' in out, out
