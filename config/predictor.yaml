@@ -49,6 +49,9 @@
                                       # joint states: no EE pose topic needed)
     ee_link: ''                       # the end-effector link of the model (ee_pose_source kinematic,
                                       # plan_type joint_trajectory)
+    future_masks: predicted           # mask guidance of the imagined frames: predicted (the model's own) |
+                                      # rendered (the arm's model at a joint_trajectory plan's positions,
+                                      # mask_source kinematic; other plans stay predicted)
     mask_occlusion_m: 0.03            # drop robot pixels the observed depth puts this much nearer (0 = off)
     device: cpu                       # cpu | cuda
     torch_threads: 1                  # intra-op threads of the model (0 = torch default); 1 leaves a core to the

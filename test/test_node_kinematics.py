@@ -53,7 +53,7 @@ def test_robot_description_topic_fk_poses_and_joint_trajectory_plans(tiny):
     pred = spawn(predictor_args(*tiny, '-p', 'mask_source:=kinematic', '-p', 'ee_pose_source:=kinematic',
                                 '-p', 'ee_link:=tip', '-p', 'plan_type:=joint_trajectory', '-p', 'trigger:=plan',
                                 '-p', 'plan_topic:=/arm/joint_plan', '-p', 'camera_pose:=0 0 1.5 1 0 0 0',
-                                '-p', 'joint_name_map:=arm_joint1:joint1'), domain)
+                                '-p', 'joint_name_map:=arm_joint1:joint1', '-p', 'future_masks:=rendered'), domain)
     color = col.publisher(Image, '/camera/camera/color/image_raw')
     depth = col.publisher(Image, '/camera/camera/aligned_depth_to_color/image_raw')
     info = col.publisher(CameraInfo, '/camera/camera/color/camera_info')
@@ -93,6 +93,7 @@ def test_robot_description_topic_fk_poses_and_joint_trajectory_plans(tiny):
         assert infos, stop(pred)[1][-3000:]
         # every context frame had a mask: the kinematic source rendered it from the URDF the topic carried
         assert infos[0]['context_masks_valid'] >= 1
+        assert infos[0]['future_masks'] == 'rendered'      # the plan's joint positions posed the arm's model
         masks = col.msgs['/rodyn/future_mask']
         assert masks and masks[0].encoding == 'mono8'
         # bad trajectories: refused and counted, never a crash

@@ -504,3 +504,49 @@ def test_few_out_conv_matches_conv2d_and_trains_as_conv2d():
     no_bias = FewOutConv2d(8, 2, 3, padding=1, bias=False)
     with torch.no_grad():
         torch.testing.assert_close(no_bias(xg), nn.Conv2d.forward(no_bias, xg), atol=1e-5, rtol=1e-5)
+
+
+def test_known_future_masks_replace_the_predicted_ones_in_mask_guidance():
+    """future_masks feed mask guidance: the model's own predicted masks given back reproduce its tokens bit for
+    bit (the same inputs to P_mask), other masks change them; shapes, NaN and a model without guidance are
+    refused."""
+    wm = tiny_world_model(mask_guidance=True, reward_head=True)
+    ctx, plan = sample_context()
+    own = wm.rollout(ctx, plan, n_samples=2, temperature=1.0, top_k=10, seed=3)
+    again = wm.rollout(ctx, plan, n_samples=2, temperature=1.0, top_k=10, seed=3, future_masks=own.mask)
+    assert torch.equal(again.tokens, own.tokens)
+    full = torch.ones(2, plan.shape[1], 64, 64)
+    changed = wm.rollout(ctx, plan, n_samples=2, temperature=1.0, top_k=10, seed=3, future_masks=full)
+    assert torch.equal(changed.tokens[:, :, 0], own.tokens[:, :, 0])      # frame 1 follows the observed mask
+    assert not torch.equal(changed.tokens, own.tokens)
+    session = wm.start(ctx, n_samples=2, temperature=1.0, top_k=10, seed=3)   # step by step, (B, k, h, w) each
+    steps = [session.step(plan[:, k], own.mask[:, :, k:k + 1]) for k in range(plan.shape[1])]
+    assert torch.equal(torch.cat([s.tokens for s in steps], 2), own.tokens)
+    with pytest.raises(ValueError, match=r'future_masks must be \(B=2, k=4, h, w\)'):
+        wm.rollout(ctx, plan, future_masks=full[:, :2])
+    with pytest.raises(ValueError, match='NaN or inf'):
+        wm.rollout(ctx, plan, future_masks=torch.full_like(full, float('nan')))
+    with pytest.raises(ValueError, match='the model predicts 64x64'):
+        wm.rollout(ctx, plan, future_masks=torch.ones(2, 4, 32, 32))
+    with pytest.raises(ValueError, match='no mask guidance'):
+        tiny_world_model(mask_guidance=False).rollout(ctx, plan, future_masks=full)
+
+
+def test_evaluate_rendered_future_masks_row(trained, tmp_path):
+    """--future-masks both: a second row per model guided by the recorded (sim: exact) future masks, with its
+    action following (recorded and hold; mirrored has no known mask) beside the predicted-mask row."""
+    from rodyn_ros.cli import main
+
+    root, _ = trained
+    code = main(['evaluate', '--checkpoint', str(root / 'ar' / 'world_model'), '--data', str(SAMPLE_DATASET),
+                 '--horizon', '4', '--samples', '2', '--max-windows', '2', '--out', str(tmp_path), '--no-progress',
+                 '--future-masks', 'both', '--no-rewards'])
+    assert code == 0
+    res = json.loads((tmp_path / 'results.json').read_text())
+    assert {'RoDyn', 'RoDyn, rendered masks'} <= set(res['results']) and res['future_masks'] == 'both'
+    f = res['action_following']
+    assert set(f['RoDyn, rendered masks']) == {'recorded', 'hold', 'recorded_minus_hold', 'windows'}
+    assert 'mirrored' in f['RoDyn']
+    # the guidance differs, so the rollouts do (same seeds): the rows are not copies of each other
+    assert res['results']['RoDyn']['mean']['psnr'] != res['results']['RoDyn, rendered masks']['mean']['psnr']
+    assert '| RoDyn, rendered masks |' in (tmp_path / 'table.md').read_text()

@@ -150,15 +150,16 @@ def frames_of(clip: dict[str, Any], sl: slice) -> dict[str, Any]:
     return {k: v[sl] if torch.is_tensor(v) and v.dim() > 0 else v for k, v in clip.items()}
 
 
-def imagine(model, ctx: dict[str, torch.Tensor], plan: torch.Tensor, **kwargs):
+def imagine(model, ctx: dict[str, torch.Tensor], plan: torch.Tensor, future_masks=None, **kwargs):
     """model.rollout within max_future_frames; past it, a session stepped through the whole plan (it slides
-    its context window over its own imagined frames)."""
+    its context window over its own imagined frames). future_masks: known masks for mask guidance."""
     if plan.shape[1] <= model.transformer.cfg.max_future_frames:
-        return model.rollout(ctx, plan, **kwargs)
-    return model.start(ctx, **kwargs).step(plan)
+        return model.rollout(ctx, plan, future_masks=future_masks, **kwargs)
+    return model.start(ctx, **kwargs).step(plan, future_masks)
 
-    def __getattr__(self, name: str):
-        return getattr(self.model, name)
+
+FUTURE_MASKS = ('predicted', 'rendered', 'both')
+RENDERED = ', rendered masks'    # the row suffix of a model guided by the known future masks
 
 
 class EvaluationInputError(ValueError):
@@ -169,10 +170,20 @@ class EvaluationInputError(ValueError):
 def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horizon: int = 8, samples: int = 4,
              temperature: float = 1.0, top_k: int | None = None, seed: int = 0, max_windows: int | None = None,
              stride: int | None = None, lpips_fn=None, progress: bool = True, action_following: bool = True,
-             i3d=None, i3d_size: int = 224) -> dict[str, Any]:
+             i3d=None, i3d_size: int = 224, future_masks: str = 'predicted') -> dict[str, Any]:
     """Scores of every model (name -> WorldModel) and of the baselines on the windows of `split`, overall and
-    per task (where the episodes name one), plus the action-following check."""
+    per task (where the episodes name one), plus the action-following check.
+
+    future_masks: what mask guidance is fed for the imagined frames: the model's own predicted masks, the
+    clip's recorded future masks ('rendered': on sim data the exact masks stand in for masks rendered from the
+    arm's model at the plan's joint positions), or 'both' (a second row per model, named '<model>, rendered
+    masks'). Action following of a rendered row: the recorded plan with the recorded masks, the held pose with
+    the newest context mask repeated (a held arm's rendering); the mirrored plan has no known mask (no IK)."""
     from tqdm import tqdm
+
+    if future_masks not in FUTURE_MASKS:
+        raise EvaluationInputError(f'future_masks must be one of {FUTURE_MASKS}, got {future_masks!r}')
+    modes = {'predicted': [False], 'rendered': [True], 'both': [False, True]}[future_masks]
 
     first = next(iter(models.values()))
     t0 = first.context_frames
@@ -211,9 +222,17 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
         shown = {'real': real}
         state = torch.cat([batch['ee_pose'][:, t0 - 1].float(), batch['gripper'][:, t0 - 1, None].float()], -1)
         plans = counterfactual_plans(plan.float(), state)
-        for name, model in models.items():
+        if modes[-1] and not bool(real['robot_mask_valid'].all()):
+            raise EvaluationInputError(f'--future-masks {future_masks}: window {n} has future frames without a '
+                                       'recorded robot mask (rendered guidance needs them)')
+        for (base, model), rendered in ((item, r) for item in models.items() for r in modes):
+            name = base + RENDERED if rendered and len(modes) == 2 else base
+            known = real['robot_mask'][None].float() if rendered else None
+            if rendered and not model.transformer.cfg.mask_guidance:
+                raise EvaluationInputError(f'--future-masks {future_masks}: {base} has no mask guidance')
             t = time.perf_counter()
-            r = imagine(model, ctx, plan, n_samples=samples, temperature=temperature, top_k=top_k, seed=seed + n)
+            r = imagine(model, ctx, plan, known, n_samples=samples, temperature=temperature, top_k=top_k,
+                        seed=seed + n)
             latency[name].append(time.perf_counter() - t)
             per, preds = [], []
             for s in range(samples):
@@ -227,9 +246,12 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
             window_clips[name] = preds
             if action_following and r.mask is not None and bool(real['robot_mask_valid'].all()):
                 for kind in PLANS:
+                    if rendered and kind == 'mirrored':
+                        continue      # no known mask for a plan nobody executed
+                    held = batch['robot_mask'][:, t0 - 1:t0].float().expand(-1, horizon, -1, -1)
                     rr = r if kind == 'recorded' else imagine(
-                        model, ctx, plans[kind], n_samples=samples, temperature=temperature, top_k=top_k,
-                        seed=seed + n)
+                        model, ctx, plans[kind], held if rendered else None, n_samples=samples,
+                        temperature=temperature, top_k=top_k, seed=seed + n)
                     iou = metrics.mask_iou(rr.mask[0].flatten(0, 1).cpu(),
                                            real['robot_mask'].repeat(samples, 1, 1)).mean()
                     follow[name][kind].append(float(iou))
@@ -262,13 +284,15 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
     for name, kinds in follow.items():
         f = {kind: float(np.mean(v)) for kind, v in kinds.items()}
         f['recorded_minus_hold'] = f['recorded'] - f['hold']
-        f['recorded_minus_mirrored'] = f['recorded'] - f['mirrored']
+        if 'mirrored' in f:
+            f['recorded_minus_mirrored'] = f['recorded'] - f['mirrored']
         f['windows'] = len(kinds['recorded'])
         following[name] = f
     horizon_curve = {'buckets': buckets, 'rows': {
         name: {str(hi): aggregate(per_bucket[hi])['mean'] for hi in per_bucket} for name, per_bucket in curve.items()}
     } if curve else None
     return {'windows': len(idx), 'context_frames': t0, 'horizon': horizon, 'samples': samples,
+            'future_masks': future_masks,
             'temperature': temperature, 'top_k': top_k, 'results': table, 'tasks': tasks,
             'action_following': following, 'horizon_curve': horizon_curve,
             'rollout_seconds': {k: {'mean': float(np.mean(v)), 'p95': float(np.percentile(v, 95))}
@@ -340,9 +364,10 @@ def markdown(report: dict[str, Any]) -> str:
                   'mirrored about the current pose (a model that ignores actions scores all three alike).', '',
                   '| model | recorded | hold | mirrored | recorded - hold | recorded - mirrored |',
                   '| --- | --- | --- | --- | --- | --- |']
+        num = lambda f, k: f'{f[k]:.4f}' if k in f else '-'  # noqa: E731 - rendered rows have no mirrored plan
         for name, f in report['action_following'].items():
-            lines.append(f'| {name} | {f["recorded"]:.4f} | {f["hold"]:.4f} | {f["mirrored"]:.4f} | '
-                         f'{f["recorded_minus_hold"]:.4f} | {f["recorded_minus_mirrored"]:.4f} |')
+            lines.append(f'| {name} | {num(f, "recorded")} | {num(f, "hold")} | {num(f, "mirrored")} | '
+                         f'{num(f, "recorded_minus_hold")} | {num(f, "recorded_minus_mirrored")} |')
     if isinstance(fvd, dict):
         lines += ['', f'FVD (I3D features, one clip per window, {report["windows"]} clips; lower is better):', '',
                   '| model | FVD ↓ |', '| --- | --- |'] + [f'| {k} | {v:.1f} |' for k, v in fvd.items()]
@@ -440,6 +465,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--i3d-weights', help='I3D weights (.safetensors) for FVD; without them FVD is not computed')
     p.add_argument('--device', default='auto')
     p.add_argument('--out', required=True, help='folder for results.json, table.md, grid.png, rollout.gif')
+    p.add_argument('--future-masks', choices=FUTURE_MASKS, default='predicted',
+                   help="mask guidance of the imagined frames: the model's predicted masks, the clips' recorded "
+                   "future masks ('rendered': what a joint-space plan and the arm's model give), or both rows")
     p.add_argument('--no-action-following', action='store_true',
                    help='skip the hold / mirrored-plan rollouts (3x fewer rollouts)')
     p.add_argument('--no-rewards', action='store_true',
@@ -484,7 +512,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         report = evaluate(models, args.data, args.split, args.horizon, args.samples, args.temperature, args.top_k,
                           args.seed, args.max_windows, lpips_fn=lpips_fn, progress=not args.no_progress,
-                          action_following=not args.no_action_following, i3d=i3d)
+                          action_following=not args.no_action_following, i3d=i3d,
+                          future_masks=args.future_masks)
     except EvaluationInputError as exc:
         if created and not any(out.iterdir()):
             out.rmdir()                      # refused: leave no empty folder behind

@@ -141,11 +141,17 @@ class RolloutSession:
         return self.batch * self.samples
 
     @torch.no_grad()
-    def step(self, actions: torch.Tensor) -> RolloutResult:
+    def step(self, actions: torch.Tensor, future_masks: torch.Tensor | None = None) -> RolloutResult:
         """Imagine one frame per action. actions: (B, A) or (B, k, A) for every sample of a context, or
-        (B, N, k, A) per sample; A = the model's action size (EE pose + gripper). Returns k frames per sample."""
+        (B, N, k, A) per sample; A = the model's action size (EE pose + gripper). Returns k frames per sample.
+
+        future_masks: the robot's masks of the k imagined frames where they are known (rendered from the arm's
+        model at the plan's joint positions): (B, k, h, w) or (B, N, k, h, w) in [0, 1]. Mask guidance then
+        feeds these, not the model's own predicted masks, to the next transitions (and to a slide's context);
+        the decoded `mask` output stays the model's."""
         acts = self._flat_actions(actions)
         k_total = acts.shape[1]
+        given = self._flat_masks(future_masks, k_total) if future_masks is not None else None
         tokens, rewards, decoded = [], [], []
         pending_decode = []     # (token slice, memory) of frames not decoded yet (no mask guidance)
         for k in range(k_total):
@@ -158,7 +164,7 @@ class RolloutSession:
             if self.cfg.mask_guidance:   # the next transition needs this frame's predicted mask
                 frame = self._decode(ids[:, None], self.memory, self.heads)
                 decoded.append(frame)
-                self._frame_done(frame, acts[:, k], ids)
+                self._frame_done(frame, acts[:, k], ids, None if given is None else given[:, k])
             else:
                 pending_decode.append((ids[:, None], self.memory))
                 self._frame_done(None, acts[:, k], ids)
@@ -207,15 +213,21 @@ class RolloutSession:
         self.slides += 1
 
     def _frame_done(self, frame: dict[str, torch.Tensor] | None, action: torch.Tensor,
-                    ids: torch.Tensor | None = None) -> None:
-        """Book-keeping after a frame: its mask feeds the next transition; it joins the newest T0 frames
-        (as token ids, decoded at a slide, when the frame was not decoded or only its mask was)."""
+                    ids: torch.Tensor | None = None, known_mask: torch.Tensor | None = None) -> None:
+        """Book-keeping after a frame: its mask (the known one where given, else the predicted one) feeds the
+        next transition; it joins the newest T0 frames (as token ids, decoded at a slide, when the frame was not
+        decoded or only its mask was)."""
         self.frames_done += 1
         self.window_frames += 1
-        if frame is not None and 'mask' in frame:
+        if known_mask is not None:
+            self.next_mask = pooled_mask(known_mask[:, None], None, self.cfg.mask_size)[:, 0]
+        elif frame is not None and 'mask' in frame:
             self.next_mask = pooled_mask(frame['mask'], None, self.cfg.mask_size)[:, 0]
         if frame is not None and 'rgb' in frame:
             entry = self._as_context(frame, action)
+            if known_mask is not None:
+                entry['robot_mask'] = (known_mask > 0.5).float()
+                entry['robot_mask_valid'] = torch.ones_like(entry['robot_mask_valid'])
         else:
             entry = {'ids': ids[:, None], 'memory': self.memory, 'action': action}
         self._recent = [*self._recent[-(self.cfg.context_frames - 1):], entry]
@@ -339,6 +351,25 @@ class RolloutSession:
             out.append(self._decode(torch.cat([p[0] for p in pending[i:j]], 1), pending[i][1], outputs))
             i = j
         return out
+
+    def _flat_masks(self, masks: torch.Tensor, k: int) -> torch.Tensor:
+        """(B, k, h, w) or (B, N, k, h, w) known masks -> (B*N, k, h, w) float, checked."""
+        if not self.cfg.mask_guidance:
+            raise ValueError('future_masks: this model has no mask guidance (P_mask) to feed them to')
+        m = masks.to(self.device).float()
+        size = self.model.tokenizer.cfg.resolution
+        if m.dim() == 4 and m.shape[:2] == (self.batch, k):
+            m = m.repeat_interleave(self.samples, 0)
+        elif m.dim() == 5 and m.shape[:3] == (self.batch, self.samples, k):
+            m = m.flatten(0, 1)
+        else:
+            raise ValueError(f'future_masks must be (B={self.batch}, k={k}, h, w) or (B, N={self.samples}, k, h, w), '
+                             f'got {tuple(masks.shape)}')
+        if tuple(m.shape[-2:]) != (size, size):
+            raise ValueError(f'future_masks are {tuple(m.shape[-2:])}, the model predicts {size}x{size}')
+        if not torch.isfinite(m).all():
+            raise ValueError('future_masks contain NaN or inf')
+        return m.clamp(0, 1)
 
     def _flat_actions(self, actions: torch.Tensor) -> torch.Tensor:
         a = actions.to(self.device).float()

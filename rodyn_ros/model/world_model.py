@@ -48,7 +48,8 @@ class WorldModel(nn.Module):
     @torch.no_grad()
     def rollout(self, context: dict[str, torch.Tensor], plan: torch.Tensor, n_samples: int = 1,
                 temperature: float = 1.0, top_k: int | None = None, seed: int | None = 0,
-                cache_mode: CacheMode = 'persistent', passes: int | None = None) -> RolloutResult:
+                cache_mode: CacheMode = 'persistent', passes: int | None = None,
+                future_masks: torch.Tensor | None = None) -> RolloutResult:
         """Imagine len(plan) future frames after the T0 context frames, n_samples times, in one call.
 
         context: rgb (B, T0, h, w, 3) uint8, depth (B, T0, h, w) metres (NaN invalid), robot_mask (B, T0, h, w),
@@ -56,11 +57,12 @@ class WorldModel(nn.Module):
         plan: (B, H, 8) actions for frames T0-1 .. T0+H-2, i.e. the EE pose + gripper of each future frame;
         1 <= H <= max_future_frames (a `start` session slides past that).
         Deterministic for a given seed (and device). `cache_mode` exists to measure and test the cache;
-        `passes` as in `start`.
+        `passes` as in `start`. future_masks: known robot masks of the imagined frames (rendered from the arm's
+        model), fed to mask guidance instead of the predicted ones (`RolloutSession.step`).
         """
         self._check_horizon(plan.shape[1])
         session = self.start(context, n_samples, temperature, top_k, seed, cache_mode, passes)
-        return session.step(plan)
+        return session.step(plan, future_masks)
 
     @torch.no_grad()
     def score(self, context: dict[str, torch.Tensor], plans: torch.Tensor, n_samples: int = 1,

@@ -241,13 +241,18 @@ class PredictorWiring:
         if (p.ee_pose_source == 'kinematic' or p.plan_type == 'joint_trajectory') and not p.ee_link:
             who = 'ee_pose_source kinematic' if p.ee_pose_source == 'kinematic' else 'plan_type joint_trajectory'
             raise StartupError(f'{who} needs ee_link (the end-effector link of the robot model)')
-        if p.mask_source == 'kinematic' and not p.camera_pose and TFMessage is None:
-            raise StartupError('mask_source kinematic needs the camera pose: camera_pose is empty and tf2_msgs is '
+        if p.future_masks == 'rendered' and p.plan_type != 'joint_trajectory':
+            raise StartupError('future_masks rendered needs plan_type joint_trajectory (the plan\'s joint positions '
+                               'pose the arm for each imagined frame)')
+        camera = p.mask_source == 'kinematic' or p.future_masks == 'rendered'
+        if camera and not p.camera_pose and TFMessage is None:
+            raise StartupError(f'{"mask_source kinematic" if p.mask_source == "kinematic" else "future_masks rendered"}'
+                               ' needs the camera pose: camera_pose is empty and tf2_msgs is '
                                f'not installed here, so {p.tf_static_topic} cannot be read; set camera_pose '
                                "('x y z qx qy qz qw' of the optical frame in the model's root frame)")
         source = p.robot_model or p.robot_description_topic
         self._say(f'loading the robot model from {source}')
-        kin = RobotKinematics(p, needs_camera=p.mask_source == 'kinematic')
+        kin = RobotKinematics(p, needs_camera=camera)
         with self.lock:
             pending, self.kin_pending = self.kin_pending, {'description': None, 'tf': []}
             self.kin = kin
@@ -348,7 +353,8 @@ class PredictorWiring:
             if not p.robot_model:
                 subs.append(self.create_subscription(String, p.robot_description_topic, self.on_robot_description,
                                                      latched))
-            if p.mask_source == 'kinematic' and not p.camera_pose and TFMessage is not None:
+            camera = p.mask_source == 'kinematic' or p.future_masks == 'rendered'
+            if camera and not p.camera_pose and TFMessage is not None:
                 tf_qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
                                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
                 subs.append(self.create_subscription(TFMessage, p.tf_static_topic, self.on_static_transforms,
@@ -569,15 +575,15 @@ class PredictorWiring:
             elif self.p.plan_type == 'joint_trajectory':
                 if self.kin is None or self.core is None:
                     raise MessageFormatError('robot_description', 'the robot model is not loaded yet')
-                plan = self.kin.plan_from_trajectory(msg, self.core.dt_s, self.p.horizon, self.last_gripper,
-                                                     self.p.gripper_joint)
+                plan, joints = self.kin.plan_from_trajectory(msg, self.core.dt_s, self.p.horizon,
+                                                             self.last_gripper, self.p.gripper_joint)
             else:
                 plan = plan_from_pose_array(msg, self.last_gripper, self.limits.quat_norm_tol)
             plan = check_plan(plan, self.limits)
         except MessageFormatError as exc:
             return self._warn(f'plan: {_reason(exc)}', f'action plan ignored: {exc}')
         with self.lock:
-            self.plan = TimedPlan(plan, self._now_ns())
+            self.plan = TimedPlan(plan, self._now_ns(), joints if self.p.plan_type == 'joint_trajectory' else None)
         if self.p.trigger in ('plan', 'both'):
             self.request('plan')
 
@@ -673,7 +679,7 @@ class PredictorWiring:
                 continue
             on_step = self._step_publisher(req) if self.p.stream_frames else None
             try:
-                pred = self.core.predict(req.context, req.plan, on_step=on_step)
+                pred = self.core.predict(req.context, req.plan, on_step=on_step, future_masks=self._rendered(req))
             except Exception as exc:  # noqa: BLE001 - a failed rollout must not kill the node
                 if self._shutting_down():   # Ctrl-C mid-rollout: publishing on a closed context fails; no error
                     break
@@ -693,6 +699,14 @@ class PredictorWiring:
                 continue
             self.served.tick()
 
+    def _rendered(self, req: Request) -> np.ndarray | None:
+        """future_masks rendered: the arm's masks at a joint-space plan's positions, for mask guidance (None:
+        predicted masks, also while the model, the camera pose or camera_info are unknown)."""
+        small = self._small_intrinsics(req)
+        if self.p.future_masks != 'rendered' or req.future_joints is None or self.kin is None or small is None:
+            return None
+        return self.kin.future_masks(req.future_joints, small, req.frame_id)
+
     def _shutting_down(self) -> bool:
         """Ctrl-C shuts the context down at once (rclpy's signal handler), while this worker may be publishing."""
         return self.stop.is_set() or not self.context.ok()
@@ -708,7 +722,7 @@ class PredictorWiring:
                           'sample-major: sample 0 steps 1..H, then sample 1 ...'),
                 'streamed': streamed, 'context_age_s': round(context_age_s, 6), 'latency_s': pred.latency_s,
                 'frame_dt_s': self.core.dt_s, 'seed': pred.seed,
-                'context_masks_valid': pred.context_masks_valid}
+                'context_masks_valid': pred.context_masks_valid, 'future_masks': pred.future_masks}
         if pred.reward is not None:
             info['reward'] = pred.reward.round(4).tolist()
         self.pub_rollout.publish(String(data=json.dumps(info)))

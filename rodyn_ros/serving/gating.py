@@ -30,6 +30,7 @@ class Request:
     created_ns: int
     frame_id: str
     reason: str               # what asked for it: 'timer' | 'plan'
+    future_joints: tuple | None = None   # (names, (horizon, n)) where the plan was given in joint space
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,7 @@ class Skip:
 class TimedPlan:
     plan: np.ndarray
     received_ns: int          # node clock when it arrived
+    joints: tuple | None = None   # (names, (H, n) positions) of a joint-space plan at the frame times
 
 
 @dataclass(frozen=True)
@@ -65,14 +67,16 @@ class RequestGate:
         ctx = history.context(self.context_frames, self.frame_dt_s)
         if ctx is None:
             return Skip(NO_HISTORY)
-        actions = None
+        actions, joints = None, None
         if plan is not None and now_ns - plan.received_ns <= self.max_plan_age_s * NS:
             actions = plan.plan
+            if plan.joints is not None:
+                joints = (plan.joints[0], fit_horizon(plan.joints[1], self.horizon))
         if actions is None:
             if self.no_plan == 'skip':
                 return Skip(NO_PLAN)
             actions = hold_plan(latest.ee_pose, latest.gripper, self.horizon)
-        return Request(ctx, fit_horizon(actions, self.horizon), now_ns, latest.frame_id, reason)
+        return Request(ctx, fit_horizon(actions, self.horizon), now_ns, latest.frame_id, reason, joints)
 
     def still_fresh(self, req: Request, now_ns: int) -> bool:
         """False when the request waited longer than `max_request_age_s` (drop it, reason TOO_OLD)."""

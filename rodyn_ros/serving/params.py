@@ -160,6 +160,9 @@ class PredictorParams:
                                 'joint states; no ee_pose topic needed)', choices=('topic', 'kinematic'))
     ee_link: str = param('', 'link of the robot model that is the end effector (ee_pose_source kinematic, plan_type '
                          'joint_trajectory)')
+    future_masks: str = param('predicted', 'mask guidance of the imagined frames: predicted (the model\'s own '
+                              'masks) | rendered (the arm\'s model posed at a joint_trajectory plan\'s positions; '
+                              'other plans stay predicted)', choices=('predicted', 'rendered'))
     mask_occlusion_m: float = param(0.03, 'kinematic mask: drop robot pixels the observed depth puts this much '
                                     'nearer (something in front of the arm); 0 = off', range=(0.0, 10.0))
     device: str = param('cpu', 'cpu | cuda', choices=('cpu', 'cuda'))

@@ -30,6 +30,7 @@ class Prediction:
     latency_s: float
     seed: int = 0              # the sampling seed of this rollout (seed parameter + call index)
     context_masks_valid: int | None = None   # context frames with a robot mask (None: counted in the child)
+    future_masks: str = 'predicted'          # what mask guidance was fed: predicted | rendered
 
 
 Frames = tuple[np.ndarray, np.ndarray, np.ndarray, 'np.ndarray | None']   # rgb, depth, mask, reward: (N, k, ...)
@@ -54,21 +55,24 @@ class LocalRunner:
         on_step(j, rgb, depth, mask, reward) with every sample's frame j as soon as it exists."""
         import torch
 
+        known = ctx.get('future_robot_mask')       # rendered future masks (a joint-space plan), or None
+        ctx = {k: v for k, v in ctx.items() if k != 'future_robot_mask'}
         if 'robot_mask' not in ctx:
             ctx = {**ctx, **self._masks(ctx)}
         batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in ctx.items()}
+        fm = torch.from_numpy(np.asarray(known, np.float32))[None] if known is not None else None
         actions = torch.from_numpy(plan[None].astype(np.float32))
         size = ctx['rgb'].shape[1:3]
         if on_step is None:
             r = self.model.rollout(batch, actions, n_samples=self.samples, temperature=self.temperature,
-                                   top_k=self.top_k, seed=seed, passes=self.passes)
+                                   top_k=self.top_k, seed=seed, passes=self.passes, future_masks=fm)
             return _frames(r, size)
         with torch.no_grad():
             session = self.model.start(batch, n_samples=self.samples, temperature=self.temperature,
                                        top_k=self.top_k, seed=seed, passes=self.passes)
             steps = []
             for j in range(actions.shape[1]):
-                parts = _frames(session.step(actions[:, j]), size)
+                parts = _frames(session.step(actions[:, j], None if fm is None else fm[:, j:j + 1]), size)
                 on_step(j, *(None if x is None else x[:, 0] for x in parts))
                 steps.append(parts)
         return tuple(None if parts[0] is None else np.concatenate(parts, 1) for parts in zip(*steps))
@@ -116,7 +120,8 @@ class PredictorCore:
         return self._context_frames
 
     def predict(self, context: list[Observation], plan: np.ndarray,
-                on_step: Callable[[StepFrames], None] | None = None) -> Prediction:
+                on_step: Callable[[StepFrames], None] | None = None,
+                future_masks: np.ndarray | None = None) -> Prediction:
         """Imagine `horizon` frames (x samples) after `context` for `plan` (H, 8). With `on_step`, each step's
         frames are handed over as soon as they exist (`LocalRunner.run`), so a consumer can publish the near
         future while the far future is still being imagined."""
@@ -124,6 +129,8 @@ class PredictorCore:
         ctx = {'rgb': np.stack([o.rgb for o in context]), 'depth': np.stack([o.depth for o in context]),
                'ee_pose': np.stack([o.ee_pose for o in context]).astype(np.float32),
                'gripper': np.array([o.gripper for o in context], np.float32)}
+        if future_masks is not None:     # (H, h, w) rendered masks of the imagined frames: mask guidance
+            ctx['future_robot_mask'] = np.asarray(future_masks, np.uint8)
         valid = None
         if not isinstance(self.masks, RemoteMasks):
             ctx['robot_mask'], ctx['robot_mask_valid'] = self.masks.masks(context)
@@ -137,7 +144,8 @@ class PredictorCore:
                 on_step(StepFrames(j, stamps[j], rgb, depth, mask, reward, time.perf_counter() - t))
         rgb, depth, mask, reward = self.runner.run(ctx, plan, seed, step_cb)
         self.calls += 1      # after success: the seed of rollout i is seed + i (docs/node.md)
-        return Prediction(base, stamps, rgb, depth, mask, reward, time.perf_counter() - t, seed, valid)
+        return Prediction(base, stamps, rgb, depth, mask, reward, time.perf_counter() - t, seed, valid,
+                          'predicted' if future_masks is None else 'rendered')
 
     def close(self) -> None:
         if hasattr(self.runner, 'close'):

@@ -23,7 +23,7 @@ from ..robot.tf_tree import TransformTree
 def needs_kinematics(params: Any) -> bool:
     """Whether the node needs the arm's own model with these parameters."""
     return (params.mask_source == 'kinematic' or params.ee_pose_source == 'kinematic'
-            or params.plan_type == 'joint_trajectory')
+            or params.plan_type == 'joint_trajectory' or params.future_masks == 'rendered')
 
 
 class RobotKinematics:
@@ -129,10 +129,11 @@ class RobotKinematics:
             return self.robot.link_pose(self.p.ee_link)
 
     def plan_from_trajectory(self, msg: Any, dt_s: float, horizon: int, gripper: float,
-                             gripper_joint: str) -> np.ndarray:
-        """trajectory_msgs/JointTrajectory -> (H, 8) EE plan: the joint positions at time_from_start
-        (j + 1) * dt_s for future frame j (linear between points, the last point held after the end), through
-        forward kinematics of ee_link; the gripper from `gripper_joint` where the trajectory has it."""
+                             gripper_joint: str) -> tuple[np.ndarray, tuple[list[str], np.ndarray]]:
+        """trajectory_msgs/JointTrajectory -> (H, 8) EE plan and the (names, (H, n) positions) it samples: the
+        joint positions at time_from_start (j + 1) * dt_s for future frame j (linear between points, the last
+        point held after the end), through forward kinematics of ee_link; the gripper from `gripper_joint` where
+        the trajectory has it."""
         names = [str(n) for n in msg.joint_names]
         if not names or not msg.points:
             raise MessageFormatError('points', 'empty JointTrajectory (no joint_names or no points)')
@@ -155,4 +156,12 @@ class RobotKinematics:
         samples = np.stack([np.interp(when, t, q[:, k]) if len(t) > 1 else np.full(horizon, q[0, k])
                             for k in range(len(names))], 1)
         g = (samples[:, names.index(gripper_joint)] if gripper_joint in names else np.full(horizon, gripper))
-        return np.asarray([np.r_[self.ee_pose(names, row), g[j]] for j, row in enumerate(samples)], np.float32)
+        plan = np.asarray([np.r_[self.ee_pose(names, row), g[j]] for j, row in enumerate(samples)], np.float32)
+        return plan, (names, samples)
+
+    def future_masks(self, joints: tuple[list[str], np.ndarray], intr: Any, frame_id: str = '') -> np.ndarray | None:
+        """(H, h, w) masks of the arm at a joint-space plan's positions (no depth to occlude them: the future
+        is not observed), or None while the model or the camera pose is unknown."""
+        names, rows = joints
+        out = [self.pose_and_render(names, list(q), intr, None, 0.0, frame_id) for q in rows]
+        return None if any(m is None for m in out) else np.stack(out)
