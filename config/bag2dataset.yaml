@@ -44,6 +44,8 @@ robot:                        # the arm's own model: robot masks for bags withou
                               #   bag's description/ folder, the bag folder and its parent, $AMENT_PREFIX_PATH/share,
                               #   $ROS_PACKAGE_PATH
   mesh_dir: null              # a folder to look up mesh files by name first (a URDF whose meshes moved)
+  geometry: visual            # visual | collision: which URDF geometry makes the mask (collision: lighter meshes,
+                              #   or a description package installed without its visual meshes)
   camera_frame: null          # camera optical frame; null: the colour images' header.frame_id
   camera_pose: null           # 'x y z qx qy qz qw' of the optical frame in the model's root frame; null: /tf_static
   ee_link: null               # link whose pose is the EE pose where topics.ee_pose is not recorded (forward

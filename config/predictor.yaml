@@ -38,6 +38,8 @@
     robot_package_path: ''            # ':'-separated folders holding ROS packages, searched first for package://
                                       # meshes; then $AMENT_PREFIX_PATH (share/) and $ROS_PACKAGE_PATH
     robot_mesh_dir: ''                # URDF meshes ('' = meshes/ beside or above the URDF, else the URDF's folder)
+    robot_geometry: visual            # visual | collision: which URDF geometry makes the mask (collision: lighter
+                                      # meshes, or a description installed without its visual meshes)
     robot_root_body: ''               # body whose subtree is the robot ('' = all bodies of the model)
     joint_name_map: ''                # 'state_name:model_joint, ...' ('' = the JointState uses the model's names)
     camera_pose: ''                   # 'x y z qx qy qz qw': camera optical frame (x right, y down, z forward) in

@@ -4,6 +4,7 @@ compiling back to the same kinematics."""
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -127,3 +128,32 @@ def test_exported_sim_arm_has_the_same_kinematics(sim, tmp_path):
             np.testing.assert_allclose(got[:3], d.body(link).xpos, atol=1e-6)
             assert abs(abs(np.dot(got[3:], np.r_[d.body(link).xquat[1:], d.body(link).xquat[:1]])) - 1) < 1e-6
     env.close()
+
+
+PANDA = Path(__file__).parent / 'fixtures' / 'franka_panda' / 'panda.urdf'
+
+
+def test_a_vendor_urdf_franka_panda(tmp_path):
+    """Franka Emika Panda (franka_ros' description, Apache-2.0, as pybullet_data ships it; only its collision
+    meshes are in the repository): its odd `package://meshes/...` URIs resolve beside the file, OBJ meshes
+    load, the second finger mimics the first, FK at the zero pose is the published one, and the rendered mask
+    follows joint 1."""
+    from msg_adapters import Intrinsics
+    from rodyn_ros.robot.mask import KinematicMask
+
+    with pytest.raises(RobotModelError, match=r"mesh 'package://meshes/visual/link1.obj' not found"):
+        RobotModel.from_file(PANDA)                      # the visual meshes are not shipped here
+    robot = RobotModel.from_file(PANDA, geometry='collision')
+    assert robot.root_link == 'panda_link0' and len(robot.driven_joints) == 8    # 7 arm joints + 1 finger
+    np.testing.assert_allclose(robot.link_pose('panda_link8')[:3], [0.088, 0.0, 0.926], atol=1e-6)
+    robot.set_joints(['panda_finger_joint1'], [0.03])
+    left, right = robot.link_pose('panda_leftfinger')[:3], robot.link_pose('panda_rightfinger')[:3]
+    assert abs(np.linalg.norm(left - right) - 0.06) < 1e-6          # the mimic finger moved too
+    # a camera 1.3 m in front of the arm (+x), looking back at it (optical x = -y, y = -z, z = -x)
+    rot = np.array([[0, 0, -1], [-1, 0, 0], [0, -1, 0]], np.float64)
+    km = KinematicMask(robot, (np.array([1.3, 0.0, 0.5]), rot))
+    intr = Intrinsics(64, 64, 60.0, 60.0, 31.5, 31.5)
+    front = km.pose_and_render(['panda_joint1', 'panda_joint4'], [0.0, -1.5], intr)
+    turned = km.pose_and_render(['panda_joint1', 'panda_joint4'], [1.2, -1.5], intr)
+    assert 250 < front.sum() < 64 * 64 / 2 and front.sum() != turned.sum()
+    assert front[:, :20].sum() + front[:, 44:].sum() < front[:, 20:44].sum()   # the arm is in the middle

@@ -35,6 +35,7 @@ class RobotConfig:
     root_body: str = ''
     package_path: list[str] = field(default_factory=list)
     mesh_dir: str | None = None
+    geometry: Literal['visual', 'collision'] = 'visual'
     camera_frame: str | None = None
     camera_pose: str | None = None
     ee_link: str | None = None
@@ -90,11 +91,12 @@ def load_kinematics(cfg: RobotConfig, bag: Path, description: str | None, tf_sta
     search = [*cfg.package_path, bag / 'description', bag, bag.parent]
     jmap = parse_joint_map(cfg.joint_name_map)
     if cfg.model:
-        robot = RobotModel.from_file(cfg.model, cfg.mesh_dir, search, jmap)
+        robot = RobotModel.from_file(cfg.model, cfg.mesh_dir, search, jmap, cfg.geometry)
         sources['robot_model'] = f'file {cfg.model}'
     elif description:
         robot = RobotModel.from_urdf(description, base_dir=bag, mesh_dir=cfg.mesh_dir, package_path=search,
-                                     joint_map=jmap, what=f'the URDF on {cfg.description_topic}')
+                                     joint_map=jmap, what=f'the URDF on {cfg.description_topic}',
+                                     geometry=cfg.geometry)
         sources['robot_model'] = f'topic {cfg.description_topic}'
     else:
         raise RobotModelError(f'no robot model: the bag has no {cfg.description_topic or "description"} topic '

@@ -74,9 +74,16 @@ def resolve_uri(uri: str, base_dir: Path | None, search: Sequence[Path], mesh_di
     raise RobotModelError(f'mesh {uri!r} not found (looked for {where})')
 
 
-def _prepare_urdf(root: ET.Element, base_dir: Path | None, search: Sequence[Path], mesh_dir: Path | None
-                  ) -> tuple[str, dict[str, Mimic]]:
-    """Rewrite a parsed URDF for MuJoCo (see the module docstring); returns the XML text and the mimic joints."""
+GEOMETRY = ('visual', 'collision')
+
+
+def _prepare_urdf(root: ET.Element, base_dir: Path | None, search: Sequence[Path], mesh_dir: Path | None,
+                  geometry: str = 'visual') -> tuple[str, dict[str, Mimic]]:
+    """Rewrite a parsed URDF for MuJoCo (see the module docstring); returns the XML text and the mimic joints.
+    geometry 'collision': each link's collision geometry instead of its visuals (lighter meshes, or a
+    description package installed without its visual meshes)."""
+    if geometry not in GEOMETRY:
+        raise RobotModelError(f'geometry must be one of {GEOMETRY}, got {geometry!r}')
     if root.tag != 'robot':
         raise RobotModelError(f'not a URDF: the root element is <{root.tag}>, expected <robot>')
     links = root.findall('link')
@@ -84,6 +91,9 @@ def _prepare_urdf(root: ET.Element, base_dir: Path | None, search: Sequence[Path
         raise RobotModelError('the URDF has no <link>')
     for link in links:
         name = link.get('name') or '?'
+        if geometry == 'collision' and link.findall('collision'):
+            for vis in link.findall('visual'):
+                link.remove(vis)
         usable, unreadable = [], []
         for vis in link.findall('visual'):
             mesh = vis.find('geometry/mesh')
@@ -174,7 +184,9 @@ class RobotModel:
     # -- construction ----------------------------------------------------------------------------------------
     @classmethod
     def from_file(cls, path: str | Path, mesh_dir: str | Path | None = None, package_path: Iterable = (),
-                  joint_map: Mapping[str, str] | None = None) -> RobotModel:
+                  joint_map: Mapping[str, str] | None = None, geometry: str = 'visual') -> RobotModel:
+        """A URDF or MJCF file. For a URDF, package:// is also looked up beside the file and up to two folders
+        above it (a description package's urdf/ folder, or a package:// URI that names a sub-folder)."""
         path = Path(path)
         if not path.is_file():
             raise RobotModelError(f'robot model {path} does not exist')
@@ -184,13 +196,15 @@ class RobotModel:
             return cls(_compile(None, path, str(path)), None, joint_map, str(path))
         meshes = Path(mesh_dir) if mesh_dir else next(
             (d for d in (path.parent / 'meshes', path.parent.parent / 'meshes') if d.is_dir()), None)
+        here = path.resolve().parent
         return cls.from_urdf(path.read_text(errors='replace'), base_dir=path.parent, mesh_dir=meshes,
-                             package_path=package_path, joint_map=joint_map, what=str(path))
+                             package_path=[*package_path, here, here.parent, here.parent.parent],
+                             joint_map=joint_map, what=str(path), geometry=geometry)
 
     @classmethod
     def from_urdf(cls, text: str, base_dir: str | Path | None = None, mesh_dir: str | Path | None = None,
                   package_path: Iterable = (), joint_map: Mapping[str, str] | None = None,
-                  what: str = 'the URDF') -> RobotModel:
+                  what: str = 'the URDF', geometry: str = 'visual') -> RobotModel:
         if len(text.encode()) > MAX_DESCRIPTION_BYTES:
             raise RobotModelError(f'{what} is larger than {MAX_DESCRIPTION_BYTES >> 20} MiB')
         try:
@@ -198,7 +212,7 @@ class RobotModel:
         except ET.ParseError as exc:
             raise RobotModelError(f'{what} is not valid XML: {exc}') from exc
         xml, mimic = _prepare_urdf(root, Path(base_dir) if base_dir else None, package_search_path(package_path),
-                                   Path(mesh_dir) if mesh_dir else None)
+                                   Path(mesh_dir) if mesh_dir else None, geometry)
         return cls(_compile(xml, None, what), mimic, joint_map, what, _urdf_root_link(root))
 
     # -- posing ----------------------------------------------------------------------------------------------

@@ -148,6 +148,9 @@ class PredictorParams:
     robot_package_path: str = param('', "':'-separated folders holding ROS packages, searched first for package:// "
                                     'meshes (then $AMENT_PREFIX_PATH share/ folders and $ROS_PACKAGE_PATH)')
     robot_mesh_dir: str = param('', "URDF mesh folder ('' = meshes/ beside or above the URDF, else its folder)")
+    robot_geometry: str = param('visual', "URDF geometry that makes the mask: visual | collision (each link's "
+                                'collision geometry: lighter meshes, or visual meshes not installed)',
+                                choices=('visual', 'collision'))
     robot_root_body: str = param('', "body whose subtree is the robot ('' = every body of the model)")
     joint_name_map: str = param('', "JointState name -> model joint, 'state:model, ...' ('' = same names)")
     camera_pose: str = param('', "'x y z qx qy qz qw': camera optical frame in the robot model's root frame ('' = "

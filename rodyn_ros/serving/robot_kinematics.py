@@ -42,7 +42,7 @@ class RobotKinematics:
         self.error = ''
         if p.robot_model:           # a file: loaded now, a bad one is a start-up error
             self._install(RobotModel.from_file(p.robot_model, p.robot_mesh_dir or None, self.package_path,
-                                               self.joint_map), f'file {p.robot_model}')
+                                               self.joint_map, p.robot_geometry), f'file {p.robot_model}')
 
     # -- inputs from the callbacks ---------------------------------------------------------------------------
     def set_description(self, text: str) -> str | None:
@@ -51,7 +51,8 @@ class RobotKinematics:
             return None          # the file parameter overrides the topic
         try:
             robot = RobotModel.from_urdf(text, mesh_dir=self.p.robot_mesh_dir or None, package_path=self.package_path,
-                                         joint_map=self.joint_map, what=f'the URDF on {self.p.robot_description_topic}')
+                                         joint_map=self.joint_map, what=f'the URDF on {self.p.robot_description_topic}',
+                                         geometry=self.p.robot_geometry)
             self._install(robot, f'topic {self.p.robot_description_topic}')
         except RobotModelError as exc:
             self.error = str(exc)
