@@ -25,6 +25,11 @@
                                       # poses by forward kinematics of ee_link; the gripper from gripper_joint
                                       # where the trajectory has it, else held)
     mask_topic: /rodyn/robot_mask     # used when mask_source is topic (mono8)
+    candidates_topic: /rodyn/candidate_plans  # plans to score: Float32MultiArray, layout.dim [K, H, 8] (label
+                                      # of dim 0 = a request id, echoed); answered on <output_prefix>/plan_scores
+                                      # as [K, 2] (predicted return, its spread over samples); '' = off
+    max_candidates: 16                # more candidates in one request: refused and counted
+    publish_best_plan: false          # after scoring, imagine the best candidate on the usual output topics
     output_prefix: /rodyn             # publishes <prefix>/future_image, future_depth, future_mask, camera_info,
                                       # rollout_info; diagnostics go to /diagnostics
     checkpoint: ''                    # world-model checkpoint prefix; '' = the bundled default

@@ -36,7 +36,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profi
 from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, JointState
-from std_msgs.msg import Float32MultiArray, Header, String
+from std_msgs.msg import Float32MultiArray, Header, MultiArrayDimension, String
 from trajectory_msgs.msg import JointTrajectory
 
 try:     # a ROS install has it; the PyPI wheels do not: camera_pose must then be given
@@ -75,7 +75,7 @@ from ..serving.limits import (
 )
 from ..serving.masks import make_mask_source
 from ..serving.params import ParamError, PredictorParams, output_topics, specs
-from ..serving.plan import plan_from_array, plan_from_pose_array
+from ..serving.plan import CandidatesRefused, candidates_from_array, fit_horizon, plan_from_array, plan_from_pose_array
 from ..serving.predictor_core import PredictorCore, RemoteMasks
 from ..serving.robot_kinematics import RobotKinematics, needs_kinematics
 from ..serving.stats import EventWindow, Latency, RateMeter
@@ -84,7 +84,7 @@ from .params import declare_typed
 
 RELIABLE, BEST_EFFORT = 'reliable', 'best effort'
 CAMERA_QOS_CHECK_S = 1.0     # camera_qos auto: how often the camera topics' publishers are looked up
-INPUTS = ('color', 'depth', 'camera_info', 'ee_pose', 'joint_state', 'plan', 'mask')
+INPUTS = ('color', 'depth', 'camera_info', 'ee_pose', 'joint_state', 'plan', 'mask', 'candidates')
 SYNCED = {'color': 'color', 'depth': 'depth', 'ee_pose': 'ee_pose', 'joint_state': 'gripper'}  # rate -> sync
 
 
@@ -94,6 +94,14 @@ class StartupError(RuntimeError):
 
 STARTUP_ERRORS = (ParamError, IncompatibleCheckpoint, FileNotFoundError, ValueError, InferenceProcessError,
                   StartupError)
+
+
+@dataclass
+class ScoreJob:
+    """Candidate plans to score against the context of `request` (the worker's other kind of job)."""
+    request: Request
+    plans: np.ndarray          # (K, H, 8)
+    label: str                 # the request id (layout.dim[0].label), echoed in the answer
 
 
 @dataclass
@@ -138,6 +146,7 @@ class PredictorWiring:
         self.dropped: Counter = Counter()
         self.rates = {k: RateMeter() for k in INPUTS}
         self.served = RateMeter()        # rollouts published
+        self.scored = RateMeter()        # candidate-plan requests answered
         self.coalesced = RateMeter()     # requests replaced in the mailbox by a newer one
         self.latency = Latency()
         self.rollouts = 0
@@ -151,6 +160,8 @@ class PredictorWiring:
         self.lock = threading.Lock()
         self.cv = threading.Condition(self.lock)
         self.mailbox: tuple[str, int] | None = None     # (reason, node clock when asked)
+        self.score_mailbox: tuple[np.ndarray, str, int] | None = None   # (plans, label, node clock): newest wins
+        self.facts: ModelFacts | None = None
         self.stop = threading.Event()
         self.worker: threading.Thread | None = None
         self.inputs: list[Any] = []     # subscriptions and timers of activate / the plain node
@@ -201,6 +212,7 @@ class PredictorWiring:
         else:
             model, facts = self._load_here(ckpt)
         compat.check(p, facts)
+        self.facts = facts
         passes = compat.decode_passes(p, facts)
         self._make_kinematics()
         if self.runner is not None and p.mask_source == 'learned':
@@ -323,7 +335,9 @@ class PredictorWiring:
         self.pub_mask = create_publisher(Image, out['mask'], out_qos)
         self.pub_info = create_publisher(CameraInfo, out['camera_info'], out_qos)
         self.pub_rollout = create_publisher(String, out['rollout_info'], out_qos)
-        self.outputs = [self.pub_image, self.pub_depth, self.pub_mask, self.pub_info, self.pub_rollout]
+        self.pub_scores = create_publisher(Float32MultiArray, out['plan_scores'], out_qos)
+        self.outputs = [self.pub_image, self.pub_depth, self.pub_mask, self.pub_info, self.pub_rollout,
+                        self.pub_scores]
 
     def _create_inputs(self) -> None:
         p = self.p
@@ -361,6 +375,8 @@ class PredictorWiring:
                                                      tf_qos))
         if p.mask_source == 'topic':
             subs.append(self.create_subscription(Image, p.mask_topic, self.on_mask, sensor))
+        if p.candidates_topic:
+            subs.append(self.create_subscription(Float32MultiArray, p.candidates_topic, self.on_candidates, 10))
         if p.trigger in ('timer', 'both'):
             subs.append(self.create_timer(1.0 / p.rate_hz, lambda: self.request('timer')))
 
@@ -587,6 +603,30 @@ class PredictorWiring:
         if self.p.trigger in ('plan', 'both'):
             self.request('plan')
 
+    def on_candidates(self, msg) -> None:
+        """Candidate plans to score: checked here (refusals counted by reason), then the one-slot score mailbox
+        (a newer request replaces an unserved one: a flood is coalesced, never queued)."""
+        self.rates['candidates'].tick()
+        if self.core is None or self.facts is None:
+            return self._log_throttled('candidates: loading', 'candidate plans ignored: the model is loading')
+        try:
+            if not self.facts.reward_head:
+                raise CandidatesRefused('no reward head', f'the checkpoint {self.facts.name} has no reward head: '
+                                        'plans cannot be scored')
+            plans, label = candidates_from_array(msg, self.p.max_candidates, self.p.horizon)
+            try:
+                plans = np.stack([check_plan(plan, self.limits) for plan in plans])
+            except MessageFormatError as exc:
+                raise CandidatesRefused('out of range', str(exc)) from exc
+        except CandidatesRefused as exc:
+            return self._warn(f'candidate_plans: {exc.reason}', f'candidate plans refused: {exc}')
+        with self.lock:
+            if self.score_mailbox is not None:
+                self.dropped['candidate plans coalesced (a newer request replaced them)'] += 1
+                self.coalesced.tick()
+            self.score_mailbox = (plans, label, self._now_ns())
+            self.cv.notify()
+
     def _future(self, stream: str, stamp: int) -> bool:
         """True (counted, logged) when `stamp` is more than max_future_stamp_s ahead of the node clock."""
         now = self._now_ns()
@@ -646,16 +686,23 @@ class PredictorWiring:
     def _next_request(self):
         """The mailbox's request built now from the newest history and plan, or None (counted why)."""
         with self.cv:
-            self.cv.wait_for(lambda: self.mailbox is not None or self.stop.is_set(), timeout=0.5)
-            asked, self.mailbox = self.mailbox, None
-            if asked is None or self.stop.is_set():
+            self.cv.wait_for(lambda: self.mailbox is not None or self.score_mailbox is not None or self.stop.is_set(),
+                             timeout=0.5)
+            if self.stop.is_set():
                 return None
-            reason, asked_ns = asked
+            scoring, self.score_mailbox = self.score_mailbox, None   # a waiting planner first
+            if scoring is None:
+                asked, self.mailbox = self.mailbox, None
+                if asked is None:
+                    return None
+            reason, asked_ns = ('candidates', scoring[2]) if scoring is not None else asked
             now = self._now_ns()
             if now - asked_ns > self.p.max_request_age_s * 1e9:
                 self.dropped[TOO_OLD] += 1
                 return None
-            req = self.gate.request(now, self.history, self.plan, reason)
+            req = self.gate.request(now, self.history, self.plan if scoring is None else None, reason)
+            if scoring is not None and not isinstance(req, Skip):
+                return ScoreJob(req, scoring[0], scoring[1])
         if isinstance(req, Skip):
             self.dropped[req.reason] += 1
             if req.detail:
@@ -669,6 +716,9 @@ class PredictorWiring:
         while not self.stop.is_set():
             req = self._next_request()
             if req is None:
+                continue
+            if isinstance(req, ScoreJob):
+                self._serve_scores(req)
                 continue
             started = self._now_ns()
             try:
@@ -699,6 +749,48 @@ class PredictorWiring:
                 continue
             self.served.tick()
 
+    def _serve_scores(self, job: ScoreJob) -> None:
+        """Score the candidates, publish [K, 2] on plan_scores and a rollout_info record; with
+        publish_best_plan, imagine the best one on the usual topics."""
+        req, plans = job.request, job.plans
+        started = self._now_ns()
+        try:
+            for o in req.context:
+                o.decode(self._decode_raw)
+            scores = self.core.score(req.context, plans)
+        except MessageFormatError:
+            self.dropped['bad context frame'] += 1
+            return
+        except Exception as exc:  # noqa: BLE001 - a failed scoring must not kill the node
+            if self._shutting_down():
+                return
+            self.dropped['inference error'] += 1
+            self.failures.fail(exc)
+            self.get_logger().error(f'scoring candidate plans failed: {exc!r}',
+                                    throttle_duration_sec=self.p.log_throttle_s)
+            return
+        self.failures.ok()
+        k = len(plans)
+        out = Float32MultiArray()
+        out.layout.dim = [MultiArrayDimension(label=job.label or 'candidates', size=k, stride=2 * k),
+                          MultiArrayDimension(label='return_spread', size=2, stride=2)]
+        out.data = np.stack([scores.returns, scores.spread], 1).astype(np.float32).ravel().tolist()
+        best = int(np.argmax(scores.returns))
+        info = {'kind': 'plan_scores', 'request': job.label, 'candidates': k, 'horizon': int(plans.shape[1]),
+                'samples': int(scores.rewards.shape[1]), 'returns': scores.returns.round(5).tolist(),
+                'spread': scores.spread.round(5).tolist(), 'best': best, 'base_stamp_ns': scores.base_stamp,
+                'context_age_s': round((started - req.context[-1].stamp) / 1e9, 6), 'latency_s': scores.latency_s,
+                'seed': scores.seed}
+        self.pub_scores.publish(out)
+        self.pub_rollout.publish(String(data=json.dumps(info)))
+        self.scored.tick()
+        if self.p.publish_best_plan:
+            best_req = Request(req.context, fit_horizon(plans[best], self.p.horizon), req.created_ns, req.frame_id,
+                               'best plan')
+            pred = self.core.predict(best_req.context, best_req.plan,
+                                     on_step=self._step_publisher(best_req) if self.p.stream_frames else None)
+            self._publish(pred, best_req, (started - req.context[-1].stamp) / 1e9)
+
     def _rendered(self, req: Request) -> np.ndarray | None:
         """future_masks rendered: the arm's masks at a joint-space plan's positions, for mask guidance (None:
         predicted masks, also while the model, the camera pose or camera_info are unknown)."""
@@ -716,7 +808,7 @@ class PredictorWiring:
         rollout_id = self.rollouts
         self.rollouts += 1
         streamed = self.p.stream_frames
-        info = {'rollout': rollout_id, 'base_stamp_ns': pred.base_stamp, 'stamps_ns': pred.stamps,
+        info = {'kind': 'rollout', 'rollout': rollout_id, 'base_stamp_ns': pred.base_stamp, 'stamps_ns': pred.stamps,
                 'samples': int(pred.rgb.shape[0]), 'horizon': len(pred.stamps), 'trigger': req.reason,
                 'order': ('step-major: step 1 of samples 0..N-1, then step 2 ...' if streamed else
                           'sample-major: sample 0 steps 1..H, then sample 1 ...'),
@@ -804,6 +896,8 @@ class PredictorWiring:
         values['state'] = self.state
         values['rollouts served (per s)'] = f'{self.served.rate():.2f}'
         values['requests coalesced (per s)'] = f'{self.coalesced.rate():.1f}'
+        if self.p.candidates_topic:
+            values['plans scored (per s)'] = f'{self.scored.rate():.2f}'
         values['camera QoS'] = ', '.join(f'{name} {sub.reliability}' for name, sub in self.camera_subs.items()) + (
             ' (auto)' if p.camera_qos == 'auto' else '')
         if self.kin is not None:

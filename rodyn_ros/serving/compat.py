@@ -23,13 +23,14 @@ class ModelFacts:
     data_info: dict[str, Any] = field(default_factory=dict)   # rate_hz, resolution, action_names of the data
     parallel_decoding: bool = False         # trained with the query stream: decode_passes > 0 allowed
     dynamics_tokens: int = 16               # tokens per imagined frame (the most decode_passes can be)
+    reward_head: bool = False               # predicts rewards: candidate plans can be scored
 
     @classmethod
     def of(cls, model: Any, name: str) -> ModelFacts:
         tc = model.transformer.cfg
         return cls(name, int(model.tokenizer.cfg.resolution), int(tc.max_future_frames),
                    int(model.context_frames), dict(getattr(model, 'data_info', {}) or {}),
-                   bool(tc.parallel_decoding), int(tc.dynamics_tokens))
+                   bool(tc.parallel_decoding), int(tc.dynamics_tokens), bool(tc.reward_head))
 
 
 def frame_dt_s(facts: ModelFacts) -> float:

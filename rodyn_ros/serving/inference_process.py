@@ -11,9 +11,10 @@ duplex pipe. `ProcessRunner(spec, wait=False)` returns as soon as the child is s
 topics while the child loads; `wait_ready()` then blocks until the child's 'ready' (with the model's facts).
 Messages are pickled tuples; a request and its frames are tens of kB at 64x64.
 
-    parent -> child   ('run', ctx, plan, seed, stream)  |  ('close',)
+    parent -> child   ('run', ctx, plan, seed, stream)  |  ('score', ctx, plans, seed)  |  ('close',)
     child -> parent   ('loading', what)  |  ('ready', info)  |  ('masked', seconds)  |  ('step', j, rgb, depth,
-                      mask, reward)  |  ('done', rgb, depth, mask, reward)  |  ('error', text)
+                      mask, reward)  |  ('done', rgb, depth, mask, reward)  |  ('scored', rewards)  |
+                      ('error', text)
 
 The child ignores SIGINT (a terminal's Ctrl-C reaches the whole process group; the parent closes the child
 when it shuts down) and exits when the pipe closes, so it never outlives a parent killed outright. A child
@@ -129,12 +130,19 @@ class ProcessRunner:
 
     def run(self, ctx: dict[str, np.ndarray], plan: np.ndarray, seed: int,
             on_step: Callable[..., None] | None = None):
+        return self._call(('run', ctx, plan, seed, on_step is not None), on_step)
+
+    def score(self, ctx: dict[str, np.ndarray], plans: np.ndarray, seed: int):
+        """`LocalRunner.score` in the child: the (K, N, H) rewards of K candidate plans."""
+        return self._call(('score', ctx, plans, seed))[0]
+
+    def _call(self, request: tuple, on_step: Callable[..., None] | None = None):
         if not self.alive:        # died during an earlier call (reported there): a fresh child for this one
             self.close()
             self.restarts += 1
             self._start()
         try:
-            self.conn.send(('run', ctx, plan, seed, on_step is not None))
+            self.conn.send(request)
         except (BrokenPipeError, OSError) as exc:
             raise InferenceProcessError(f'the inference process is gone ({exc})') from exc
         while True:
@@ -148,7 +156,7 @@ class ProcessRunner:
                 self.mask_latency.add(msg[1])
             elif msg[0] == 'step':
                 on_step(*msg[1:])
-            elif msg[0] == 'done':
+            elif msg[0] in ('done', 'scored'):
                 return msg[1:]
             else:
                 raise InferenceProcessError(f'rollout failed in the inference process: {msg[1]}')
@@ -239,10 +247,14 @@ def _child_main(conn) -> None:
             return               # the parent is gone
         if msg[0] == 'close':
             return
-        _, ctx, plan, seed, stream = msg
         try:
-            send_step = (lambda *step: conn.send(('step', *step))) if stream else None
             runner.on_masks = lambda seconds: conn.send(('masked', seconds))
+            if msg[0] == 'score':
+                _, ctx, plans, seed = msg
+                conn.send(('scored', runner.score(ctx, plans, seed)))
+                continue
+            _, ctx, plan, seed, stream = msg
+            send_step = (lambda *step: conn.send(('step', *step))) if stream else None
             conn.send(('done', *runner.run(ctx, plan, seed, send_step)))
         except (BrokenPipeError, EOFError, OSError):
             return               # the parent closed the pipe mid-rollout (shutting down)

@@ -103,7 +103,8 @@ def from_ros_yaml(cls: type[T], data: Mapping[str, Any], path: str = 'YAML') -> 
 
 def output_topics(prefix: str) -> dict[str, str]:
     """image / depth / mask / camera_info / rollout_info topics under `prefix`."""
-    defaults = {**C.FUTURE_TOPICS, 'camera_info': C.OUTPUT_CAMERA_INFO_TOPIC, 'rollout_info': C.ROLLOUT_INFO_TOPIC}
+    defaults = {**C.FUTURE_TOPICS, 'camera_info': C.OUTPUT_CAMERA_INFO_TOPIC, 'rollout_info': C.ROLLOUT_INFO_TOPIC,
+                'plan_scores': C.PLAN_SCORES_TOPIC}
     prefix = prefix.rstrip('/')
     return {k: prefix + t[len(OUTPUT_PREFIX):] for k, t in defaults.items()}
 
@@ -137,6 +138,11 @@ class PredictorParams:
                            'future frame j, to EE poses by forward kinematics of ee_link)',
                            choices=PLAN_TYPES)
     mask_topic: str = param(C.ROBOT_MASK_TOPIC, 'robot mask topic (mono8), for mask_source topic')
+    candidates_topic: str = param(C.CANDIDATE_PLANS_TOPIC, 'candidate plans to score (Float32MultiArray [K, H, 8]); '
+                                  "answers on <output_prefix>/plan_scores ([K, 2]: return, spread); '' = off")
+    max_candidates: int = param(16, 'candidate plans per request at most (more: refused, counted)', range=(1, 1024))
+    publish_best_plan: bool = param(False, "after scoring, imagine the best candidate's frames on the usual "
+                                    'output topics (one more rollout)')
     output_prefix: str = param(OUTPUT_PREFIX, 'namespace of the imagined streams')
     checkpoint: str = param('', "world-model checkpoint prefix ('' = bundled default)")
     mask_checkpoint: str = param('', "MaskNet checkpoint prefix ('' = bundled default)")

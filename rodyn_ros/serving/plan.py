@@ -48,3 +48,35 @@ def fit_horizon(plan: np.ndarray, horizon: int) -> np.ndarray:
     if plan.shape[0] >= horizon:
         return plan[:horizon]
     return np.concatenate([plan, np.repeat(plan[-1:], horizon - plan.shape[0], axis=0)])
+
+
+class CandidatesRefused(MessageFormatError):
+    """A candidate-plans message that is refused; `reason` is the counted kind (docs/node.md)."""
+
+    def __init__(self, reason: str, problem: str):
+        self.reason = reason
+        super().__init__('candidate_plans', problem)
+
+
+def candidates_from_array(msg: Any, max_candidates: int, max_horizon: int, action_dim: int = 8
+                          ) -> tuple[np.ndarray, str]:
+    """std_msgs/Float32MultiArray with layout.dim [K, H, 8] (row k = candidate k, the plan layout of
+    plan_from_array) -> ((K, H, 8) float32, the request label: layout.dim[0].label, echoed in the answer).
+    Refused with a counted reason: wrong layout, K = 0 or K > max_candidates, H outside 1..max_horizon,
+    non-finite values."""
+    dims = [int(d.size) for d in msg.layout.dim]
+    data = np.asarray(msg.data, dtype=np.float32)
+    if len(dims) != 3 or dims[2] != action_dim or int(np.prod(dims)) != data.size:
+        raise CandidatesRefused('wrong shape', f'expected layout.dim [K, H, {action_dim}] matching {data.size} values, '
+                                f'got dims {dims}')
+    k, h = dims[0], dims[1]
+    if not 1 <= k <= max_candidates:
+        raise CandidatesRefused('too many candidates' if k > max_candidates else 'no candidates',
+                                f'{k} candidate plans; 1..{max_candidates} accepted (max_candidates)')
+    if not 1 <= h <= max_horizon:
+        raise CandidatesRefused('horizon out of range', f'plans of {h} frames; 1..{max_horizon} accepted '
+                                '(the horizon parameter)')
+    plans = data.reshape(k, h, action_dim)
+    if not np.all(np.isfinite(plans)):
+        raise CandidatesRefused('non-finite values', 'candidate plans contain NaN or inf')
+    return plans, str(msg.layout.dim[0].label)

@@ -33,6 +33,17 @@ class Prediction:
     future_masks: str = 'predicted'          # what mask guidance was fed: predicted | rendered
 
 
+@dataclass
+class Scores:
+    """Candidate plans scored through the world model (`PredictorCore.score`)."""
+    base_stamp: int            # ns, stamp of the last observed frame
+    returns: np.ndarray        # (K,) predicted return per plan: reward summed over its frames, mean over samples
+    spread: np.ndarray         # (K,) standard deviation of that return over the samples (0 with one sample)
+    rewards: np.ndarray        # (K, N, H) per sample and imagined frame
+    latency_s: float
+    seed: int
+
+
 Frames = tuple[np.ndarray, np.ndarray, np.ndarray, 'np.ndarray | None']   # rgb, depth, mask, reward: (N, k, ...)
 
 
@@ -77,6 +88,21 @@ class LocalRunner:
                 steps.append(parts)
         return tuple(None if parts[0] is None else np.concatenate(parts, 1) for parts in zip(*steps))
 
+    def score(self, ctx: dict[str, np.ndarray], plans: np.ndarray, seed: int) -> np.ndarray:
+        """K candidate plans (K, H, 8) from one context -> the reward head's (K, N, H) rewards, N = samples
+        (`WorldModel.score`: only the masks mask guidance needs are decoded, never colour or depth)."""
+        import torch
+
+        if not self.model.transformer.cfg.reward_head:
+            raise ValueError('the checkpoint has no reward head: candidate plans cannot be scored')
+        if 'robot_mask' not in ctx:
+            ctx = {**ctx, **self._masks(ctx)}
+        batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in ctx.items() if k != 'future_robot_mask'}
+        r = self.model.score(batch, torch.from_numpy(np.asarray(plans, np.float32)), n_samples=self.samples,
+                             temperature=self.temperature, top_k=self.top_k, seed=seed, passes=self.passes)
+        k = plans.shape[0]
+        return r.reward[0].reshape(k, self.samples, -1).cpu().numpy().astype(np.float32)
+
     def _masks(self, ctx: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """The MaskNet's robot masks of the context frames (`LearnedMaskSource`, run where the model is)."""
         import torch
@@ -119,6 +145,28 @@ class PredictorCore:
     def context_frames(self) -> int:
         return self._context_frames
 
+    def _context(self, context: list[Observation]) -> tuple[dict[str, np.ndarray], int | None]:
+        """The context arrays of a request and how many frames have a robot mask (None: the runner masks)."""
+        ctx = {'rgb': np.stack([o.rgb for o in context]), 'depth': np.stack([o.depth for o in context]),
+               'ee_pose': np.stack([o.ee_pose for o in context]).astype(np.float32),
+               'gripper': np.array([o.gripper for o in context], np.float32)}
+        valid = None
+        if not isinstance(self.masks, RemoteMasks):
+            ctx['robot_mask'], ctx['robot_mask_valid'] = self.masks.masks(context)
+            valid = int(np.count_nonzero(ctx['robot_mask_valid']))
+        return ctx, valid
+
+    def score(self, context: list[Observation], plans: np.ndarray) -> Scores:
+        """K candidate plans (K, H, 8) -> each plan's predicted return (the reward head summed over its H
+        imagined frames, mean over the samples) and its spread (standard deviation over the samples)."""
+        t = time.perf_counter()
+        ctx, _ = self._context(context)
+        seed = self.seed + self.calls
+        rewards = self.runner.score(ctx, plans, seed)
+        self.calls += 1
+        returns = rewards.sum(-1)                                # (K, N)
+        return Scores(context[-1].stamp, returns.mean(1), returns.std(1), rewards, time.perf_counter() - t, seed)
+
     def predict(self, context: list[Observation], plan: np.ndarray,
                 on_step: Callable[[StepFrames], None] | None = None,
                 future_masks: np.ndarray | None = None) -> Prediction:
@@ -126,15 +174,9 @@ class PredictorCore:
         frames are handed over as soon as they exist (`LocalRunner.run`), so a consumer can publish the near
         future while the far future is still being imagined."""
         t = time.perf_counter()
-        ctx = {'rgb': np.stack([o.rgb for o in context]), 'depth': np.stack([o.depth for o in context]),
-               'ee_pose': np.stack([o.ee_pose for o in context]).astype(np.float32),
-               'gripper': np.array([o.gripper for o in context], np.float32)}
+        ctx, valid = self._context(context)
         if future_masks is not None:     # (H, h, w) rendered masks of the imagined frames: mask guidance
             ctx['future_robot_mask'] = np.asarray(future_masks, np.uint8)
-        valid = None
-        if not isinstance(self.masks, RemoteMasks):
-            ctx['robot_mask'], ctx['robot_mask_valid'] = self.masks.masks(context)
-            valid = int(np.count_nonzero(ctx['robot_mask_valid']))
         seed = self.seed + self.calls
         base = context[-1].stamp
         stamps = [base + int(round((j + 1) * self.dt_s * NS)) for j in range(self.horizon)]
