@@ -22,6 +22,7 @@ GRIPPER_JOINT = 'gripper'
 FUTURE_TOPICS = {'image': '/rodyn/future_image', 'depth': '/rodyn/future_depth', 'mask': '/rodyn/future_mask'}
 OUTPUT_CAMERA_INFO_TOPIC = '/rodyn/camera_info'
 ROLLOUT_INFO_TOPIC = '/rodyn/rollout_info'
+UNCERTAINTY_TOPIC = '/rodyn/future_uncertainty'    # 32FC1: per-pixel std of depth over the samples (samples > 1)
 CANDIDATE_PLANS_TOPIC = '/rodyn/candidate_plans'   # Float32MultiArray [K, H, 8]: plans to score
 PLAN_SCORES_TOPIC = '/rodyn/plan_scores'           # Float32MultiArray [K, 2]: predicted return, spread
 ROBOT_DESCRIPTION_TOPIC = '/robot_description'   # std_msgs/String URDF, transient local (robot_state_publisher)

@@ -65,6 +65,7 @@ class Collector:
         for topic, cls in (('/rodyn/future_image', Image), ('/rodyn/future_depth', Image),
                            ('/rodyn/future_mask', Image), ('/rodyn/camera_info', CameraInfo),
                            ('/rodyn/rollout_info', String), ('/diagnostics', DiagnosticArray),
+                           ('/rodyn/future_uncertainty', Image),
                            (CAMERA_INFO_IN, CameraInfo)):
             self.node.create_subscription(cls, topic, lambda m, t=topic: self.msgs[t].append(m), qos)
         self.executor = SingleThreadedExecutor(context=self.ctx)
@@ -361,7 +362,8 @@ def test_published_values_equal_an_in_process_prediction(tiny, stream):
             return None
         info = json.loads(col.msgs['/rodyn/rollout_info'][0].data)
         if all(sum(stamp(x) in info['stamps_ns'] for x in col.msgs[t]) >= 8 for t in
-               ('/rodyn/future_image', '/rodyn/future_depth', '/rodyn/future_mask')):
+               ('/rodyn/future_image', '/rodyn/future_depth', '/rodyn/future_mask')) and sum(
+                stamp(x) in info['stamps_ns'] for x in col.msgs['/rodyn/future_uncertainty']) >= 4:
             return info
         return None
 
@@ -416,6 +418,12 @@ def test_published_values_equal_an_in_process_prediction(tiny, stream):
     np.testing.assert_allclose(depth, want.depth, rtol=FLOAT_RTOL, atol=FLOAT_ATOL, equal_nan=True)   # metres
     assert 0.05 < float(np.nanmedian(depth)) < 20.0, 'depth in metres'
     assert set(np.unique(mask)) <= {0, 255} and np.array_equal(mask, want.mask * 255)
+    # the samples' disagreement: per step, the std of depth over the 2 samples, and its summary in rollout_info
+    unc = {stamp(m): image_to_numpy(m) for m in col.msgs['/rodyn/future_uncertainty'] if stamp(m) in info['stamps_ns']}
+    assert sorted(unc) == info['stamps_ns']
+    for j, t in enumerate(info['stamps_ns']):
+        np.testing.assert_allclose(unc[t], np.std(want.depth[:, j], 0), rtol=1e-5, atol=1e-6, equal_nan=True)
+    assert len(info['disagreement']['depth_std_m']) == hzn == len(info['disagreement']['mask_split_fraction'])
     infos = [m for m in col.msgs['/rodyn/camera_info'] if stamp(m) in info['stamps_ns']][:hzn]
     assert sorted(stamp(m) for m in infos) == info['stamps_ns']          # one per step, stamped like the frames
     for m in infos:                                # the published resolution, intrinsics unchanged at 64x64

@@ -330,6 +330,8 @@ def test_evaluate_reports_models_and_baselines(trained, tmp_path):
     assert abs(base['psnr'] - np.mean(psnr)) < 1e-3 and abs(base['psnr_object'] - np.mean(psnr_obj)) < 1e-3
     f = res['action_following']['RoDyn']
     assert set(f) >= {'recorded', 'hold', 'mirrored', 'recorded_minus_hold'} and f['windows'] == 2
+    u = res['depth_uncertainty']['RoDyn']
+    assert u['windows'] == 2 and 0 < u['pixels'] <= 4000 and -1 <= u['spearman_pooled'] <= 1
     assert abs(f['recorded_minus_hold'] - (f['recorded'] - f['hold'])) < 1e-9
     assert set(res['tasks']) == {ds.store.episodes[int(ds[i]['episode'])]['task'] for i in (0, len(ds) - 1)}
     table = (tmp_path / 'table.md').read_text()
@@ -550,3 +552,20 @@ def test_evaluate_rendered_future_masks_row(trained, tmp_path):
     # the guidance differs, so the rollouts do (same seeds): the rows are not copies of each other
     assert res['results']['RoDyn']['mean']['psnr'] != res['results']['RoDyn, rendered masks']['mean']['psnr']
     assert '| RoDyn, rendered masks |' in (tmp_path / 'table.md').read_text()
+
+
+def test_depth_uncertainty_pairs_the_spread_with_the_error():
+    """Samples spread around the truth by a per-pixel amount: the spread ranks the error exactly (rho 1);
+    pixels invalid in any sample or the real frame are left out; the sample keeps at most per_window pixels."""
+    from rodyn_ros.eval.ranking import spearman
+    from rodyn_ros.eval.rollouts import depth_uncertainty
+
+    real = torch.full((2, 8, 8), 1.0)
+    scale = torch.linspace(0.01, 0.2, 128).view(2, 8, 8)
+    depth = torch.stack([real + scale, real + 3 * scale, real + 2 * scale])     # mean error 2s, spread ~0.8s
+    depth[0, 0, 0, 0] = float('nan')
+    real[1, 7, 7] = float('nan')
+    spread, error = depth_uncertainty(depth, real, np.random.default_rng(0))
+    assert spread.size == 126
+    assert spearman(spread, error) > 0.999
+    assert depth_uncertainty(depth, real, np.random.default_rng(0), per_window=10)[0].size == 10

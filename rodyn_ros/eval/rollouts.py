@@ -158,6 +158,24 @@ def imagine(model, ctx: dict[str, torch.Tensor], plan: torch.Tensor, future_mask
     return model.start(ctx, **kwargs).step(plan, future_masks)
 
 
+def depth_uncertainty(depth: torch.Tensor, real: torch.Tensor, rng: np.random.Generator, per_window: int = 2000
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The samples' disagreement against the error, per pixel: depth (N, K, h, w) of N samples, real (K, h, w)
+    -> (spread, error) at up to `per_window` random pixels valid in every sample and the real frame: spread =
+    standard deviation over the samples (what the node publishes on future_uncertainty), error = |mean over the
+    samples - real|."""
+    d, r = depth.double(), real.double()
+    valid = torch.isfinite(d).all(0) & torch.isfinite(r)
+    if not bool(valid.any()):
+        return np.zeros(0), np.zeros(0)
+    spread = d.std(0, unbiased=False)[valid].numpy()
+    error = (d.mean(0) - r).abs()[valid].numpy()
+    if spread.size > per_window:
+        keep = rng.choice(spread.size, per_window, replace=False)
+        spread, error = spread[keep], error[keep]
+    return spread, error
+
+
 FUTURE_MASKS = ('predicted', 'rendered', 'both')
 RENDERED = ', rendered masks'    # the row suffix of a model guided by the known future masks
 
@@ -205,6 +223,8 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
     by_task: dict[str, dict[str, list[list[dict[str, float]]]]] = defaultdict(lambda: defaultdict(list))
     follow: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     latency: dict[str, list[float]] = defaultdict(list)
+    unc_rng = np.random.default_rng(seed)
+    uncertainty: dict[str, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)   # per window, samples > 1
     clips: dict[str, list[torch.Tensor]] = defaultdict(list)   # rgb clips for FVD (first sample of each model)
     examples = []
     for n, i in enumerate(tqdm(idx, desc='evaluate', unit='win', disable=not progress)):
@@ -244,6 +264,8 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
                     shown[name] = pred
             window_scores[name] = per
             window_clips[name] = preds
+            if samples > 1 and r.depth is not None:
+                uncertainty[name].append(depth_uncertainty(r.depth[0].cpu(), real['depth'], unc_rng))
             if action_following and r.mask is not None and bool(real['robot_mask_valid'].all()):
                 for kind in PLANS:
                     if rendered and kind == 'mirrored':
@@ -288,13 +310,23 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
             f['recorded_minus_mirrored'] = f['recorded'] - f['mirrored']
         f['windows'] = len(kinds['recorded'])
         following[name] = f
+    from .ranking import spearman
+    unc = {}
+    for name, parts in uncertainty.items():
+        spread, error = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        per = [spearman(s, e) for s, e in parts if s.size > 10]
+        unc[name] = {'spearman_pooled': spearman(spread, error) if spread.size > 10 else float('nan'),
+                     'spearman_per_window_mean': float(np.nanmean(per)) if per else float('nan'),
+                     'pixels': int(spread.size), 'windows': len(parts),
+                     'mean_spread_m': float(spread.mean()) if spread.size else float('nan'),
+                     'mean_error_m': float(error.mean()) if error.size else float('nan')}
     horizon_curve = {'buckets': buckets, 'rows': {
         name: {str(hi): aggregate(per_bucket[hi])['mean'] for hi in per_bucket} for name, per_bucket in curve.items()}
     } if curve else None
     return {'windows': len(idx), 'context_frames': t0, 'horizon': horizon, 'samples': samples,
             'future_masks': future_masks,
             'temperature': temperature, 'top_k': top_k, 'results': table, 'tasks': tasks,
-            'action_following': following, 'horizon_curve': horizon_curve,
+            'action_following': following, 'horizon_curve': horizon_curve, 'depth_uncertainty': unc,
             'rollout_seconds': {k: {'mean': float(np.mean(v)), 'p95': float(np.percentile(v, 95))}
                                 for k, v in latency.items()},
             'examples': examples, 'fvd': fvd_table(i3d, clips, i3d_size) if i3d is not None else
@@ -368,6 +400,15 @@ def markdown(report: dict[str, Any]) -> str:
         for name, f in report['action_following'].items():
             lines.append(f'| {name} | {num(f, "recorded")} | {num(f, "hold")} | {num(f, "mirrored")} | '
                          f'{num(f, "recorded_minus_hold")} | {num(f, "recorded_minus_mirrored")} |')
+    if report.get('depth_uncertainty'):
+        lines += ['', 'Depth uncertainty: the per-pixel standard deviation of depth over the N samples (the node\'s '
+                  'future_uncertainty) against the per-pixel error of the samples\' mean depth, Spearman rho over '
+                  'valid pixels (up to 2000 per window).', '',
+                  '| model | rho, pooled | rho, mean per window | mean spread (m) | mean error (m) | pixels |',
+                  '| --- | --- | --- | --- | --- | --- |']
+        for name, u in report['depth_uncertainty'].items():
+            lines.append(f'| {name} | {u["spearman_pooled"]:.3f} | {u["spearman_per_window_mean"]:.3f} | '
+                         f'{u["mean_spread_m"]:.4f} | {u["mean_error_m"]:.4f} | {u["pixels"]} |')
     if isinstance(fvd, dict):
         lines += ['', f'FVD (I3D features, one clip per window, {report["windows"]} clips; lower is better):', '',
                   '| model | FVD ↓ |', '| --- | --- |'] + [f'| {k} | {v:.1f} |' for k, v in fvd.items()]

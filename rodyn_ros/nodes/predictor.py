@@ -336,8 +336,9 @@ class PredictorWiring:
         self.pub_info = create_publisher(CameraInfo, out['camera_info'], out_qos)
         self.pub_rollout = create_publisher(String, out['rollout_info'], out_qos)
         self.pub_scores = create_publisher(Float32MultiArray, out['plan_scores'], out_qos)
+        self.pub_unc = create_publisher(Image, out['uncertainty'], out_qos)
         self.outputs = [self.pub_image, self.pub_depth, self.pub_mask, self.pub_info, self.pub_rollout,
-                        self.pub_scores]
+                        self.pub_scores, self.pub_unc]
 
     def _create_inputs(self) -> None:
         p = self.p
@@ -817,6 +818,12 @@ class PredictorWiring:
                 'context_masks_valid': pred.context_masks_valid, 'future_masks': pred.future_masks}
         if pred.reward is not None:
             info['reward'] = pred.reward.round(4).tolist()
+        if pred.rgb.shape[0] > 1:   # the samples' disagreement per step: depth std (m), mask pixels not unanimous
+            with np.errstate(invalid='ignore'):
+                spread = np.std(pred.depth, axis=0)                              # (H, h, w), NaN where invalid
+            info['disagreement'] = {
+                'depth_std_m': [round(float(np.nanmean(s)), 5) if np.isfinite(s).any() else None for s in spread],
+                'mask_split_fraction': np.mean(pred.mask.min(0) != pred.mask.max(0), axis=(1, 2)).round(5).tolist()}
         self.pub_rollout.publish(String(data=json.dumps(info)))
         if streamed:
             return
@@ -826,6 +833,8 @@ class PredictorWiring:
             for j, stamp in enumerate(pred.stamps):
                 self._publish_frame(stamp, req, pred.rgb[s, j], pred.depth[s, j], pred.mask[s, j],
                                     small if s == 0 else None, now)
+        for j, stamp in enumerate(pred.stamps):
+            self._publish_uncertainty(stamp, req, pred.depth[:, j])
 
     def _step_publisher(self, req: Request):
         """stream_frames: the callback that publishes every sample's frame j as soon as step j is imagined
@@ -839,7 +848,17 @@ class PredictorWiring:
             for s in range(step.rgb.shape[0]):
                 self._publish_frame(step.stamp, req, step.rgb[s], step.depth[s], step.mask[s],
                                     small if s == 0 else None, now)
+            self._publish_uncertainty(step.stamp, req, step.depth)
         return publish
+
+    def _publish_uncertainty(self, stamp: int, req: Request, depth: np.ndarray) -> None:
+        """samples > 1: the per-pixel standard deviation of depth over the samples (m; NaN where any sample has
+        no depth) on future_uncertainty, stamped like the step's frames."""
+        if depth.shape[0] < 2:
+            return
+        with np.errstate(invalid='ignore'):
+            spread = np.std(depth, axis=0).astype(np.float32)
+        self.pub_unc.publish(numpy_to_image(spread, '32FC1', Image, make_header(Header, Time, stamp, req.frame_id)))
 
     def _small_intrinsics(self, req: Request):
         """The camera intrinsics at the predicted resolution (None before any camera_info)."""

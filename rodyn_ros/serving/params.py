@@ -104,7 +104,7 @@ def from_ros_yaml(cls: type[T], data: Mapping[str, Any], path: str = 'YAML') -> 
 def output_topics(prefix: str) -> dict[str, str]:
     """image / depth / mask / camera_info / rollout_info topics under `prefix`."""
     defaults = {**C.FUTURE_TOPICS, 'camera_info': C.OUTPUT_CAMERA_INFO_TOPIC, 'rollout_info': C.ROLLOUT_INFO_TOPIC,
-                'plan_scores': C.PLAN_SCORES_TOPIC}
+                'plan_scores': C.PLAN_SCORES_TOPIC, 'uncertainty': C.UNCERTAINTY_TOPIC}
     prefix = prefix.rstrip('/')
     return {k: prefix + t[len(OUTPUT_PREFIX):] for k, t in defaults.items()}
 
