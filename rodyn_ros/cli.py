@@ -12,6 +12,7 @@ from .config import ConfigError
 
 def main(argv: Sequence[str] | None = None) -> int:
     from . import export
+    from .control import mpc
     from .data import bag2dataset, check_store
     from .data.bag_source import BagError
     from .data.clip_store import ClipStoreError
@@ -59,6 +60,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                          'imagined vs real returns of noisy scripted episodes on held-out layouts (Spearman per task)'),
         'mbrl': (mbrl.build_parser, mbrl.run,
                  'MBPO-style DrQ-v2 with the world model as a learned simulator, and a real-only baseline'),
+        'mpc': (mpc.build_parser, mpc.run,
+                'model-predictive control in Meta-World: CEM with the real simulator, the world model, random plans'),
         'train-policy': (train_policy.build_parser, train_policy.run,
                          'train the point-cloud policy (DP3-style) on DP3-layout demos, real and/or imagined'),
         'eval-policy': (eval_policy.build_parser, eval_policy.run,

@@ -134,3 +134,44 @@ def line_chart(series: dict[str, list[tuple[float, float]]], title: str = '', xl
             cv2.circle(img, p, 3, c, -1)
         cv2.putText(img, name, (w - right - 170, top + 20 + 18 * i), font, 0.45, c, 1)
     return img
+
+
+def bar_chart(groups: dict[str, dict[str, tuple[float, float, float]]], title: str = '',
+              y_range: tuple[float, float] = (0.0, 1.0), size: tuple[int, int] = (640, 400)) -> np.ndarray:
+    """(H, W, 3) uint8 RGB: per group (e.g. a task) one bar per series (value, low, high) with its interval as
+    a whisker; a legend of the series. NaN values are left out."""
+    w, h = size
+    left, right, top, bottom = 50, 20, 40, 50
+    img = np.full((h, w, 3), 255, np.uint8)
+    y0, y1 = y_range
+    font, grey = cv2.FONT_HERSHEY_SIMPLEX, (60, 60, 60)
+
+    def py(y: float) -> int:
+        return int(h - bottom - (h - top - bottom) * (min(max(y, y0), y1) - y0) / max(y1 - y0, 1e-9))
+
+    for k in range(6):
+        y = y0 + (y1 - y0) * k / 5
+        cv2.line(img, (left, py(y)), (w - right, py(y)), (225, 225, 225), 1)
+        cv2.putText(img, f'{y:.2g}', (4, py(y) + 4), font, 0.4, grey, 1)
+    names = list(dict.fromkeys(n for g in groups.values() for n in g))
+    slot = (w - left - right) / max(1, len(groups))
+    bar = slot * 0.8 / max(1, len(names))
+    for gi, (group, series) in enumerate(groups.items()):
+        x_start = left + gi * slot + slot * 0.1
+        for si, name in enumerate(names):
+            if name not in series or not np.isfinite(series[name][0]):
+                continue
+            v, lo, hi = series[name]
+            c = LINE_COLORS[si % len(LINE_COLORS)]
+            x = int(x_start + si * bar)
+            cv2.rectangle(img, (x, py(v)), (int(x + bar * 0.85), py(y0)), c, -1)
+            xm = int(x + bar * 0.42)
+            cv2.line(img, (xm, py(lo)), (xm, py(hi)), (0, 0, 0), 1)
+            for yy in (lo, hi):
+                cv2.line(img, (xm - 4, py(yy)), (xm + 4, py(yy)), (0, 0, 0), 1)
+        cv2.putText(img, group, (int(x_start), h - bottom + 20), font, 0.45, (0, 0, 0), 1)
+    cv2.rectangle(img, (left, py(y1)), (w - right, py(y0)), (0, 0, 0), 1)
+    cv2.putText(img, title, (left, 25), font, 0.5, (0, 0, 0), 1)
+    for i, name in enumerate(names):
+        cv2.putText(img, name, (w - right - 150, top + 20 + 18 * i), font, 0.45, LINE_COLORS[i % len(LINE_COLORS)], 1)
+    return img

@@ -1,0 +1,321 @@
+"""`rodyn mpc`: closed-loop model-predictive control in Meta-World with the world model as the only model.
+
+Every `replan` frames the CEM planner (cem.py) proposes 4-D delta-action sequences of `horizon` frames, a
+model scores them by their predicted return, and the first `replan` actions of the best are executed in the
+real `MetaWorldPixelEnv`. The variants share the planner and its budget and differ only in the model:
+
+- `oracle`: the real simulator (its physics state saved, each candidate stepped from it, Meta-World's
+  rewards summed, the state restored): what the planner reaches with a perfect model;
+- `world_model`: `WorldModel.score` from the newest T0 observed frames (the real context the robot sees), the
+  reward head summed over the imagined frames; the 4-D candidates become the model's 8-D absolute actions by
+  integrating them (`deltas_to_targets`);
+- `random`: a uniform random sequence, no model (the floor).
+
+Layouts: episode i of a task uses layout seed 2 (seed_base x 100000 + i) + 1, the layout `rodyn sim --seed
+seed_base` gives its i-th validation episode: disjoint from the default checkpoint's training layouts (seed 1)
+and from the imitation experiment's evaluation (seed_base 1000). Success: Meta-World's `success` at any frame
+within `max_frames`. One CSV row per (variant, task, layout), appended as each episode ends: a rerun skips the
+rows it has (a folder made with other settings is refused). Then results.json, table.md (Wilson 95% intervals)
+and success.png.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import ConfigError, load_config, to_dict
+from ..paths import config_path, model_path
+from ..train.engine import parse_overrides
+from .cem import CEM, CEMConfig, random_plan
+
+VARIANTS = ('oracle', 'world_model', 'random')
+STEP_M = 0.01          # Meta-World moves its mocap 0.01 m per control step per unit action
+FIELDS = ('variant', 'task', 'layout_seed', 'success', 'frames', 'real_return', 'plan_seconds')
+
+
+@dataclass
+class MPCRunConfig:
+    tasks: list[str] = field(default_factory=lambda: ['push', 'drawer-open'])
+    variants: list[str] = field(default_factory=lambda: list(VARIANTS))
+    layouts: int = 20
+    seed_base: int = 2000
+    max_frames: int = 40
+    replan: int = 2
+    planner: CEMConfig = field(default_factory=CEMConfig)
+    world_model: str | None = None
+    samples: int = 1
+    temperature: float = 1.0
+    top_k: int | None = 100
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        bad = sorted(set(self.variants) - set(VARIANTS))
+        if bad:
+            raise ValueError(f'variants {bad} unknown; choose from {list(VARIANTS)}')
+        h = self.planner.horizon
+        if not (1 <= self.layouts <= 100_000 and 1 <= self.max_frames <= 125 and 1 <= self.replan <= h):
+            raise ValueError('need 1 <= layouts <= 100000, 1 <= max_frames <= 125 (500 control steps) and '
+                             f'1 <= replan <= planner.horizon, got {self.layouts}, {self.max_frames}, {self.replan}')
+        if self.seed_base == 1:
+            raise ValueError('seed_base 1 gives the default checkpoint\'s training layouts: choose another')
+        if self.samples < 1:
+            raise ValueError(f'samples must be >= 1, got {self.samples}')
+
+
+def layout_seed(seed_base: int, i: int) -> int:
+    return 2 * (seed_base * 100_000 + i) + 1
+
+
+def deltas_to_targets(state: np.ndarray, plans: np.ndarray, action_repeat: int = 4) -> np.ndarray:
+    """(8,) current EE state and (K, H, 4) delta plans -> (K, H, 8) absolute actions (the world model's action:
+    the EE pose + gripper of each future frame): positions integrated from the mocap's motion (0.01 m per control
+    step per unit action, `action_repeat` steps a frame; the hand follows with a lag), orientation held, the
+    gripper at the opening an effort holds (`policy.evaluate.Executor`'s model: effort -1 -> 1.0 open, +1 -> 0.4).
+    """
+    p = np.clip(np.asarray(plans, np.float64), -1, 1)
+    k, h = p.shape[:2]
+    out = np.empty((k, h, 8), np.float32)
+    out[..., :3] = state[:3] + np.cumsum(p[..., :3] * STEP_M * action_repeat, axis=1)
+    out[..., 3:7] = state[3:7]
+    out[..., 7] = 0.7 - 0.3 * p[..., 3]
+    return out
+
+
+class SimulatorModel:
+    """The oracle: candidates stepped in the real simulator from a saved physics state, which is restored."""
+
+    def __init__(self, env):
+        import mujoco
+
+        self.env, self.mj = env, mujoco
+
+    def _snapshot(self) -> dict[str, Any]:
+        mw = self.env.env
+        d = mw.data
+        return {'qpos': d.qpos.copy(), 'qvel': d.qvel.copy(), 'act': d.act.copy(), 'mocap_pos': d.mocap_pos.copy(),
+                'mocap_quat': d.mocap_quat.copy(), 'qacc_warmstart': d.qacc_warmstart.copy(), 'time': d.time,
+                'path': mw.curr_path_length, 'prev': np.copy(getattr(mw, '_prev_obs', None)),
+                'stable': np.copy(getattr(mw, '_last_stable_obs', None))}
+
+    def _restore(self, s: dict[str, Any]) -> None:
+        mw = self.env.env
+        d = mw.data
+        for k in ('qpos', 'qvel', 'act', 'mocap_pos', 'mocap_quat', 'qacc_warmstart'):
+            getattr(d, k)[:] = s[k]
+        d.time = s['time']
+        mw.curr_path_length = s['path']
+        if s['prev'].shape:
+            mw._prev_obs = s['prev'].copy()
+        if s['stable'].shape:
+            mw._last_stable_obs = s['stable'].copy()
+        self.mj.mj_forward(mw.model, d)
+
+    def __call__(self, plans: np.ndarray) -> np.ndarray:
+        mw, repeat = self.env.env, self.env.action_repeat
+        snap = self._snapshot()
+        returns = np.zeros(len(plans))
+        try:
+            for k, plan in enumerate(plans):
+                self._restore(snap)
+                for a in plan:
+                    for _ in range(repeat):
+                        if mw.curr_path_length >= mw.max_path_length - 1:
+                            break          # Meta-World refuses steps past its episode length
+                        returns[k] += float(mw.step(np.clip(a, -1, 1).astype(np.float32))[1])
+        finally:
+            self._restore(snap)
+        return returns
+
+
+class WorldModelScorer:
+    """The world model: the newest T0 observed frames as the context, each candidate's imagined return."""
+
+    def __init__(self, model, cfg: MPCRunConfig):
+        self.model, self.cfg = model, cfg
+        self.context: dict[str, np.ndarray] | None = None
+        self.state: np.ndarray | None = None
+        self.calls = 0
+
+    def observe(self, observations: list[dict[str, np.ndarray]], state: np.ndarray) -> None:
+        from ..sim.gym_env import context_from_observations
+        t0 = self.model.context_frames
+        frames = ([observations[0]] * max(0, t0 - len(observations)) + observations)[-t0:]   # the first repeated
+        self.context, self.state = context_from_observations(frames), np.asarray(state, np.float32)
+
+    def __call__(self, plans: np.ndarray) -> np.ndarray:
+        import torch
+
+        ctx = {k: torch.from_numpy(np.asarray(v))[None] for k, v in self.context.items()}
+        targets = torch.from_numpy(deltas_to_targets(self.state, plans))
+        r = self.model.score(ctx, targets, n_samples=self.cfg.samples, temperature=self.cfg.temperature,
+                             top_k=self.cfg.top_k, seed=self.cfg.seed + self.calls)
+        self.calls += 1
+        return r.reward[0].reshape(len(plans), self.cfg.samples, -1).sum(-1).mean(1).double().numpy()
+
+
+def run_episode(variant: str, task: str, seed: int, cfg: MPCRunConfig, model=None) -> dict[str, Any]:
+    from ..sim.gym_env import MetaWorldPixelEnv
+
+    env = MetaWorldPixelEnv(task, horizon=cfg.max_frames, seed=seed)
+    rng = np.random.default_rng([cfg.seed, seed, VARIANTS.index(variant)])
+    planner = CEM(cfg.planner, rng)
+    scorer = SimulatorModel(env) if variant == 'oracle' else WorldModelScorer(model, cfg) if variant == 'world_model' \
+        else None
+    plan_s, total, frames, success = 0.0, 0.0, 0, False
+    try:
+        obs, info = env.reset(seed=seed)
+        history = [obs]
+        while frames < cfg.max_frames and not success:
+            t = time.perf_counter()
+            if scorer is None:
+                plan = random_plan(cfg.planner, rng)
+            else:
+                if isinstance(scorer, WorldModelScorer):
+                    scorer.observe(history, env.ee_state)
+                plan, _ = planner.plan(scorer)
+            plan_s += time.perf_counter() - t
+            for a in plan[:cfg.replan]:
+                obs, r, _, truncated, info = env.step(a)
+                history = [*history[-7:], obs]
+                total += float(r)
+                frames += 1
+                success = success or bool(info['success'])
+                if success or truncated:
+                    break
+            planner.shift(cfg.replan)
+    finally:
+        env.close()
+    return {'variant': variant, 'task': task, 'layout_seed': seed, 'success': int(success), 'frames': frames,
+            'real_return': round(total, 4), 'plan_seconds': round(plan_s, 3)}
+
+
+def _read_rows(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    with open(path, newline='') as fh:
+        return [{**r, 'layout_seed': int(r['layout_seed']), 'success': int(r['success']), 'frames': int(r['frames']),
+                 'real_return': float(r['real_return']), 'plan_seconds': float(r['plan_seconds'])}
+                for r in csv.DictReader(fh)]
+
+
+def summarize(rows: list[dict[str, Any]], cfg: MPCRunConfig) -> dict[str, Any]:
+    from ..policy.evaluate import wilson_interval
+
+    out: dict[str, Any] = {}
+    for task in cfg.tasks:
+        for variant in cfg.variants:
+            sel = [r for r in rows if r['task'] == task and r['variant'] == variant]
+            n, s = len(sel), sum(r['success'] for r in sel)
+            lo, hi = wilson_interval(s, n) if n else (0.0, 1.0)
+            out.setdefault(task, {})[variant] = {
+                'episodes': n, 'successes': s, 'rate': s / n if n else float('nan'), 'wilson95': [lo, hi],
+                'mean_real_return': float(np.mean([r['real_return'] for r in sel])) if sel else float('nan'),
+                'plan_seconds_per_frame': (sum(r['plan_seconds'] for r in sel) / max(1, sum(r['frames'] for r in sel))
+                                           if sel else float('nan'))}
+    return out
+
+
+def markdown(summary: dict[str, Any], cfg: MPCRunConfig) -> str:
+    p = cfg.planner
+    lines = [f'CEM, {p.population} candidates x {p.iterations} iterations ({p.evaluations} plans scored per '
+             f're-plan), {p.horizon}-frame plans, re-planned every {cfg.replan} frames, at most {cfg.max_frames} '
+             f'frames; {cfg.layouts} held-out layouts per task (seed base {cfg.seed_base}). Success rate with the '
+             'Wilson 95% interval.', '',
+             '| task | ' + ' | '.join(cfg.variants) + ' |', '|' + ' --- |' * (len(cfg.variants) + 1)]
+    for task, rows in summary.items():
+        cells = []
+        for v in cfg.variants:
+            r = rows[v]
+            cells.append(f'{r["successes"]}/{r["episodes"]} = {r["rate"]:.2f} [{r["wilson95"][0]:.2f}, '
+                         f'{r["wilson95"][1]:.2f}]' if r['episodes'] else '-')
+        lines.append(f'| {task} | ' + ' | '.join(cells) + ' |')
+    lines += ['', '| task | variant | mean real return | planning time per frame |', '| --- | --- | --- | --- |']
+    for task, rows in summary.items():
+        for v in cfg.variants:
+            r = rows[v]
+            if r['episodes']:
+                lines.append(f'| {task} | {v} | {r["mean_real_return"]:.1f} | {r["plan_seconds_per_frame"]:.3f} s |')
+    return '\n'.join(lines)
+
+
+def save_plot(summary: dict[str, Any], cfg: MPCRunConfig, path: Path) -> Path:
+    from ..viz import bar_chart, save_png
+    groups = {task: {v: (rows[v]['rate'], *rows[v]['wilson95']) for v in cfg.variants if rows[v]['episodes']}
+              for task, rows in summary.items()}
+    return save_png(path, bar_chart(groups, 'MPC success rate (Wilson 95%)', y_range=(0.0, 1.0)))
+
+
+def run_experiment(cfg: MPCRunConfig, out: str | Path, progress: bool = True, model=None) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    settings = out / 'config.json'
+    want = to_dict(cfg)
+    if settings.exists() and json.loads(settings.read_text()) != want:
+        raise ConfigError(f'{out} holds an MPC run with other settings ({settings}): use another --out')
+    settings.write_text(json.dumps(want, indent=2))
+    csv_path = out / 'episodes.csv'
+    rows = _read_rows(csv_path)
+    done = {(r['variant'], r['task'], r['layout_seed']) for r in rows}
+    todo = [(v, t, layout_seed(cfg.seed_base, i)) for t in cfg.tasks for i in range(cfg.layouts) for v in cfg.variants]
+    todo = [job for job in todo if job not in done]
+    if model is None and any(v == 'world_model' for v, _, _ in todo):
+        from ..model.checkpoint_kinds import load_world_model
+        model = load_world_model(cfg.world_model or str(model_path('default/world_model')), 'cpu')
+        if not model.transformer.cfg.reward_head:
+            raise ConfigError('the world model has no reward head: it cannot score plans')
+        if cfg.planner.horizon > model.transformer.cfg.max_future_frames:
+            raise ConfigError(f'planner.horizon {cfg.planner.horizon} > the model\'s max_future_frames '
+                              f'{model.transformer.cfg.max_future_frames}')
+    new = not csv_path.exists()
+    with open(csv_path, 'a', newline='') as fh:
+        writer = csv.DictWriter(fh, FIELDS)
+        if new:
+            writer.writeheader()
+        bar = tqdm(todo, desc='mpc', unit='ep', disable=not progress)
+        for variant, task, seed in bar:
+            row = run_episode(variant, task, seed, cfg, model)
+            writer.writerow(row)
+            fh.flush()               # a row per finished episode: an interrupted run resumes after it
+            rows.append(row)
+            bar.set_postfix_str(f'{variant}/{task} {"solved" if row["success"] else "failed"}')
+    summary = summarize(rows, cfg)
+    (out / 'results.json').write_text(json.dumps({'config': want, 'results': summary}, indent=2))
+    (out / 'table.md').write_text(markdown(summary, cfg) + '\n')
+    save_plot(summary, cfg, out / 'success.png')
+    return summary
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = parser or argparse.ArgumentParser(prog='rodyn mpc', description=__doc__.split('\n')[0])
+    p.add_argument('--out', required=True, help='folder for episodes.csv, results.json, table.md, success.png')
+    p.add_argument('--config', help='YAML config (default: the packaged config/mpc_cpu.yaml)')
+    p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                   help='override a config key (dotted, YAML value), e.g. --set layouts=5 --set planner.population=8')
+    p.add_argument('--no-progress', action='store_true')
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = load_config(MPCRunConfig, args.config or config_path('mpc_cpu.yaml'), parse_overrides(args.set))
+    summary = run_experiment(cfg, args.out, progress=not args.no_progress)
+    print(markdown(summary, cfg))
+    print(f'wrote {Path(args.out) / "episodes.csv"}, results.json, table.md, success.png')
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(build_parser().parse_args(argv))
+
+
+if __name__ == '__main__':
+    sys.exit(main())
