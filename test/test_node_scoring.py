@@ -5,7 +5,12 @@ K beyond max_candidates) are refused with a counted reason; a flood is coalesced
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +19,21 @@ from test_nodes import Collector, next_domain, predictor_args, spawn, stop
 from tiny_models import write_tiny_checkpoints
 
 K, H = 5, 4
+REPO = Path(__file__).resolve().parents[1]
+
+
+def publishing(frame) -> tuple[threading.Event, threading.Thread]:
+    """Fresh frames (and poses) in the background while the example client runs, so the node has a context
+    and the client an EE pose; set the event to stop them."""
+    stop = threading.Event()
+
+    def loop():
+        while not stop.is_set():
+            frame(time.time_ns())
+            time.sleep(0.05)
+    thread = threading.Thread(target=loop, daemon=True)
+    thread.start()
+    return stop, thread
 
 
 @pytest.fixture(scope='module')
@@ -137,6 +157,17 @@ def test_candidate_plans_are_scored_refused_and_coalesced(tiny):
         served = len(answers()) - before
         assert 1 <= served < 50, served
         assert any(x['request'] == 'flood-99' for x in answers())        # the newest one wins
+        # the documented example client, as a user runs it against the live node
+        stop_frames, thread = publishing(frame)
+        try:
+            client = subprocess.run([sys.executable, str(REPO / 'examples' / 'score_plans.py'), '--k', '4',
+                                     '--horizon', '4', '--timeout', '60'], env={**os.environ, 'ROS_DOMAIN_ID': domain},
+                                    capture_output=True, text=True, timeout=120)
+        finally:
+            stop_frames.set()
+            thread.join()
+        assert client.returncode == 0, (client.stdout, client.stderr)
+        assert client.stdout.count('predicted return') == 4 and 'best: plan' in client.stdout
         d = col.diagnostics()
         coalesced = int(d.get('dropped: candidate plans coalesced (a newer request replaced them)', 0))
         assert coalesced >= 1 and served + coalesced <= 100, d    # the rest: beyond the subscription's depth 10
