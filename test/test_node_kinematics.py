@@ -127,3 +127,42 @@ def test_kinematic_startup_checks_fail_clearly(tiny, tmp_path):
     except ImportError:      # the PyPI wheels: /tf_static cannot be read, so the pose must be a parameter
         code, out = stop_after(spawn(predictor_args(*tiny, '-p', 'mask_source:=kinematic'), domain))
         assert code == 2 and 'camera_pose is empty and tf2_msgs is not installed here' in out, out
+
+
+def test_joint_trajectory_is_sampled_at_the_frame_times(tmp_path):
+    """Future frame j takes the positions at time_from_start (j + 1) * dt (linear between points, the last point
+    held), through forward kinematics of ee_link; the gripper from the trajectory where it names it."""
+    from builtin_interfaces.msg import Duration
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    from msg_adapters import Intrinsics, MessageFormatError
+    from rodyn_ros.serving.params import PredictorParams
+    from rodyn_ros.serving.robot_kinematics import RobotKinematics
+
+    urdf = tmp_path / 'arm.urdf'
+    urdf.write_text(URDF)
+    kin = RobotKinematics(PredictorParams(robot_model=str(urdf), ee_link='tip', camera_pose='0 0 1.5 1 0 0 0'))
+
+    def traj(names, times, rows):
+        return JointTrajectory(joint_names=names, points=[
+            JointTrajectoryPoint(positions=list(r), time_from_start=Duration(sec=int(t), nanosec=int(t % 1 * 1e9)))
+            for t, r in zip(times, rows)])
+
+    # joint1 from 0 to pi/2 over 0.2 s; frames every 0.05 s: 1/4, 1/2, 3/4, 1 of the way, then held
+    plan, (names, q) = kin.plan_from_trajectory(traj(['joint1', 'gripper'], [0.0, 0.2], [[0, 0.1], [np.pi / 2, 0.9]]),
+                                                0.05, 6, 0.5, 'gripper')
+    np.testing.assert_allclose(q[:, 0], np.pi / 2 * np.array([0.25, 0.5, 0.75, 1, 1, 1]), atol=1e-9)
+    angles = np.arctan2(plan[:, 1], plan[:, 0])           # the 0.5 m link's tip turns about z
+    np.testing.assert_allclose(angles, q[:, 0], atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(plan[:, :2], axis=1), 0.5, atol=1e-5)
+    np.testing.assert_allclose(plan[:, 7], [0.3, 0.5, 0.7, 0.9, 0.9, 0.9], atol=1e-6)
+    held, joints = kin.plan_from_trajectory(traj(['joint1'], [0.1], [[0.0]]), 0.05, 2, 0.25, 'gripper')
+    np.testing.assert_allclose(held[:, 7], 0.25)        # no gripper joint: the current value
+    masks = kin.future_masks(joints, Intrinsics(64, 64, 60.0, 60.0, 31.5, 31.5))
+    assert masks.shape == (2, 64, 64) and masks.any()
+    for bad, match in ((traj(['joint1'], [0.2, 0.1], [[0], [1]]), 'time_from_start must start >= 0 and increase'),
+                       (traj(['joint1', 'joint1'], [0.1], [[0, 0]]), 'named twice'),
+                       (traj(['joint1'], [0.1], [[0, 1]]), 'point 0 has 2 positions for 1 joints'),
+                       (traj(['elbow'], [0.1], [[0]]), 'joints joint1 of the robot model are not in the joint state')):
+        with pytest.raises(MessageFormatError, match=match):
+            kin.plan_from_trajectory(bad, 0.05, 4, 0.5, 'gripper')
