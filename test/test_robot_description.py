@@ -80,7 +80,11 @@ def test_unreadable_mesh_formats_fall_back_to_collision_or_fail_clearly(tmp_path
     with pytest.raises(RobotModelError, match=r"link base_link: mesh 'meshes/base.dae' is not a format MuJoCo reads "
                                               r"\(.stl, .obj, .msh\) and the link has no collision geometry"):
         RobotModel.from_urdf(text.replace('base.stl', 'base.dae'), base_dir=tmp_path)
-    for bad, match in (('<robot', 'not valid XML'), ('<mujoco/>', r'not a URDF: the root element is <mujoco>'),
+    entities = ''.join(f'<!ENTITY e{i} "' + f'&e{i - 1};' * 10 + '">' for i in range(1, 10))
+    bomb = (f'<?xml version="1.0"?><!DOCTYPE r [<!ENTITY e0 "lol">{entities}]>'
+            '<robot name="x"><link name="&e9;"/></robot>')
+    for bad, match in ((bomb, 'not valid XML: limit on input amplification'), ('<robot', 'not valid XML'),
+                        ('<mujoco/>', r'not a URDF: the root element is <mujoco>'),
                        ('<robot name="x"/>', 'the URDF has no <link>')):
         with pytest.raises(RobotModelError, match=match):
             RobotModel.from_urdf(bad)
