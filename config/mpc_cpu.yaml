@@ -20,3 +20,5 @@ samples: 1                   # imagined futures per candidate (their mean return
 temperature: 1.0             # token sampling temperature of the imagination
 top_k: 100                   # sample among the k most likely tokens (null: all)
 seed: 0                      # planner and imagination seed
+agreement_layouts: 5         # the diagnostic after the episodes: on this many layouts, 4 real states each, the
+                             #   world model's and the simulator's returns of the same candidates (Spearman); 0 = off

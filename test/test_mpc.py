@@ -3,6 +3,7 @@ physics snapshot restores the real episode exactly, and a tiny experiment writes
 resumes, and refuses a folder made with other settings."""
 from __future__ import annotations
 
+import json
 import os
 
 import numpy as np
@@ -70,8 +71,8 @@ def test_tiny_experiment_writes_resumes_and_refuses_other_settings(sim, tmp_path
     from rodyn_ros.model.checkpoint_kinds import load_world_model
 
     model = load_world_model(str(write_tiny_checkpoints(tmp_path / 'models')[0]), 'cpu')
-    cfg = MPCRunConfig(tasks=['push'], layouts=2, max_frames=4, planner=CEMConfig(population=3, elites=1,
-                                                                                  iterations=1))
+    cfg = MPCRunConfig(tasks=['push'], layouts=2, max_frames=4, agreement_layouts=1,
+                       planner=CEMConfig(population=3, elites=1, iterations=1))
     out = tmp_path / 'mpc'
     summary = run_experiment(cfg, out, progress=False, model=model)
     lines = (out / 'episodes.csv').read_text().splitlines()
@@ -79,9 +80,12 @@ def test_tiny_experiment_writes_resumes_and_refuses_other_settings(sim, tmp_path
     assert set(summary['push']) == {'oracle', 'world_model', 'random'}
     assert all(r['episodes'] == 2 and 0 <= r['wilson95'][0] <= r['wilson95'][1] <= 1 for r in summary['push'].values())
     assert (out / 'success.png').stat().st_size > 0 and '| push |' in (out / 'table.md').read_text()
+    agree = json.loads((out / 'agreement.json').read_text())['push']
+    assert agree['states'] == 4 and len(agree['spearman_per_state']) == 4 and 'Spearman rho' in (
+        out / 'table.md').read_text()
     run_experiment(cfg, out, progress=False, model=model)            # nothing left: no new rows
     assert len((out / 'episodes.csv').read_text().splitlines()) == 7
-    with pytest.raises(ConfigError, match='holds an MPC run with other settings'):
+    with pytest.raises(ConfigError, match=r'holds an MPC run with other settings \(layouts, max_frames, planner;'):
         run_experiment(MPCRunConfig(tasks=['push'], layouts=3), out, progress=False, model=model)
     with pytest.raises(ValueError, match='seed_base 1'):
         MPCRunConfig(seed_base=1)

@@ -38,6 +38,7 @@ from .cem import CEM, CEMConfig, random_plan
 
 VARIANTS = ('oracle', 'world_model', 'random')
 STEP_M = 0.01          # Meta-World moves its mocap 0.01 m per control step per unit action
+FREE_KEYS = ('agreement_layouts',)   # may change between runs in one folder (a diagnostic, not the episodes)
 FIELDS = ('variant', 'task', 'layout_seed', 'success', 'frames', 'real_return', 'plan_seconds')
 
 
@@ -55,6 +56,7 @@ class MPCRunConfig:
     temperature: float = 1.0
     top_k: int | None = 100
     seed: int = 0
+    agreement_layouts: int = 5
 
     def __post_init__(self) -> None:
         bad = sorted(set(self.variants) - set(VARIANTS))
@@ -223,7 +225,7 @@ def summarize(rows: list[dict[str, Any]], cfg: MPCRunConfig) -> dict[str, Any]:
     return out
 
 
-def markdown(summary: dict[str, Any], cfg: MPCRunConfig) -> str:
+def markdown(summary: dict[str, Any], cfg: MPCRunConfig, agreement: dict[str, Any] | None = None) -> str:
     p = cfg.planner
     lines = [f'CEM, {p.population} candidates x {p.iterations} iterations ({p.evaluations} plans scored per '
              f're-plan), {p.horizon}-frame plans, re-planned every {cfg.replan} frames, at most {cfg.max_frames} '
@@ -243,6 +245,18 @@ def markdown(summary: dict[str, Any], cfg: MPCRunConfig) -> str:
             r = rows[v]
             if r['episodes']:
                 lines.append(f'| {task} | {v} | {r["mean_real_return"]:.1f} | {r["plan_seconds_per_frame"]:.3f} s |')
+    if agreement:
+        lines += ['', 'Do imagined returns rank candidate plans as the real ones do? From real states along scripted '
+                  f'episodes, {cfg.planner.population} random candidates scored by the world model and by the '
+                  'simulator (`score_agreement`):', '',
+                  '| task | states | Spearman rho (mean per state) | imagined return: mean, spread in a state | '
+                  'real return: mean, spread in a state | real regret of the imagined best |',
+                  '| --- | --- | --- | --- | --- | --- |']
+        for task, a in agreement.items():
+            lines.append(f'| {task} | {a["states"]} | {a["spearman_per_state_mean"]:.3f} | '
+                         f'{a["imagined_return_mean"]:.2f}, {a["imagined_return_std_within_state"]:.2f} | '
+                         f'{a["real_return_mean"]:.2f}, {a["real_return_std_within_state"]:.2f} | '
+                         f'{a["regret_of_the_imagined_best"]:.2f} |')
     return '\n'.join(lines)
 
 
@@ -260,8 +274,12 @@ def run_experiment(cfg: MPCRunConfig, out: str | Path, progress: bool = True, mo
     out.mkdir(parents=True, exist_ok=True)
     settings = out / 'config.json'
     want = to_dict(cfg)
-    if settings.exists() and json.loads(settings.read_text()) != want:
-        raise ConfigError(f'{out} holds an MPC run with other settings ({settings}): use another --out')
+    if settings.exists():
+        have = json.loads(settings.read_text())
+        diff = sorted(k for k in set(have) | set(want) if k not in FREE_KEYS and have.get(k) != want.get(k))
+        if diff:
+            raise ConfigError(f'{out} holds an MPC run with other settings ({", ".join(diff)}; {settings}): use '
+                              'another --out')
     settings.write_text(json.dumps(want, indent=2))
     csv_path = out / 'episodes.csv'
     rows = _read_rows(csv_path)
@@ -289,8 +307,20 @@ def run_experiment(cfg: MPCRunConfig, out: str | Path, progress: bool = True, mo
             rows.append(row)
             bar.set_postfix_str(f'{variant}/{task} {"solved" if row["success"] else "failed"}')
     summary = summarize(rows, cfg)
-    (out / 'results.json').write_text(json.dumps({'config': want, 'results': summary}, indent=2))
-    (out / 'table.md').write_text(markdown(summary, cfg) + '\n')
+    agreement = None
+    if 'world_model' in cfg.variants and cfg.agreement_layouts > 0:
+        path = out / 'agreement.json'
+        if path.exists():
+            agreement = json.loads(path.read_text())
+        else:
+            if model is None:
+                from ..model.checkpoint_kinds import load_world_model
+                model = load_world_model(cfg.world_model or str(model_path('default/world_model')), 'cpu')
+            agreement = {t: score_agreement(cfg, model, t, cfg.agreement_layouts) for t in cfg.tasks}
+            path.write_text(json.dumps(agreement, indent=2))
+    (out / 'results.json').write_text(json.dumps({'config': want, 'results': summary, 'agreement': agreement},
+                                                 indent=2))
+    (out / 'table.md').write_text(markdown(summary, cfg, agreement) + '\n')
     save_plot(summary, cfg, out / 'success.png')
     return summary
 
@@ -319,3 +349,46 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == '__main__':
     sys.exit(main())
+
+
+def score_agreement(cfg: MPCRunConfig, model, task: str, layouts: int = 5, states: int = 4,
+                    walk_frames: int = 3) -> dict[str, Any]:
+    """Where a planner with the world model fails: from real states along scripted episodes (every
+    `walk_frames` frames of the scripted policy), the same `population` random candidates scored by the world
+    model and by the real simulator. Spearman rho per state between the two (does the imagined return rank the
+    candidates as the real one does?), and the scale of each (calibration)."""
+    from ..eval.ranking import spearman
+    from ..sim.gym_env import MetaWorldPixelEnv
+    from ..sim.scene import make_policy
+
+    rhos, wm_ret, sim_ret, best_regret = [], [], [], []
+    rng = np.random.default_rng(cfg.seed)
+    for i in range(layouts):
+        seed = layout_seed(cfg.seed_base, i)
+        env = MetaWorldPixelEnv(task, horizon=states * walk_frames + 1, seed=seed)
+        policy = make_policy(task)
+        sim, wm = SimulatorModel(env), WorldModelScorer(model, cfg)
+        try:
+            obs, info = env.reset(seed=seed)
+            history = [obs]
+            for _ in range(states):
+                cand = np.clip(0.6 * rng.standard_normal((cfg.planner.population, cfg.planner.horizon, 4)), -1, 1)
+                wm.observe(history, env.ee_state)
+                a, b = wm(cand.astype(np.float32)), sim(cand.astype(np.float32))
+                rhos.append(spearman(a, b))
+                wm_ret.append(a)
+                sim_ret.append(b)
+                best_regret.append(float(b.max() - b[int(np.argmax(a))]))
+                for _ in range(walk_frames):       # the scripted policy moves on to the next state
+                    obs, _, _, _, info = env.step(np.clip(policy.get_action(info['state']), -1, 1))
+                    history = [*history[-7:], obs]
+        finally:
+            env.close()
+    wm_all, sim_all = np.concatenate(wm_ret), np.concatenate(sim_ret)
+    return {'task': task, 'states': len(rhos), 'spearman_per_state_mean': float(np.nanmean(rhos)),
+            'spearman_per_state': [round(float(r), 4) for r in rhos],
+            'imagined_return_mean': float(wm_all.mean()), 'imagined_return_std_within_state':
+                float(np.mean([r.std() for r in wm_ret])),
+            'real_return_mean': float(sim_all.mean()), 'real_return_std_within_state':
+                float(np.mean([r.std() for r in sim_ret])),
+            'regret_of_the_imagined_best': float(np.mean(best_regret))}
