@@ -522,3 +522,37 @@ def test_motion_gate_copies_the_unmoved_reference_where_it_says_stay():
     assert not torch.equal(moved['rgb'][:, 0], batch['rgb'][:, 1])
     with pytest.raises(ValueError, match='needs motion: true'):
         TokenizerConfig(**{**TINY, 'reference': True, 'motion_gate': True})
+
+
+def test_gate_target_opens_the_motion_gate_where_the_moved_reference_is_nearer():
+    """loss.gate_target: the target is 1 where the warped rgb is nearer the real frame, 0 where the unmoved one
+    is, and pixels within gate_margin do not count; through the tokenizer its gradient reaches the gate's head
+    (model.motion_gate) and points the right way."""
+    from rodyn_ros.model.losses import gate_target_loss
+
+    target = torch.zeros(1, 3, 4, 4)
+    warped, unmoved = target.clone(), target.clone()
+    unmoved[..., :2, :] = 0.5                  # top half: the moved reference is right
+    warped[..., 2:, :2] = 0.5                  # bottom left: the unmoved one is; bottom right: a tie
+    logit = torch.zeros(1, 1, 4, 4, requires_grad=True)
+    loss = gate_target_loss(logit, warped, unmoved, target, margin=0.02)
+    loss.backward()
+    g = logit.grad[0, 0]
+    assert (g[:2] < 0).all() and (g[2:, :2] > 0).all() and (g[2:, 2:] == 0).all()   # open / shut / no say
+    assert float(loss.detach()) == pytest.approx(float(torch.log(torch.tensor(2.0))), rel=1e-5)
+    assert float(gate_target_loss(logit, target, target, target, 0.02)) == 0.0         # nothing decided
+
+    torch.manual_seed(0)
+    cfg = TokenizerRunConfig(model=TokenizerConfig(**{**TINY, 'reference': True, 'motion': True,
+                                                      'motion_gate': True}),
+                             loss=LossConfig(warp=0.5, gate_target=1.0),
+                             train=TrainConfig(context_frames=2, future_frames=2))
+    model = Tokenizer(cfg.model)
+    with torch.no_grad():                      # a non-zero flow, so the warped reference differs from the unmoved
+        model.dynamics_decoder.flow_coarse.bias.fill_(0.3)
+    batch = sample_batch()
+    inputs = model.prepare(batch)
+    loss, logs = compute_loss(model, model(inputs, 2), inputs, batch, cfg)
+    assert logs['dynamics/gate_target'] > 0
+    loss.backward()
+    assert float(model.dynamics_decoder.flow_stay.weight.grad.abs().sum()) > 0

@@ -34,6 +34,10 @@ class LossConfig:
                                     #   learning where the gate hands a pixel to the new content)
     flow_object: float = 0.0        # L1 (pixels) between the flow on a moved object's pixels and its mask's
                                     #   centroid shift (stores with object_mask; model.motion)
+    gate_target: float = 0.0        # BCE supervising model.motion_gate per pixel: open (moved reference) where
+                                    #   the warped rgb is nearer the target than the unmoved one, closed where it
+                                    #   is farther, by more than gate_margin; undecided pixels do not count
+    gate_margin: float = 0.02       # (normalized rgb units, mean over channels) the difference that decides
 
     def __post_init__(self) -> None:
         if self.perceptual > 0 and not self.perceptual_weights:
@@ -73,6 +77,22 @@ def reconstruction_losses(pred: dict[str, torch.Tensor], target: dict[str, torch
         terms['mask_bce'] = _wmean(bce, present)
         terms['mask_dice'] = dice_loss(pred['mask'], target['mask'][:, :1], present)
     return terms
+
+
+def gate_target_loss(moved_logit: torch.Tensor, warped: torch.Tensor, unmoved: torch.Tensor, target: torch.Tensor,
+                     margin: float) -> torch.Tensor:
+    """The motion gate's own target (all (N, C, H, W), logit (N, 1, H, W)): 1 where the moved reference is
+    nearer the real frame than the unmoved one by more than `margin` (mean absolute rgb error over channels), 0
+    where it is farther by that much; BCE over the decided pixels (0 when none is). Why: the gate was left to
+    learn from the reconstruction alone and barely opened (docs/model.md, "Objects that move"): where the content
+    path redraws a pixel anyway, choosing the moved reference changes the loss little."""
+    err_w = (warped.detach() - target).abs().mean(1, keepdim=True)
+    err_u = (unmoved.detach() - target).abs().mean(1, keepdim=True)
+    decided = ((err_w - err_u).abs() > margin).to(moved_logit.dtype)
+    if not bool(decided.any()):
+        return moved_logit.new_zeros(())
+    bce = F.binary_cross_entropy_with_logits(moved_logit, (err_w < err_u).to(moved_logit.dtype), reduction='none')
+    return _wmean(bce, decided)
 
 
 class PerceptualLoss(nn.Module):

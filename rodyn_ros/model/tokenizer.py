@@ -346,7 +346,10 @@ class Decoder(nn.Module):
             warped = warp_reference(reference, flow)
             content['warped'], content['flow'] = warped, flow
             if self.flow_stay is not None:
-                moved = torch.sigmoid(self._unpatchify(self.flow_stay(chunks['rgb']), 1))
+                moved_logit = self._unpatchify(self.flow_stay(chunks['rgb']), 1)
+                moved = torch.sigmoid(moved_logit)
+                # for loss.gate_target: the gate's logit and the unmoved rgb it chooses against
+                content['moved_logit'], content['unmoved_rgb'] = moved_logit, reference['rgb']
                 reference = {m: moved * warped[m] + (1 - moved) * reference[m].to(warped[m].dtype)
                              for m in reference}
             else:
@@ -562,6 +565,9 @@ class Tokenizer(nn.Module):
             if self.cfg.reference:
                 if self.cfg.motion:
                     out['dynamics_warped'], out['dynamics_flow'] = content.pop('warped'), content.pop('flow')
+                if 'moved_logit' in content:
+                    out['dynamics_moved_logit'] = content.pop('moved_logit')
+                    out['dynamics_unmoved_rgb'] = content.pop('unmoved_rgb')
                 out['dynamics_content'] = content
         return out
 

@@ -27,6 +27,7 @@ from ..model.losses import (
     LossConfig,
     PatchDiscriminator,
     PerceptualLoss,
+    gate_target_loss,
     hinge_d_loss,
     hinge_g_loss,
     object_flow_loss,
@@ -108,6 +109,11 @@ def compute_loss(model: Tokenizer, out: dict, inputs: dict[str, torch.Tensor], b
             warped = {m: v.flatten(0, 1).float() for m, v in out[f'{part}_warped'].items()}
             w_terms = reconstruction_losses(warped, target, robot[:, sl].flatten(0, 1), lc, obj)
             terms['warp'] = sum(getattr(lc, name) * value for name, value in w_terms.items())
+        if lc.gate_target > 0 and f'{part}_moved_logit' in out:
+            terms['gate_target'] = gate_target_loss(out[f'{part}_moved_logit'].flatten(0, 1).float(),
+                                                    out[f'{part}_warped']['rgb'].flatten(0, 1).float(),
+                                                    out[f'{part}_unmoved_rgb'].flatten(0, 1).float(),
+                                                    target['rgb'], lc.gate_margin)
         if lc.flow_object > 0 and f'{part}_flow' in out and 'object_mask' in batch:
             every = _present_mask(batch, 'object_mask')
             ref = every[:, t0 - 1:t0].expand(-1, every.shape[1] - t0, -1, -1, -1).flatten(0, 1)
