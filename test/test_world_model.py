@@ -428,6 +428,9 @@ def test_bundled_default_checkpoint_loads_and_rolls_out():
     assert r.rgb.shape == (2, 1, 8, 64, 64, 3) and torch.isfinite(r.depth).any()
     real = ctx['rgb'][:, -1].float()
     assert (r.rgb[:, 0, 0].float() - real).abs().mean() < 40      # the first imagined frame resembles the scene
+    one = {k: v[:1] for k, v in ctx.items()}                         # scores only (the motion gate's mask-only
+    s = wm.score(one, torch.cat([plan, plan], 1)[:1].repeat(3, 1, 1), temperature=0)   # decode path)
+    assert s.reward.shape == (1, 3, 8) and s.rgb is None and s.mask.shape == (1, 3, 8, 64, 64)
     net = load_mask_net(model_path('default/mask_net'))
     assert net.predict(ctx['rgb'][0], ctx['depth'][0]).shape == (2, 64, 64)
 

@@ -349,7 +349,8 @@ class Decoder(nn.Module):
                 moved_logit = self._unpatchify(self.flow_stay(chunks['rgb']), 1)
                 moved = torch.sigmoid(moved_logit)
                 # for loss.gate_target: the gate's logit and the unmoved rgb it chooses against
-                content['moved_logit'], content['unmoved_rgb'] = moved_logit, reference['rgb']
+                if 'rgb' in reference:   # (a mask-only decode blends the mask alone)
+                    content['moved_logit'], content['unmoved_rgb'] = moved_logit, reference['rgb']
                 reference = {m: moved * warped[m] + (1 - moved) * reference[m].to(warped[m].dtype)
                              for m in reference}
             else:
