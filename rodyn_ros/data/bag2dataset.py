@@ -260,8 +260,7 @@ def _resolve_topics(src: BagSource, cfg: Bag2DatasetConfig, report: BagReport) -
                 report.notes.append(f'no ee_pose topic {topic!r}: the EE pose is link {rc.ee_link!r} by forward '
                                     'kinematics')
             elif role == 'robot_mask' and rc.masks != 'never':
-                report.notes.append(f'no robot_mask topic {topic!r}: masks rendered from the robot model where it '
-                                    'can be built (robot_mask line above)')
+                pass    # the report's robot_mask line says where the masks came from instead (or why they are absent)
             else:
                 report.notes.append(f'no {role} topic {topic!r}: {role} marked absent')
             continue
