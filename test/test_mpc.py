@@ -80,9 +80,9 @@ def test_tiny_experiment_writes_resumes_and_refuses_other_settings(sim, tmp_path
     assert set(summary['push']) == {'oracle', 'world_model', 'random'}
     assert all(r['episodes'] == 2 and 0 <= r['wilson95'][0] <= r['wilson95'][1] <= 1 for r in summary['push'].values())
     assert (out / 'success.png').stat().st_size > 0 and '| push |' in (out / 'table.md').read_text()
-    agree = json.loads((out / 'agreement.json').read_text())['push']
-    assert agree['states'] == 4 and len(agree['spearman_per_state']) == 4 and 'Spearman rho' in (
-        out / 'table.md').read_text()
+    agree = json.loads((out / 'agreement.json').read_text())['push, actions x0.3']
+    assert agree['states'] == 4 and agree['action_scale'] == 0.3 and len(agree['spearman_per_state']) == 4
+    assert 'Spearman rho' in (out / 'table.md').read_text()
     run_experiment(cfg, out, progress=False, model=model)            # nothing left: no new rows
     assert len((out / 'episodes.csv').read_text().splitlines()) == 7
     with pytest.raises(ConfigError, match=r'holds an MPC run with other settings \(layouts, max_frames, planner;'):

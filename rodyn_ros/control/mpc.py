@@ -247,10 +247,10 @@ def markdown(summary: dict[str, Any], cfg: MPCRunConfig, agreement: dict[str, An
                 lines.append(f'| {task} | {v} | {r["mean_real_return"]:.1f} | {r["plan_seconds_per_frame"]:.3f} s |')
     if agreement:
         lines += ['', 'Do imagined returns rank candidate plans as the real ones do? From real states along scripted '
-                  f'episodes, {cfg.planner.population} random candidates scored by the world model and by the '
-                  'simulator (`score_agreement`):', '',
-                  '| task | states | Spearman rho (mean per state) | imagined return: mean, spread in a state | '
-                  'real return: mean, spread in a state | real regret of the imagined best |',
+                  f'episodes, {cfg.planner.population} random candidates (the planner\'s first draws, and the same '
+                  'at 0.3x the speed) scored by the world model and by the simulator (`score_agreement`):', '',
+                  '| task, candidates | states | Spearman rho (mean per state) | imagined return: mean, spread in a '
+                  'state | real return: mean, spread in a state | real regret of the imagined best |',
                   '| --- | --- | --- | --- | --- | --- |']
         for task, a in agreement.items():
             lines.append(f'| {task} | {a["states"]} | {a["spearman_per_state_mean"]:.3f} | '
@@ -316,7 +316,9 @@ def run_experiment(cfg: MPCRunConfig, out: str | Path, progress: bool = True, mo
             if model is None:
                 from ..model.checkpoint_kinds import load_world_model
                 model = load_world_model(cfg.world_model or str(model_path('default/world_model')), 'cpu')
-            agreement = {t: score_agreement(cfg, model, t, cfg.agreement_layouts) for t in cfg.tasks}
+            agreement = {f'{t}, actions x{scale:g}': score_agreement(cfg, model, t, cfg.agreement_layouts,
+                                                                  action_scale=scale)
+                         for t in cfg.tasks for scale in (1.0, 0.3)}
             path.write_text(json.dumps(agreement, indent=2))
     (out / 'results.json').write_text(json.dumps({'config': want, 'results': summary, 'agreement': agreement},
                                                  indent=2))
@@ -352,11 +354,12 @@ if __name__ == '__main__':
 
 
 def score_agreement(cfg: MPCRunConfig, model, task: str, layouts: int = 5, states: int = 4,
-                    walk_frames: int = 3) -> dict[str, Any]:
+                    walk_frames: int = 3, action_scale: float = 1.0) -> dict[str, Any]:
     """Where a planner with the world model fails: from real states along scripted episodes (every
     `walk_frames` frames of the scripted policy), the same `population` random candidates scored by the world
     model and by the real simulator. Spearman rho per state between the two (does the imagined return rank the
-    candidates as the real one does?), and the scale of each (calibration)."""
+    candidates as the real one does?), and the scale of each (calibration). The candidates are the planner's
+    first draws (std init_std) times `action_scale` (< 1: slower motions, nearer the demos' own)."""
     from ..eval.ranking import spearman
     from ..sim.gym_env import MetaWorldPixelEnv
     from ..sim.scene import make_policy
@@ -372,7 +375,8 @@ def score_agreement(cfg: MPCRunConfig, model, task: str, layouts: int = 5, state
             obs, info = env.reset(seed=seed)
             history = [obs]
             for _ in range(states):
-                cand = np.clip(0.6 * rng.standard_normal((cfg.planner.population, cfg.planner.horizon, 4)), -1, 1)
+                cand = np.clip(action_scale * cfg.planner.init_std
+                               * rng.standard_normal((cfg.planner.population, cfg.planner.horizon, 4)), -1, 1)
                 wm.observe(history, env.ee_state)
                 a, b = wm(cand.astype(np.float32)), sim(cand.astype(np.float32))
                 rhos.append(spearman(a, b))
@@ -385,7 +389,8 @@ def score_agreement(cfg: MPCRunConfig, model, task: str, layouts: int = 5, state
         finally:
             env.close()
     wm_all, sim_all = np.concatenate(wm_ret), np.concatenate(sim_ret)
-    return {'task': task, 'states': len(rhos), 'spearman_per_state_mean': float(np.nanmean(rhos)),
+    return {'task': task, 'action_scale': action_scale, 'states': len(rhos),
+            'spearman_per_state_mean': float(np.nanmean(rhos)),
             'spearman_per_state': [round(float(r), 4) for r in rhos],
             'imagined_return_mean': float(wm_all.mean()), 'imagined_return_std_within_state':
                 float(np.mean([r.std() for r in wm_ret])),
