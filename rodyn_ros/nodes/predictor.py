@@ -869,6 +869,10 @@ class PredictorWiring:
         """One imagined frame on the image / depth / mask topics (and camera_info), stamped with the time it
         depicts; counted for 'frames in the future at publish'."""
         h = make_header(Header, Time, stamp, req.frame_id)
+        if not self.first_frame_logged:   # before its publishes: a subscriber that stops the node on the first
+            self.first_frame_logged = True  # frame must not race this line into a closed rosout
+            self.get_logger().info(f'first imagined frame published {time.monotonic() - self.started:.1f} s after '
+                                   'start')
         self.frames_published += 1
         self.frames_ahead += int(stamp > now)
         self.pub_image.publish(numpy_to_image(rgb, 'rgb8', Image, h))
@@ -876,10 +880,6 @@ class PredictorWiring:
         self.pub_mask.publish(numpy_to_image(mask * np.uint8(255), 'mono8', Image, h))
         if small is not None:
             self.pub_info.publish(intrinsics_to_camera_info(small, CameraInfo, h))
-        if not self.first_frame_logged:
-            self.first_frame_logged = True
-            self.get_logger().info(f'first imagined frame published {time.monotonic() - self.started:.1f} s after '
-                                   'start')
 
     # -- health --------------------------------------------------------------------------------------------
     def publish_diagnostics(self) -> None:

@@ -75,15 +75,17 @@ class LocalRunner:
         actions = torch.from_numpy(plan[None].astype(np.float32))
         size = ctx['rgb'].shape[1:3]
         if on_step is None:
+            known_masks = {'future_masks': fm} if fm is not None else {}    # only where there are any
             r = self.model.rollout(batch, actions, n_samples=self.samples, temperature=self.temperature,
-                                   top_k=self.top_k, seed=seed, passes=self.passes, future_masks=fm)
+                                   top_k=self.top_k, seed=seed, passes=self.passes, **known_masks)
             return _frames(r, size)
         with torch.no_grad():
             session = self.model.start(batch, n_samples=self.samples, temperature=self.temperature,
                                        top_k=self.top_k, seed=seed, passes=self.passes)
             steps = []
             for j in range(actions.shape[1]):
-                parts = _frames(session.step(actions[:, j], None if fm is None else fm[:, j:j + 1]), size)
+                step = session.step(actions[:, j]) if fm is None else session.step(actions[:, j], fm[:, j:j + 1])
+                parts = _frames(step, size)
                 on_step(j, *(None if x is None else x[:, 0] for x in parts))
                 steps.append(parts)
         return tuple(None if parts[0] is None else np.concatenate(parts, 1) for parts in zip(*steps))
