@@ -155,3 +155,68 @@ def test_a_looping_player_restarts_without_its_start_delay(tmp_path):
     assert len(arrivals) >= 3 * 53, len(arrivals)
     gaps = np.diff(arrivals)
     assert gaps.max() < 1.5, f'a pause of {gaps.max():.2f} s between colour frames (loop restart)'
+
+
+def test_latched_topics_reach_a_late_subscriber_and_uninstalled_types_are_skipped(tmp_path):
+    """A robot's recording: /robot_description recorded from a latched (transient local) publisher, /tf of
+    tf2_msgs (not installed with the PyPI wheels). The player offers the first transient local, so a subscriber
+    that starts after it was published still gets it, and skips the second with one warning instead of failing."""
+    import time
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+
+    from rodyn_ros.sim.sim_bag import LATCHED_QOS
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    T = ts.types
+    bag = tmp_path / 'robot'
+    t0 = 1_700_000_000 * 10**9
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        cd = w.add_connection('/robot_description', 'std_msgs/msg/String', typestore=ts,
+                              offered_qos_profiles=LATCHED_QOS)
+        ctf = w.add_connection('/tf', 'tf2_msgs/msg/TFMessage', typestore=ts)
+        cj = w.add_connection(JOINTS, 'sensor_msgs/msg/JointState', typestore=ts)
+        w.write(cd, t0, ts.serialize_cdr(T['std_msgs/msg/String'](data='<robot name="r"/>'), 'std_msgs/msg/String'))
+        for i in range(40):
+            t = t0 + (i + 1) * 50_000_000
+            hdr = T['std_msgs/msg/Header'](stamp=T['builtin_interfaces/msg/Time'](sec=t // 10**9, nanosec=t % 10**9),
+                                           frame_id='base_link')
+            w.write(ctf, t, ts.serialize_cdr(T['tf2_msgs/msg/TFMessage'](transforms=[]), 'tf2_msgs/msg/TFMessage'))
+            js = T['sensor_msgs/msg/JointState'](header=hdr, name=['gripper'], position=np.array([0.01]),
+                                                 velocity=np.array([], float), effort=np.array([], float))
+            w.write(cj, t + 1000, ts.serialize_cdr(js, 'sensor_msgs/msg/JointState'))
+    _domain[0] += 1
+    domain = _domain[0]
+    env = {**os.environ, 'ROS_DOMAIN_ID': str(domain), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+           'PYTHONPATH': str(REPO), 'OMP_NUM_THREADS': '1', 'PYTHONUNBUFFERED': '1'}
+    player = subprocess.Popen([sys.executable, '-m', 'rodyn_ros.nodes.player', str(bag), '--ros-args', '-p',
+                               'start_delay_s:=0.0', '-p', 'rate:=0.2', '-p', 'plan_horizon:=0'], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    try:
+        time.sleep(2.0)                       # the description went out before this subscriber existed
+        node = rclpy.create_node('late', context=ctx)
+        got = []
+        node.create_subscription(String, '/robot_description', got.append,
+                                 QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(node)
+        end = time.time() + 20
+        while not got and time.time() < end:
+            executor.spin_once(timeout_sec=0.1)
+        assert got and got[0].data == '<robot name="r"/>'
+        executor.shutdown()
+        node.destroy_node()
+    finally:
+        ctx.try_shutdown()
+        out = player.communicate(timeout=60)[0] if player.wait(timeout=60) is not None else ''
+    assert player.returncode == 0 and 'Traceback' not in out, out[-3000:]
+    try:
+        import tf2_msgs  # noqa: F401
+    except ImportError:
+        assert '/tf: message type tf2_msgs/msg/TFMessage is not installed here: not played' in out, out[-3000:]

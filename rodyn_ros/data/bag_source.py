@@ -113,6 +113,18 @@ def _metadata_counts(path: Path) -> dict[str, int]:
     return counts
 
 
+def _latched_topics(connections) -> set[str]:
+    """Topics recorded from a transient-local (latched) publisher (/robot_description, /tf_static), from the
+    offered QoS profiles the recorder stored; anything unexpected there counts as not latched."""
+    out = set()
+    for c in connections:
+        for q in getattr(getattr(c, 'ext', None), 'offered_qos_profiles', None) or []:
+            durability = getattr(getattr(q, 'durability', None), 'value', getattr(q, 'durability', None))
+            if durability == 1:          # QosDurability.TRANSIENT_LOCAL
+                out.add(c.topic)
+    return out
+
+
 class BagSource:
     """Open a bag, list its topics, iterate raw messages, deserialize them."""
 
@@ -123,11 +135,13 @@ class BagSource:
         self.status = ReadStatus()
         self._reader: AnyReader | None = None
         self._salvage_files: list[Path] = []
+        self.latched: set[str] = set()
         try:
             self._reader = AnyReader([self.path], default_typestore=self.typestore)
             self._reader.open()
             self.topics = {t: i.msgtype for t, i in self._reader.topics.items()}
             self.counts = {t: int(i.msgcount) for t, i in self._reader.topics.items()}
+            self.latched = _latched_topics(self._reader.connections)
         except Exception as exc:  # noqa: BLE001 - rosbags raises many types on hostile files
             if self.storage != 'mcap' or not isinstance(exc, AnyReaderError):
                 raise BagError(f'{self.path}: cannot open {self.storage} bag: {type(exc).__name__}: {exc}') from exc

@@ -27,7 +27,7 @@ from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Float32MultiArray, MultiArrayDimension
@@ -157,7 +157,7 @@ class Player(Node):
         """Before exiting: wait (bounded) until every reliable subscriber acknowledged the last messages, so the
         tail of a recording is not lost when the process ends right after publishing it."""
         deadline = time.monotonic() + timeout_s   # in all, however many topics
-        for pub in [*self.pubs.values(), self.plan_pub]:
+        for pub in [p for p in self.pubs.values() if p is not None] + [self.plan_pub]:
             left = deadline - time.monotonic()
             if left <= 0 or self.stopped.is_set() or not self.context.ok():
                 return
@@ -167,9 +167,20 @@ class Player(Node):
         self.stopped.set()
         self.thread.join(timeout=5.0)
 
-    def publisher(self, topic: str, msgtype: str):
+    def publisher(self, topic: str, msgtype: str, latched: bool = False):
+        """The topic's publisher; None (warned once) when its message type is not installed here (e.g.
+        tf2_msgs from the PyPI wheels). A topic recorded from a latched publisher is offered transient local, as
+        `ros2 bag play` does, so a node that starts later still gets /robot_description and /tf_static."""
         if topic not in self.pubs:
-            self.pubs[topic] = self.create_publisher(ros_class(msgtype), topic, self.qos)
+            try:
+                cls = ros_class(msgtype)
+            except (ImportError, AttributeError, ValueError):
+                self.get_logger().warning(f'{topic}: message type {msgtype} is not installed here: not played')
+                self.pubs[topic] = None
+                return None
+            qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL) if latched else self.qos
+            self.pubs[topic] = self.create_publisher(cls, topic, qos)
         return self.pubs[topic]
 
     def wait(self, target_wall: float) -> bool:
@@ -216,9 +227,8 @@ class Player(Node):
                 self.get_logger().warning(f'{path}: {src.status.damage}')
             track = bag_states(src, a.ee_pose_topic, a.joint_state_topic, a.gripper_joint) if a.plan_horizon else None
             wanted = a.topic_list
-            topics = [t for t in src.topics if not wanted or t in wanted]
-            for t in topics:
-                self.publisher(t, src.topics[t])
+            topics = [t for t in src.topics if (not wanted or t in wanted)
+                      and self.publisher(t, src.topics[t], t in src.latched) is not None]
             images = [t for t in topics if src.topics[t] in ('sensor_msgs/msg/Image',
                                                               'sensor_msgs/msg/CompressedImage')]
             if not self.wait_for_subscribers(images, track is not None):   # let subscribers discover us
