@@ -166,3 +166,46 @@ def test_joint_trajectory_is_sampled_at_the_frame_times(tmp_path):
                        (traj(['elbow'], [0.1], [[0]]), 'joints joint1 of the robot model are not in the joint state')):
         with pytest.raises(MessageFormatError, match=match):
             kin.plan_from_trajectory(bad, 0.05, 4, 0.5, 'gripper')
+
+
+def test_the_camera_pose_from_static_transforms(tmp_path, typestore):
+    """camera_pose '' : the node's kinematics find the optical frame through /tf_static messages (here rosbags'
+    TFMessage objects, the same fields as tf2_msgs'), from the colour images' frame_id; until the chain
+    connects, masks are absent and the reason is shown."""
+    from msg_adapters import Intrinsics
+    from rodyn_ros.serving.params import PredictorParams
+    from rodyn_ros.serving.robot_kinematics import RobotKinematics
+
+    T = typestore.types
+    urdf = tmp_path / 'arm.urdf'
+    urdf.write_text(URDF)
+    kin = RobotKinematics(PredictorParams(robot_model=str(urdf), mask_source='kinematic'))
+
+    def tf(parent, child, xyz, q):
+        return T['geometry_msgs/msg/TransformStamped'](
+            header=T['std_msgs/msg/Header'](stamp=T['builtin_interfaces/msg/Time'](sec=0, nanosec=0), frame_id=parent),
+            child_frame_id=child, transform=T['geometry_msgs/msg/Transform'](
+                translation=T['geometry_msgs/msg/Vector3'](x=xyz[0], y=xyz[1], z=xyz[2]),
+                rotation=T['geometry_msgs/msg/Quaternion'](x=q[0], y=q[1], z=q[2], w=q[3])))
+
+    intr = Intrinsics(64, 64, 60.0, 60.0, 31.5, 31.5)
+    assert kin.pose_and_render(['joint1'], [0.0], intr, None, 0.0, 'camera_color_optical_frame') is None
+    assert "no static transform chain from 'base_link' to 'camera_color_optical_frame'" in kin.why_not_ready(
+        'camera_color_optical_frame')
+    # base_link -> camera_link 1.5 m up, pitched to look down; camera_link -> optical as realsense-ros
+    kin.add_static_transforms(T['tf2_msgs/msg/TFMessage'](transforms=[
+        tf('base_link', 'camera_link', (0, 0, 1.5), (0, np.sin(np.pi / 4), 0, np.cos(np.pi / 4)))]))
+    kin.add_static_transforms(T['tf2_msgs/msg/TFMessage'](transforms=[
+        tf('camera_link', 'camera_color_optical_frame', (0, 0, 0), (-0.5, 0.5, -0.5, 0.5))]))
+    mask = kin.pose_and_render(['joint1'], [0.0], intr, None, 0.0, 'camera_color_optical_frame')
+    assert mask is not None and kin.why_not_ready('camera_color_optical_frame') is None
+    pos, rot = kin.camera
+    np.testing.assert_allclose(pos, [0, 0, 1.5], atol=1e-9)
+    # camera_link pitched 90 deg looks down; the optical frame: x = -link y, y = -link z, z = link x
+    np.testing.assert_allclose(rot, np.array([[0, -1, 0], [-1, 0, 0], [0, 0, -1]], float).T, atol=1e-9)
+    explicit = RobotKinematics(PredictorParams(robot_model=str(urdf), mask_source='kinematic',
+                                               camera_pose='0 0 1.5 0.7071067811865476 -0.7071067811865476 0 0'))
+    want = explicit.pose_and_render(['joint1'], [0.0], intr, None, 0.0, '')
+    np.testing.assert_allclose(explicit.camera[1], rot, atol=1e-9)
+    assert np.array_equal(mask, want) and mask[31:33, 31:33].all()    # the base under the camera
+    assert 'camera pose from /tf_static' in kin.status()
