@@ -259,9 +259,7 @@ def _resolve_topics(src: BagSource, cfg: Bag2DatasetConfig, report: BagReport) -
             if role == 'ee_pose':
                 report.notes.append(f'no ee_pose topic {topic!r}: the EE pose is link {rc.ee_link!r} by forward '
                                     'kinematics')
-            elif role == 'robot_mask' and rc.masks != 'never':
-                pass    # the report's robot_mask line says where the masks came from instead (or why they are absent)
-            else:
+            elif role != 'robot_mask' or rc.masks == 'never':   # else the robot_mask line says where they came from
                 report.notes.append(f'no {role} topic {topic!r}: {role} marked absent')
             continue
         if found != topic:

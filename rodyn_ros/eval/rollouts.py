@@ -267,12 +267,13 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
             if samples > 1 and r.depth is not None:
                 uncertainty[name].append(depth_uncertainty(r.depth[0].cpu(), real['depth'], unc_rng))
             if action_following and r.mask is not None and bool(real['robot_mask_valid'].all()):
+                # a held arm's rendering: the newest context mask, every frame
+                held = batch['robot_mask'][:, t0 - 1:t0].float().expand(-1, horizon, -1, -1) if rendered else None
                 for kind in PLANS:
                     if rendered and kind == 'mirrored':
                         continue      # no known mask for a plan nobody executed
-                    held = batch['robot_mask'][:, t0 - 1:t0].float().expand(-1, horizon, -1, -1)
                     rr = r if kind == 'recorded' else imagine(
-                        model, ctx, plans[kind], held if rendered else None, n_samples=samples,
+                        model, ctx, plans[kind], held, n_samples=samples,
                         temperature=temperature, top_k=top_k, seed=seed + n)
                     iou = metrics.mask_iou(rr.mask[0].flatten(0, 1).cpu(),
                                            real['robot_mask'].repeat(samples, 1, 1)).mean()

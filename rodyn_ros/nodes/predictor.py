@@ -76,8 +76,8 @@ from ..serving.limits import (
 from ..serving.masks import make_mask_source
 from ..serving.params import ParamError, PredictorParams, output_topics, specs
 from ..serving.plan import CandidatesRefused, candidates_from_array, fit_horizon, plan_from_array, plan_from_pose_array
-from ..serving.predictor_core import PredictorCore, RemoteMasks
-from ..serving.robot_kinematics import RobotKinematics, needs_kinematics
+from ..serving.predictor_core import PredictorCore, RemoteMasks, sample_spread
+from ..serving.robot_kinematics import RobotKinematics, needs_camera, needs_kinematics
 from ..serving.stats import EventWindow, Latency, RateMeter
 from ..serving.synchronizer import ApproximateSync, predictor_streams
 from .params import declare_typed
@@ -256,7 +256,7 @@ class PredictorWiring:
         if p.future_masks == 'rendered' and p.plan_type != 'joint_trajectory':
             raise StartupError('future_masks rendered needs plan_type joint_trajectory (the plan\'s joint positions '
                                'pose the arm for each imagined frame)')
-        camera = p.mask_source == 'kinematic' or p.future_masks == 'rendered'
+        camera = needs_camera(p)
         if camera and not p.camera_pose and TFMessage is None:
             raise StartupError(f'{"mask_source kinematic" if p.mask_source == "kinematic" else "future_masks rendered"}'
                                ' needs the camera pose: camera_pose is empty and tf2_msgs is '
@@ -368,8 +368,7 @@ class PredictorWiring:
             if not p.robot_model:
                 subs.append(self.create_subscription(String, p.robot_description_topic, self.on_robot_description,
                                                      latched))
-            camera = p.mask_source == 'kinematic' or p.future_masks == 'rendered'
-            if camera and not p.camera_pose and TFMessage is not None:
+            if needs_camera(p) and not p.camera_pose and TFMessage is not None:
                 tf_qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
                                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
                 subs.append(self.create_subscription(TFMessage, p.tf_static_topic, self.on_static_transforms,
@@ -819,8 +818,7 @@ class PredictorWiring:
         if pred.reward is not None:
             info['reward'] = pred.reward.round(4).tolist()
         if pred.rgb.shape[0] > 1:   # the samples' disagreement per step: depth std (m), mask pixels not unanimous
-            with np.errstate(invalid='ignore'):
-                spread = np.std(pred.depth, axis=0)                              # (H, h, w), NaN where invalid
+            spread = sample_spread(pred.depth)                                   # (H, h, w), NaN where invalid
             info['disagreement'] = {
                 'depth_std_m': [round(float(np.nanmean(s)), 5) if np.isfinite(s).any() else None for s in spread],
                 'mask_split_fraction': np.mean(pred.mask.min(0) != pred.mask.max(0), axis=(1, 2)).round(5).tolist()}
@@ -856,8 +854,7 @@ class PredictorWiring:
         no depth) on future_uncertainty, stamped like the step's frames."""
         if depth.shape[0] < 2:
             return
-        with np.errstate(invalid='ignore'):
-            spread = np.std(depth, axis=0).astype(np.float32)
+        spread = sample_spread(depth)
         self.pub_unc.publish(numpy_to_image(spread, '32FC1', Image, make_header(Header, Time, stamp, req.frame_id)))
 
     def _small_intrinsics(self, req: Request):

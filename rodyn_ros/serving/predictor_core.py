@@ -33,6 +33,12 @@ class Prediction:
     future_masks: str = 'predicted'          # what mask guidance was fed: predicted | rendered
 
 
+def sample_spread(depth: np.ndarray) -> np.ndarray:
+    """(N, ...) depth of N samples -> the standard deviation over them (float32; NaN where any sample is NaN)."""
+    with np.errstate(invalid='ignore'):
+        return np.std(depth, axis=0).astype(np.float32)
+
+
 @dataclass
 class Scores:
     """Candidate plans scored through the world model (`PredictorCore.score`)."""
@@ -99,7 +105,7 @@ class LocalRunner:
             raise ValueError('the checkpoint has no reward head: candidate plans cannot be scored')
         if 'robot_mask' not in ctx:
             ctx = {**ctx, **self._masks(ctx)}
-        batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in ctx.items() if k != 'future_robot_mask'}
+        batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in ctx.items()}
         r = self.model.score(batch, torch.from_numpy(np.asarray(plans, np.float32)), n_samples=self.samples,
                              temperature=self.temperature, top_k=self.top_k, seed=seed, passes=self.passes)
         k = plans.shape[0]

@@ -26,6 +26,11 @@ def needs_kinematics(params: Any) -> bool:
             or params.plan_type == 'joint_trajectory' or params.future_masks == 'rendered')
 
 
+def needs_camera(params: Any) -> bool:
+    """Whether the kinematics must see the arm from the camera (masks rendered in the image)."""
+    return params.mask_source == 'kinematic' or params.future_masks == 'rendered'
+
+
 class RobotKinematics:
     def __init__(self, params: Any, needs_camera: bool = True):
         p = params
