@@ -6,6 +6,7 @@ import random
 
 import pytest
 
+os.environ.setdefault('MUJOCO_GL', 'egl')   # before any test module imports mujoco: the simulator renders offscreen
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 os.environ.setdefault('ROS_DOMAIN_ID', str(random.Random(os.getpid()).randint(1, 100)))
 

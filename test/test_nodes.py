@@ -421,8 +421,8 @@ def test_published_values_equal_an_in_process_prediction(tiny, stream):
     # the samples' disagreement: per step, the std of depth over the 2 samples, and its summary in rollout_info
     unc = {stamp(m): image_to_numpy(m) for m in col.msgs['/rodyn/future_uncertainty'] if stamp(m) in info['stamps_ns']}
     assert sorted(unc) == info['stamps_ns']
-    for j, t in enumerate(info['stamps_ns']):
-        np.testing.assert_allclose(unc[t], np.std(want.depth[:, j], 0), rtol=1e-5, atol=1e-6, equal_nan=True)
+    for j, t in enumerate(info['stamps_ns']):   # of the published depths (those equal want's only to tolerance)
+        np.testing.assert_allclose(unc[t], np.std(depth[:, j], 0), rtol=1e-5, atol=1e-6, equal_nan=True)
     assert len(info['disagreement']['depth_std_m']) == hzn == len(info['disagreement']['mask_split_fraction'])
     infos = [m for m in col.msgs['/rodyn/camera_info'] if stamp(m) in info['stamps_ns']][:hzn]
     assert sorted(stamp(m) for m in infos) == info['stamps_ns']          # one per step, stamped like the frames
