@@ -556,3 +556,22 @@ def test_gate_target_opens_the_motion_gate_where_the_moved_reference_is_nearer()
     assert logs['dynamics/gate_target'] > 0
     loss.backward()
     assert float(model.dynamics_decoder.flow_stay.weight.grad.abs().sum()) > 0
+
+
+def test_eval_tokenizer_reads_a_world_models_tokenizer_half(tmp_path):
+    """eval-tokenizer on a world-model checkpoint measures its tokenizer: the same tensors as the tokenizer
+    half loaded on its own, and a mask-net checkpoint is still refused by kind (exit 2, no traceback)."""
+    from tiny_models import write_tiny_checkpoints
+
+    from rodyn_ros import cli
+    from rodyn_ros.model.checkpoint_kinds import load_tokenizer_of, load_world_model
+
+    wm, mask = write_tiny_checkpoints(tmp_path)
+    tok = load_tokenizer_of(wm)
+    ref = load_world_model(wm).tokenizer
+    assert all(torch.equal(a, b) for a, b in zip(tok.state_dict().values(), ref.state_dict().values()))
+    out = tmp_path / 'eval.json'
+    assert cli.main(['eval-tokenizer', '--checkpoint', str(wm), '--data', str(SAMPLE_DATASET), '--max-batches', '1',
+                     '--batch-size', '2', '--future-frames', '2', '--out', str(out)]) == 0
+    assert np.isfinite(json.loads(out.read_text())['results']['dynamics']['psnr'])
+    assert cli.main(['eval-tokenizer', '--checkpoint', str(mask), '--data', str(SAMPLE_DATASET)]) == 2

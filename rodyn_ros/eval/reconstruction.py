@@ -138,7 +138,9 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     p = parser or argparse.ArgumentParser(prog='rodyn eval-tokenizer', description=__doc__.split('\n')[0])
-    p.add_argument('--checkpoint', required=True, help='tokenizer checkpoint prefix (e.g. runs/tok/tokenizer)')
+    p.add_argument('--checkpoint', required=True,
+                   help="tokenizer checkpoint prefix (e.g. runs/tok/tokenizer), or a world model's (its tokenizer "
+                        'half, e.g. models/default/world_model)')
     p.add_argument('--data', required=True, help='clip store (.zarr)')
     p.add_argument('--split', default='val', choices=['train', 'val', 'all'])
     p.add_argument('--context-frames', type=positive_int, default=2)
@@ -153,12 +155,12 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..model.checkpoint_kinds import load_tokenizer
+    from ..model.checkpoint_kinds import load_tokenizer_of
     from ..runtime import loader, setup_distributed
 
     d = setup_distributed(args.device)
     try:
-        model = load_tokenizer(args.checkpoint, d.device)
+        model = load_tokenizer_of(args.checkpoint, d.device)
     except CheckpointError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2

@@ -50,6 +50,14 @@ def load_tokenizer(prefix: str | Path, device: torch.device | str = 'cpu') -> To
     return model.to(_device(device)).eval()
 
 
+def load_tokenizer_of(prefix: str | Path, device: torch.device | str = 'cpu') -> Tokenizer:
+    """The tokenizer of a `tokenizer` checkpoint, or the tokenizer half of a `world_model` one (so a shipped
+    model's reconstruction ceiling can be measured on its own)."""
+    if ckpt.read_meta(prefix).get('kind') == WORLD_MODEL:
+        return load_world_model(prefix, device).tokenizer
+    return load_tokenizer(prefix, device)
+
+
 # -- world model --------------------------------------------------------------------------------------------
 def world_model_config(run_config: dict[str, Any], model: TransformerConfig, tokenizer_meta: dict[str, Any],
                        data_info: dict[str, Any]) -> dict[str, Any]:
