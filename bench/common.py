@@ -10,12 +10,16 @@ import torch
 
 
 def setup(device: str, threads: int) -> torch.device:
-    """Apply `threads` (0: torch default) and print the machine line every result in RESULTS.md starts with."""
+    """Apply `threads` (0: torch default) and the allocator tuning the node and the CLI apply (off with
+    RODYN_MALLOC_TUNING=0), and print the machine line every result in RESULTS.md starts with."""
+    from rodyn_ros.runtime import keep_freed_memory
+
+    tuned = keep_freed_memory()
     if threads:
         torch.set_num_threads(threads)
     dev = torch.device(device)
     print(f'machine: {platform.machine()} cores={os.cpu_count()} torch={torch.__version__} device={dev} '
-          f'threads={torch.get_num_threads()}')
+          f'threads={torch.get_num_threads()} malloc_tuning={tuned}')
     return dev
 
 

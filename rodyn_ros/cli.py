@@ -26,12 +26,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .policy import experiment as imitation
     from .policy import train as train_policy
     from .rl import mbrl
+    from .runtime import keep_freed_memory
     from .sim import cli as sim_cli
     from .synth import dp3_export, synthesize
     from .train import ar as train_ar
     from .train import reconstruction as train_tokenizer
     from .train import segmentation as train_mask
 
+    keep_freed_memory()   # before any work: glibc's malloc keeps freed tensor memory (runtime.py)
     logging.basicConfig(level=os.environ.get('RODYN_LOG_LEVEL', 'WARNING'), format='%(levelname)s %(message)s')
     parser = argparse.ArgumentParser(prog='rodyn', description='RoDyn world model tools')
     sub = parser.add_subparsers(dest='command', required=True, metavar='COMMAND')

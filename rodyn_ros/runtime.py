@@ -8,7 +8,9 @@ Nothing here imports the training code, so `eval/` and the node can use it.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
+import platform
 from dataclasses import dataclass
 from typing import Any
 
@@ -52,6 +54,39 @@ def check_device(device: str | torch.device) -> torch.device:
     if dev.type not in ('cpu', 'cuda'):
         raise ConfigError(f'device {str(device)!r}: only cpu and cuda are supported')
     return dev
+
+
+# glibc's malloc hands a freed block above its mmap threshold (and a heap top above its trim threshold) back to
+# the OS at once, so the next tensor of that size page-faults every page again. For the decoder's 64x64 pixel
+# layers at 16 rows that was 10 ms of page faults around 1-2 ms of arithmetic per convolution on the 2-core CPU
+# (bench/RESULTS.md, 2026-12-22): the allocators PyTorch's CPU tuning guides recommend (jemalloc, tcmalloc) keep
+# freed memory instead, and these two settings make glibc do the same. The cost: the process keeps its peak heap.
+MALLOC_TRIM_THRESHOLD = 512 << 20   # bytes of free heap top kept before any is returned to the OS
+MALLOC_MMAP_THRESHOLD = 32 << 20    # blocks up to this come from the heap (glibc's largest: 32 MiB on 64-bit)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3   # mallopt parameter numbers (malloc.h)
+_allocator_tuned: bool | None = None
+
+
+def keep_freed_memory() -> bool:
+    """Tune glibc's malloc to keep freed tensor memory (above); once per process, True when applied. Off with
+    RODYN_MALLOC_TUNING=0, and left alone where MALLOC_TRIM_THRESHOLD_ / MALLOC_MMAP_THRESHOLD_ are set (the
+    user's own tuning) or the C library is not glibc."""
+    global _allocator_tuned
+    if _allocator_tuned is not None:
+        return _allocator_tuned
+    _allocator_tuned = False
+    if (os.environ.get('RODYN_MALLOC_TUNING', '1') == '0' or platform.system() != 'Linux'
+            or platform.libc_ver()[0] != 'glibc'
+            or any(k in os.environ for k in ('MALLOC_TRIM_THRESHOLD_', 'MALLOC_MMAP_THRESHOLD_'))):
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    _allocator_tuned = bool(mallopt(_M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD)
+                            and mallopt(_M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD))
+    return _allocator_tuned
 
 
 def setup_distributed(device: str = 'auto') -> Dist:

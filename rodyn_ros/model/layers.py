@@ -106,7 +106,8 @@ class FewOutConv2d(nn.Conv2d):
             return super().forward(x)
         n, c, h, w = x.shape
         k = self.out_channels
-        taps = self.weight.permute(2, 3, 0, 1).reshape(9 * k, c)       # rows: (dy, dx, out channel)
+        # rows: (dy, dx, out channel); contiguous, or matmul takes a strided path ~10x slower on CPU
+        taps = self.weight.permute(2, 3, 0, 1).reshape(9 * k, c).contiguous()
         z = F.pad(torch.matmul(taps, x.reshape(n, c, h * w)).view(n, 9, k, h, w), (1, 1, 1, 1))
         out = z[:, 0, :, 0:h, 0:w].clone()
         for t in range(1, 9):

@@ -298,7 +298,9 @@ class PredictorWiring:
 
         from ..model.checkpoint import CheckpointError
         from ..model.checkpoint_kinds import load_world_model
+        from ..runtime import keep_freed_memory
 
+        keep_freed_memory()
         if self.p.torch_threads > 0:
             torch.set_num_threads(self.p.torch_threads)
         try:

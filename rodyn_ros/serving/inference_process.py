@@ -272,9 +272,11 @@ def _build(spec: RunnerSpec, say: Callable[[str], None]):
     import torch
 
     from ..model.checkpoint_kinds import load_mask_net, load_world_model
+    from ..runtime import keep_freed_memory
     from .compat import ModelFacts, decode_passes
     from .predictor_core import LocalRunner
 
+    keep_freed_memory()
     if spec.torch_threads > 0:
         torch.set_num_threads(spec.torch_threads)
     model = load_world_model(spec.checkpoint, spec.device)
