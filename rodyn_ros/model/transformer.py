@@ -164,12 +164,12 @@ class CausalAttention(nn.Module):
             start = cache.length
             c_n = n if commit is None else commit
             ck, cv = cache.k[layer], cache.v[layer]
-            ck[:, :, start:start + c_n] = k[:, :, :c_n]
-            cv[:, :, start:start + c_n] = v[:, :, :c_n]
-            keys, values = ck[:, :, :start + c_n], cv[:, :, :start + c_n]
-            if c_n < n:
-                keys = torch.cat([keys, k[:, :, c_n:]], dim=2)
-                values = torch.cat([values, v[:, :, c_n:]], dim=2)
+            # the query block's keys go in the slots after the committed ones as scratch (the length does not
+            # count them; the next commit overwrites them), so attention reads one view of the cache instead of
+            # a copy of it concatenated with the queries (~8% of a 16-plan score on the CPU)
+            ck[:, :, start:start + n] = k
+            cv[:, :, start:start + n] = v
+            keys, values = ck[:, :, :start + n], cv[:, :, :start + n]
             if n == 1:
                 y = F.scaled_dot_product_attention(q, keys, values)
             else:   # committed rows: causal within the chunk, full view of the prefix; query rows see all
