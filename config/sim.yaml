@@ -18,6 +18,10 @@ resolution: 64        # square frame size of the dataset (256 for GPU training);
 rate_hz: 20.0         # dataset frame rate; the policy acts at the 80 Hz control rate, which this must divide
 max_steps: 200        # control steps per episode at most (Meta-World allows 500)
 tail_steps: 40        # keep recording this many control steps after the task is first solved
+action_noise: 0.0     # std of Gaussian noise added to the scripted 4-D action (then clipped to [-1, 1]), one draw
+                      #   per dataset frame held over its control steps: off-demo actions, so a world model and
+                      #   its reward head also see plans no demo made (what a planner asks them to score); the
+                      #   episodes get other uids (metaworld:TASK:SEED:noiseS), so record them into their own store
 camera:               # fixed third-person MuJoCo free camera
   lookat: [0.0, 0.62, 0.1]   # world point the camera looks at (m)
   distance: 1.05             # from the lookat point (m)

@@ -97,6 +97,26 @@ def test_same_seed_is_bit_identical_and_layouts_are_randomized(sim):
     assert not np.array_equal(a['object_mask'][0], v['object_mask'][0])
 
 
+def test_action_noise_is_reproducible_and_its_own_episode(sim):
+    """action_noise: the same seed gives the same noisy episode on the demo's layout; the executed actions
+    leave the demo's and stay in [-1, 1]; the episode's uid names the noise, so a store can hold a layout's demo
+    and its noisy episodes apart."""
+    from rodyn_ros.sim.record import record_episode
+
+    spec = EpisodeSpec('push', 3, 'train')
+    demo = record_episode(spec, small_cfg(max_steps=16, tail_steps=0)).episode
+    cfg = small_cfg(max_steps=16, tail_steps=0, action_noise=0.5)
+    a, b = record_episode(spec, cfg).episode, record_episode(spec, cfg).episode
+    for k in a.arrays:
+        np.testing.assert_array_equal(a.arrays[k], b.arrays[k], err_msg=k)
+    np.testing.assert_array_equal(a.arrays['rgb'][0], demo.arrays['rgb'][0])       # the same layout
+    gap = np.abs(a.arrays['mw_action'][:-1] - demo.arrays['mw_action'][:-1]).mean()
+    assert gap > 0.1 and not np.array_equal(a.arrays['ee_pose'][1:], demo.arrays['ee_pose'][1:])
+    assert np.abs(a.arrays['mw_action']).max() <= 1.0
+    assert a.info['uid'] == demo.info['uid'] + ':noise0.5' and a.info['action_noise'] == 0.5
+    assert 'action noise std 0.5' in a.info['source']
+
+
 def test_train_and_val_seeds_are_disjoint():
     train = {EpisodeSpec('push', i, 'train').seed(s) for s in range(3) for i in range(500)}
     val = {EpisodeSpec('push', i, 'val').seed(s) for s in range(3) for i in range(500)}
@@ -318,7 +338,8 @@ def test_list_tasks(sim, capsys):
 
 @pytest.mark.parametrize('override, match', [
     ({'rate_hz': 0.0}, 'must divide'), ({'rate_hz': float('nan')}, 'must divide'), ({'seed': -1}, 'seed must be'),
-    ({'resolution': 100000}, '8..2048'), ({'val_episodes': -1}, 'must be >= 0')])
+    ({'resolution': 100000}, '8..2048'), ({'val_episodes': -1}, 'must be >= 0'),
+    ({'action_noise': -0.1}, 'action_noise'), ({'action_noise': float('nan')}, 'action_noise')])
 def test_impossible_sim_settings_are_refused_up_front(override, match):
     """rate 0 divided by zero, seed -1 and a 100000 px frame failed only after the store was created."""
     from rodyn_ros.sim.record import SimConfig

@@ -27,7 +27,7 @@ from ..config import load_config
 from ..data.actions import ACTION_DEFINITION, ACTION_NAMES
 from ..data.clip_store import ClipStore, EpisodeData
 from ..paths import config_path
-from .record import EpisodeSpec, SimConfig, bag_name, record_episode
+from .record import EpisodeSpec, SimConfig, bag_name, episode_uid, record_episode
 
 DROPPED_FILE = 'sim_unsolved.json'   # in the store folder: episodes left out by --drop-unsolved
 
@@ -111,7 +111,7 @@ def generate(cfg: SimConfig, out: str | Path, bag_dir: str | Path | None = None,
     dropped_uids = {d['uid'] for d in dropped} if not cfg.keep_unsolved else set()
 
     def done(s: EpisodeSpec) -> bool:   # in the store (or dropped), and its bag written when bags are asked for
-        uid = f'metaworld:{s.task}:{s.seed(cfg.seed)}'
+        uid = episode_uid(s.task, s.seed(cfg.seed), cfg.action_noise)
         if uid in dropped_uids:
             return True
         bag_ok = bag_dir is None or (Path(bag_dir) / bag_name(s, cfg.seed)).is_dir()

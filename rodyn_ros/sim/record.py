@@ -7,6 +7,7 @@ frame t; the last frame gets a zero action and reward.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from importlib.metadata import version
 from pathlib import Path
@@ -49,6 +50,7 @@ class SimConfig:
     rate_hz: float = 20.0
     max_steps: int = 200
     tail_steps: int = 40
+    action_noise: float = 0.0      # std of Gaussian noise on the scripted 4-D action (see config/sim.yaml)
     camera: CameraConfig = field(default_factory=CameraConfig)
     max_depth_m: float = 10.0
     bag: BagConfig = field(default_factory=BagConfig)
@@ -72,6 +74,8 @@ class SimConfig:
         for name, sels in self.families.items():
             if not isinstance(sels, list) or not all(isinstance(x, str) for x in sels):
                 raise ValueError(f'families.{name} must be a list of task selectors, got {sels!r}')
+        if not (math.isfinite(self.action_noise) and 0.0 <= self.action_noise <= 2.0):
+            raise ValueError(f'action_noise must be in [0, 2] (a std in action units), got {self.action_noise}')
         if not 8 <= self.resolution <= 2048:   # MuJoCo's offscreen buffer; beyond it rendering fails obscurely
             raise ValueError(f'resolution must be in 8..2048, got {self.resolution}')
 
@@ -89,6 +93,11 @@ class EpisodeSpec:
     def seed(self, base_seed: int) -> int:
         """Training seeds are even, validation seeds odd: the two never share an object layout."""
         return 2 * (base_seed * 100_000 + self.index) + (self.split == 'val')
+
+
+def episode_uid(task: str, seed: int, action_noise: float = 0.0) -> str:
+    """A recorded episode's id in its store; noisy-action episodes of a layout are other episodes than its demo."""
+    return f'metaworld:{task}:{seed}' + (f':noise{action_noise:g}' if action_noise > 0 else '')
 
 
 @dataclass
@@ -146,8 +155,14 @@ def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False,
         if with_bag:
             keep_bag(0)
         k, solved_at, acc_a, acc_r = 0, None, [], 0.0
+        # action_noise: one draw per dataset frame, held over its control steps (as a plan of per-frame actions
+        # is), from the episode's own stream: the same seed gives the same episode
+        rng = np.random.default_rng([seed, 7919]) if cfg.action_noise > 0 else None
+        noise = np.zeros(4)
         while True:
-            a = np.clip(policy.get_action(obs), -1.0, 1.0).astype(np.float32)
+            if rng is not None and k % cfg.stride == 0:
+                noise = rng.normal(0.0, cfg.action_noise, 4)
+            a = np.clip(policy.get_action(obs) + noise, -1.0, 1.0).astype(np.float32)
             obs, r, _, _, info = env.step(a)
             k += 1
             acc_a.append(a)
@@ -205,8 +220,10 @@ def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False,
         'success': np.asarray(success, bool),
     }
     info = {
-        'uid': f'metaworld:{spec.task}:{seed}',
-        'source': f'metaworld {spec.task}-v3 (scripted policy {type(policy).__name__})',
+        'uid': episode_uid(spec.task, seed, cfg.action_noise),
+        'source': f'metaworld {spec.task}-v3 (scripted policy {type(policy).__name__}'
+                  + (f', action noise std {cfg.action_noise:g})' if cfg.action_noise > 0 else ')'),
+        'action_noise': cfg.action_noise,
         'source_kind': 'sim',
         'task': spec.task,
         'seed': seed,
