@@ -15,7 +15,7 @@ model:
                                #   (RolloutSession passes=P, predictor decode_passes) as well as token by token
   parallel_weight: 1.0        # weight of the query stream's cross-entropy in the loss
 train:
-  tokenizer: ''                # tokenizer checkpoint prefix (or --tokenizer)
+  tokenizer: ''                # tokenizer checkpoint prefix, or a world model's (its tokenizer half); or --tokenizer
   init: ''                     # world-model checkpoint prefix a new run starts from (or --init): its
                                #   architecture and weights; a fine-tune may add parallel_decoding
   context_frames: 2            # T0: must be what the tokenizer was trained with

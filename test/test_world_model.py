@@ -273,6 +273,30 @@ def test_train_ar_writes_a_self_contained_checkpoint_that_learned(trained):
     assert meta['extra']['step'] == 60
 
 
+def test_train_ar_fine_tunes_a_world_model_on_its_own_tokenizer_half(trained, tmp_path):
+    """--tokenizer may name a world model (a shipped one comes without its tokenizer file): the fine-tune
+    encodes with that model's tokenizer half, answers to the sha256 of the tokenizer it was trained on (so
+    --init of the same model is accepted), and writes a checkpoint whose tokenizer is that half."""
+    root, _ = trained
+    wm_prefix = root / 'ar' / 'world_model'
+    cfg = load_config(ARRunConfig, overrides={
+        'train.tokenizer': str(wm_prefix), 'train.init': str(wm_prefix), 'train.future_frames': 4,
+        'train.steps': 2, 'train.batch_size': 4, 'train.val_every': 10, 'train.ckpt_every': 10,
+        'train.device': 'cpu'})
+    summary = train(cfg, SAMPLE_DATASET, tmp_path / 'ft', progress=False)
+    assert summary['step'] == 2
+    before, after = load_world_model(wm_prefix), load_world_model(tmp_path / 'ft' / 'world_model')
+    assert all(torch.equal(a, b) for a, b in zip(before.tokenizer.state_dict().values(),
+                                                 after.tokenizer.state_dict().values()))
+    assert (ckpt.read_meta(tmp_path / 'ft' / 'world_model', 'world_model')['config']['tokenizer_sha256']
+            == ckpt.read_meta(wm_prefix, 'world_model')['config']['tokenizer_sha256'])
+    with pytest.raises(ckpt.CheckpointError, match='mask_net'):
+        from tiny_models import write_tiny_checkpoints
+        _, mask = write_tiny_checkpoints(tmp_path / 'tiny')
+        train(load_config(ARRunConfig, overrides={'train.tokenizer': str(mask), 'train.device': 'cpu'}),
+              SAMPLE_DATASET, tmp_path / 'bad', progress=False)
+
+
 def test_window_stride_caches_every_other_window(trained, tmp_path):
     """train.window_stride 2: the token cache holds the windows starting at every other frame of each episode
     (about half of the stride-1 cache the fixture built), keyed so that a stride-1 cache is never reused."""

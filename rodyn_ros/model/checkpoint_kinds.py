@@ -58,6 +58,24 @@ def load_tokenizer_of(prefix: str | Path, device: torch.device | str = 'cpu') ->
     return load_tokenizer(prefix, device)
 
 
+def load_tokenizer_with_meta(prefix: str | Path, device: torch.device | str = 'cpu'
+                             ) -> tuple[Tokenizer, dict[str, Any]]:
+    """A tokenizer and the facts that training a world model on its codes records (`sha256`, `config.model`,
+    `extra`): from a tokenizer checkpoint, or from the tokenizer half of a world-model one, so a shipped model
+    can be fine-tuned on new data without its separate tokenizer file. A world model's half answers to the
+    sha256 of the tokenizer it was trained on; its tensors are the exported ones (float16-rounded after `export
+    --half`), which is what serving it encodes with."""
+    meta = ckpt.read_meta(prefix)
+    if meta.get('kind') != WORLD_MODEL:
+        tok = load_tokenizer(prefix, device)
+        return tok, ckpt.read_meta(prefix, TOKENIZER)
+    wm = load_world_model(prefix, device)
+    sha = meta['config'].get('tokenizer_sha256')
+    if not isinstance(sha, str) or not sha:
+        raise ckpt.CheckpointError(f'{prefix}: a world model without the tokenizer_sha256 of its tokenizer')
+    return wm.tokenizer, {'sha256': sha, 'config': {'model': meta['config']['tokenizer']}, 'extra': {}}
+
+
 # -- world model --------------------------------------------------------------------------------------------
 def world_model_config(run_config: dict[str, Any], model: TransformerConfig, tokenizer_meta: dict[str, Any],
                        data_info: dict[str, Any]) -> dict[str, Any]:

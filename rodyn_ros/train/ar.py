@@ -23,7 +23,7 @@ from ..config import ConfigError, from_dict, to_dict
 from ..data.clip_dataset import ClipDataset
 from ..model import checkpoint as ckpt
 from ..model.checkpoint_kinds import WORLD_MODEL as KIND
-from ..model.checkpoint_kinds import load_tokenizer, save_world_model, state_tensors, world_model_config
+from ..model.checkpoint_kinds import load_tokenizer_with_meta, save_world_model, state_tensors, world_model_config
 from ..model.token_windows import WINDOW_KEYS, batch_from, encode_windows
 from ..model.tokenizer import Tokenizer, count_parameters
 from ..model.transformer import TransformerConfig, WorldTransformer
@@ -108,8 +108,8 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
     if d.main:
         out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(tc.seed + d.rank)
-    tok = load_tokenizer(tc.tokenizer, d.device).requires_grad_(False)
-    tok_meta = ckpt.read_meta(tc.tokenizer, 'tokenizer')
+    tok, tok_meta = load_tokenizer_with_meta(tc.tokenizer, d.device)
+    tok.requires_grad_(False)
     last = out / 'last'
     resume = ckpt.paths(last)[1].is_file()
     if resume:
@@ -272,7 +272,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p = parser or argparse.ArgumentParser(prog='rodyn train-ar', description=__doc__.split('\n')[0])
     p.add_argument('--config', help='YAML (model / train); default: config/world_model_cpu.yaml')
     p.add_argument('--data', required=True, help='clip store (.zarr)')
-    p.add_argument('--tokenizer', help='tokenizer checkpoint prefix (overrides train.tokenizer)')
+    p.add_argument('--tokenizer', help='tokenizer checkpoint prefix, or a world model\'s (its tokenizer half, e.g. '
+                                        'models/default/world_model); overrides train.tokenizer')
     p.add_argument('--out', required=True, help='run folder; an existing run there is resumed')
     p.add_argument('--init', help='world-model checkpoint prefix to start a new run from (fine-tuning, e.g. '
                                   'with --set model.parallel_decoding=true); overrides train.init')
