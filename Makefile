@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat setup.py | sha1sum | cut -c1-12)
 DEMO_OUT ?= out/demo
 
-.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation many-task motion clean
+.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation many-task motion gate-target clean
 
 # Offscreen OpenGL for MuJoCo (rodyn sim): EGL on Mesa, OSMesa as the alternative backend.
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
@@ -168,6 +168,35 @@ motion: setup
 	$(R) evaluate --checkpoint $(MO)/motion --data out/data/long_heldout.zarr --horizon 64 --no-action-following \
 	  $(MO_EVAL) --out $(MO)/eval_long_heldout
 	$(R) eval-clouds --checkpoint $(MO)/motion --data $(DATA) --split val --out $(MO)/clouds
+
+# The motion gate's own target (docs/model.md "The gate target, measured"): the shipped default's dynamics pair
+# fine-tuned with loss.gate_target for 160 and for 800 steps, its control (160 steps without the target), a
+# world model on each gate-target tokenizer, and both beside the shipped default on held-out layouts. Every
+# step resumes. GT_LONG_STEPS is the longer run's total.
+GT := out/gate
+GT_LONG_STEPS ?= 800
+GT_TOK := $(MO_TOK) --set model.motion=true --set model.motion_gate=true --set loss.warp=0.5 --set loss.flow_object=0.1
+gate-target: setup
+	$(R) sim --episodes 50 --val-episodes 5 --seed 1 --out $(DATA)
+	$(R) sim --tasks family:train --episodes 6 --val-episodes 1 --seed 11 --out out/data/train46.zarr
+	$(R) sim --tasks family:heldout --episodes 0 --val-episodes 10 --seed 7 --out out/data/heldout.zarr
+	$(R) train-tokenizer $(GT_TOK) --out $(GT)/tok_control
+	$(R) train-tokenizer $(GT_TOK) --out $(GT)/tok_gate --set loss.gate_target=1.0
+	# the long run continues the 160-step one (as measured: its first 160 steps on the 160-step schedule)
+	test -d $(GT)/tok_gate_long || cp -r $(GT)/tok_gate $(GT)/tok_gate_long
+	$(R) train-tokenizer $(GT_TOK) --out $(GT)/tok_gate_long --set loss.gate_target=1.0 --steps $(GT_LONG_STEPS)
+	for t in tok_control tok_gate tok_gate_long; do \
+	  $(R) eval-tokenizer --checkpoint $(GT)/$$t/tokenizer --data $(DATA) --split val --future-frames 8 --max-batches 5 \
+	    --out $(GT)/$$t/eval_val.json && \
+	  $(R) eval-tokenizer --checkpoint $(GT)/$$t/tokenizer --data out/data/heldout.zarr --split all --future-frames 8 \
+	    --max-batches 5 --out $(GT)/$$t/eval_heldout.json || exit 1; done
+	for t in gate gate_long; do \
+	  $(R) train-ar $(MO_AR) --tokenizer $(GT)/tok_$$t/tokenizer --out $(GT)/ar_$$t && \
+	  $(R) export $(GT)/ar_$$t/world_model $(GT)/$$t --half --force && \
+	  $(R) evaluate --checkpoint $(GT)/$$t --ablation "shipped default=models/default/world_model" --data $(DATA) \
+	    $(MO_EVAL) --split val --out $(GT)/$$t/eval_val && \
+	  $(R) evaluate --checkpoint $(GT)/$$t --ablation "shipped default=models/default/world_model" \
+	    --data out/data/heldout.zarr $(MO_EVAL) --out $(GT)/$$t/eval_heldout || exit 1; done
 
 # Regenerates the small sample data shipped in samples/ (see samples/README.md).
 samples: setup
