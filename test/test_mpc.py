@@ -89,3 +89,25 @@ def test_tiny_experiment_writes_resumes_and_refuses_other_settings(sim, tmp_path
         run_experiment(MPCRunConfig(tasks=['push'], layouts=3), out, progress=False, model=model)
     with pytest.raises(ValueError, match='seed_base 1'):
         MPCRunConfig(seed_base=1)
+
+
+def test_agreement_only_scores_candidates_without_episodes(sim, tmp_path, capsys):
+    """rodyn mpc --agreement-only: the diagnostic of the configured world model alone (no episodes.csv), its
+    table written, reused on a rerun, and another config in the same folder refused."""
+    from tiny_models import write_tiny_checkpoints
+
+    from rodyn_ros.control.mpc import main
+
+    wm = str(write_tiny_checkpoints(tmp_path / 'models')[0])
+    out = tmp_path / 'agree'
+    args = ['--out', str(out), '--agreement-only', '--set', 'tasks=[push]', '--set', 'agreement_layouts=1',
+            '--set', 'planner.population=3', '--set', 'planner.elites=1', '--set', f'world_model={wm}']
+    assert main(args) == 0
+    agree = json.loads((out / 'agreement.json').read_text())
+    assert set(agree) == {'push, actions x1', 'push, actions x0.3'} and agree['push, actions x1']['states'] == 4
+    assert not (out / 'episodes.csv').exists() and '| push, actions x1 | 4 |' in (out / 'agreement.md').read_text()
+    stamp = (out / 'agreement.json').stat().st_mtime_ns
+    assert main(args) == 0 and (out / 'agreement.json').stat().st_mtime_ns == stamp   # reused, not recomputed
+    capsys.readouterr()
+    with pytest.raises(ConfigError, match='other settings'):
+        main(args[:-2] + ['--set', 'planner.population=4'])

@@ -246,18 +246,64 @@ def markdown(summary: dict[str, Any], cfg: MPCRunConfig, agreement: dict[str, An
             if r['episodes']:
                 lines.append(f'| {task} | {v} | {r["mean_real_return"]:.1f} | {r["plan_seconds_per_frame"]:.3f} s |')
     if agreement:
-        lines += ['', 'Do imagined returns rank candidate plans as the real ones do? From real states along scripted '
-                  f'episodes, {cfg.planner.population} random candidates (the planner\'s first draws, and the same '
-                  'at 0.3x the speed) scored by the world model and by the simulator (`score_agreement`):', '',
-                  '| task, candidates | states | Spearman rho (mean per state) | imagined return: mean, spread in a '
-                  'state | real return: mean, spread in a state | real regret of the imagined best |',
-                  '| --- | --- | --- | --- | --- | --- |']
-        for task, a in agreement.items():
-            lines.append(f'| {task} | {a["states"]} | {a["spearman_per_state_mean"]:.3f} | '
-                         f'{a["imagined_return_mean"]:.2f}, {a["imagined_return_std_within_state"]:.2f} | '
-                         f'{a["real_return_mean"]:.2f}, {a["real_return_std_within_state"]:.2f} | '
-                         f'{a["regret_of_the_imagined_best"]:.2f} |')
+        lines += ['', agreement_markdown(agreement, cfg)]
     return '\n'.join(lines)
+
+
+def agreement_markdown(agreement: dict[str, Any], cfg: MPCRunConfig) -> str:
+    lines = ['Do imagined returns rank candidate plans as the real ones do? From real states along scripted '
+             f'episodes, {cfg.planner.population} random candidates (the planner\'s first draws, and the same '
+             'at 0.3x the speed) scored by the world model and by the simulator (`score_agreement`):', '',
+             '| task, candidates | states | Spearman rho (mean per state) | imagined return: mean, spread in a '
+             'state | real return: mean, spread in a state | real regret of the imagined best |',
+             '| --- | --- | --- | --- | --- | --- |']
+    for task, a in agreement.items():
+        lines.append(f'| {task} | {a["states"]} | {a["spearman_per_state_mean"]:.3f} | '
+                     f'{a["imagined_return_mean"]:.2f}, {a["imagined_return_std_within_state"]:.2f} | '
+                     f'{a["real_return_mean"]:.2f}, {a["real_return_std_within_state"]:.2f} | '
+                     f'{a["regret_of_the_imagined_best"]:.2f} |')
+    return '\n'.join(lines)
+
+
+def load_scorer_model(cfg: MPCRunConfig):
+    """cfg.world_model (the bundled default when null), checked for what scoring plans needs."""
+    from ..model.checkpoint_kinds import load_world_model
+    model = load_world_model(cfg.world_model or str(model_path('default/world_model')), 'cpu')
+    if not model.transformer.cfg.reward_head:
+        raise ConfigError('the world model has no reward head: it cannot score plans')
+    if cfg.planner.horizon > model.transformer.cfg.max_future_frames:
+        raise ConfigError(f'planner.horizon {cfg.planner.horizon} > the model\'s max_future_frames '
+                          f'{model.transformer.cfg.max_future_frames}')
+    return model
+
+
+def agreement_of(cfg: MPCRunConfig, out: Path, model=None) -> dict[str, Any]:
+    """`score_agreement` for every task at both action scales, kept in out/agreement.json (reused when there)."""
+    path = out / 'agreement.json'
+    if path.exists():
+        return json.loads(path.read_text())
+    model = model if model is not None else load_scorer_model(cfg)
+    agreement = {f'{t}, actions x{scale:g}': score_agreement(cfg, model, t, cfg.agreement_layouts, action_scale=scale)
+                 for t in cfg.tasks for scale in (1.0, 0.3)}
+    path.write_text(json.dumps(agreement, indent=2))
+    return agreement
+
+
+def run_agreement(cfg: MPCRunConfig, out: str | Path, model=None) -> dict[str, Any]:
+    """Only the diagnostic (`rodyn mpc --agreement-only`): does cfg.world_model rank the planner's candidates
+    as the simulator does? No episodes; agreement.json and agreement.md in `out`."""
+    if cfg.agreement_layouts < 1:
+        raise ConfigError('--agreement-only needs agreement_layouts >= 1')
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    settings = out / 'agreement_config.json'
+    want = to_dict(cfg)
+    if settings.exists() and json.loads(settings.read_text()) != want:
+        raise ConfigError(f'{out} holds an agreement run with other settings ({settings}): use another --out')
+    settings.write_text(json.dumps(want, indent=2))
+    agreement = agreement_of(cfg, out, model)
+    (out / 'agreement.md').write_text(agreement_markdown(agreement, cfg) + '\n')
+    return agreement
 
 
 def save_plot(summary: dict[str, Any], cfg: MPCRunConfig, path: Path) -> Path:
@@ -287,13 +333,7 @@ def run_experiment(cfg: MPCRunConfig, out: str | Path, progress: bool = True, mo
     todo = [(v, t, layout_seed(cfg.seed_base, i)) for t in cfg.tasks for i in range(cfg.layouts) for v in cfg.variants]
     todo = [job for job in todo if job not in done]
     if model is None and any(v == 'world_model' for v, _, _ in todo):
-        from ..model.checkpoint_kinds import load_world_model
-        model = load_world_model(cfg.world_model or str(model_path('default/world_model')), 'cpu')
-        if not model.transformer.cfg.reward_head:
-            raise ConfigError('the world model has no reward head: it cannot score plans')
-        if cfg.planner.horizon > model.transformer.cfg.max_future_frames:
-            raise ConfigError(f'planner.horizon {cfg.planner.horizon} > the model\'s max_future_frames '
-                              f'{model.transformer.cfg.max_future_frames}')
+        model = load_scorer_model(cfg)
     new = not csv_path.exists()
     with open(csv_path, 'a', newline='') as fh:
         writer = csv.DictWriter(fh, FIELDS)
@@ -309,17 +349,7 @@ def run_experiment(cfg: MPCRunConfig, out: str | Path, progress: bool = True, mo
     summary = summarize(rows, cfg)
     agreement = None
     if 'world_model' in cfg.variants and cfg.agreement_layouts > 0:
-        path = out / 'agreement.json'
-        if path.exists():
-            agreement = json.loads(path.read_text())
-        else:
-            if model is None:
-                from ..model.checkpoint_kinds import load_world_model
-                model = load_world_model(cfg.world_model or str(model_path('default/world_model')), 'cpu')
-            agreement = {f'{t}, actions x{scale:g}': score_agreement(cfg, model, t, cfg.agreement_layouts,
-                                                                  action_scale=scale)
-                         for t in cfg.tasks for scale in (1.0, 0.3)}
-            path.write_text(json.dumps(agreement, indent=2))
+        agreement = agreement_of(cfg, out, model)
     (out / 'results.json').write_text(json.dumps({'config': want, 'results': summary, 'agreement': agreement},
                                                  indent=2))
     (out / 'table.md').write_text(markdown(summary, cfg, agreement) + '\n')
@@ -333,12 +363,20 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--config', help='YAML config (default: the packaged config/mpc_cpu.yaml)')
     p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                    help='override a config key (dotted, YAML value), e.g. --set layouts=5 --set planner.population=8')
+    p.add_argument('--agreement-only', action='store_true',
+                   help='only the score-agreement diagnostic of the world model (no episodes): agreement.json and '
+                        'agreement.md in --out, e.g. to compare checkpoints (--set world_model=PREFIX)')
     p.add_argument('--no-progress', action='store_true')
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_config(MPCRunConfig, args.config or config_path('mpc_cpu.yaml'), parse_overrides(args.set))
+    if args.agreement_only:
+        agreement = run_agreement(cfg, args.out)
+        print(agreement_markdown(agreement, cfg))
+        print(f'wrote {Path(args.out) / "agreement.json"}, agreement.md')
+        return 0
     summary = run_experiment(cfg, args.out, progress=not args.no_progress)
     print(markdown(summary, cfg))
     print(f'wrote {Path(args.out) / "episodes.csv"}, results.json, table.md, success.png')
