@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat setup.py | sha1sum | cut -c1-12)
 DEMO_OUT ?= out/demo
 
-.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation many-task motion gate-target clean
+.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation many-task motion gate-target reward-coverage clean
 
 # Offscreen OpenGL for MuJoCo (rodyn sim): EGL on Mesa, OSMesa as the alternative backend.
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
@@ -197,6 +197,24 @@ gate-target: setup
 	    $(MO_EVAL) --split val --out $(GT)/$$t/eval_val && \
 	  $(R) evaluate --checkpoint $(GT)/$$t --ablation "shipped default=models/default/world_model" \
 	    --data out/data/heldout.zarr $(MO_EVAL) --out $(GT)/$$t/eval_heldout || exit 1; done
+
+# Off-demo actions for the reward head (docs/mbrl.md "Off-demo actions"): noisy scripted episodes of push and
+# drawer-open (rodyn sim --action-noise), the shipped default's transformer fine-tuned on them beside the demos
+# (its own tokenizer half), the planner's score agreement of both models, and MPC with the fine-tune on 5
+# layouts per task. Every step resumes.
+NZ := out/noisy
+reward-coverage: setup
+	$(R) sim --episodes 50 --val-episodes 5 --seed 1 --out $(DATA)
+	for s in 0.3 0.6; do $(R) sim --tasks push,drawer-open --action-noise $$s --episodes 25 --val-episodes 1 \
+	  --seed 21 --workers 1 --out $(NZ)/noisy_$$s.zarr || exit 1; done
+	$(R) train-ar --data $(DATA),$(NZ)/noisy_0.3.zarr,$(NZ)/noisy_0.6.zarr --tokenizer models/default/world_model \
+	  --init models/default/world_model --steps 300 --set train.lr=4.0e-4 --set train.warmup_steps=20 \
+	  --set train.ckpt_every=50 --set train.val_every=100 --out $(NZ)/ar
+	$(R) export $(NZ)/ar/world_model $(NZ)/world_model --half --force
+	$(R) mpc --agreement-only --out $(NZ)/agree_default --set world_model=models/default/world_model
+	$(R) mpc --agreement-only --out $(NZ)/agree_noisy --set world_model=$(NZ)/world_model
+	$(R) mpc --out $(NZ)/mpc --set world_model=$(NZ)/world_model --set layouts=5 --set 'variants=[world_model]' \
+	  --set agreement_layouts=0
 
 # Regenerates the small sample data shipped in samples/ (see samples/README.md).
 samples: setup

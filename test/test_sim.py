@@ -138,6 +138,8 @@ def test_cli_writes_store_and_bags_and_resumes(sim, tmp_path, capsys):
     assert main(args) == 0                                # nothing left to do
     assert ClipStore(out).n_episodes == 2 and '0 new' in capsys.readouterr().out
     assert main(['sim', '--tasks', 'juggle', '--out', str(out)]) == 2
+    assert main(['sim', '--tasks', 'push', '--action-noise', '-1', '--out', str(out)]) == 2
+    assert 'action_noise must be in [0, 2]' in capsys.readouterr().err
 
 
 def test_shipped_sample_bag_converts_back_to_the_sample_dataset():

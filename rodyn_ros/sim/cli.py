@@ -208,6 +208,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--rate', type=float, help='frame rate in Hz; must divide the 80 Hz control rate')
     p.add_argument('--workers', type=int, help='parallel processes')
     p.add_argument('--seed', type=int, help='base seed: same seed, bit-identical episodes')
+    p.add_argument('--action-noise', type=float, metavar='STD',
+                   help='Gaussian noise std on the scripted 4-D action (off-demo actions; config action_noise)')
     unsolved = p.add_mutually_exclusive_group()
     unsolved.add_argument('--keep-unsolved', dest='keep_unsolved', action='store_true', default=None,
                           help='keep episodes the scripted policy did not solve (the default: keep_unsolved)')
@@ -221,7 +223,8 @@ def run(args: argparse.Namespace) -> int:
     overrides: dict[str, Any] = {}
     for key, value in (('tasks', args.tasks.split(',') if args.tasks else None), ('episodes', args.episodes),
                        ('val_episodes', args.val_episodes), ('resolution', args.resolution), ('rate_hz', args.rate),
-                       ('workers', args.workers), ('seed', args.seed), ('keep_unsolved', args.keep_unsolved)):
+                       ('workers', args.workers), ('seed', args.seed), ('keep_unsolved', args.keep_unsolved),
+                       ('action_noise', args.action_noise)):
         if value is not None:
             overrides[key] = value
     cfg = load_config(SimConfig, args.config or config_path('sim.yaml'), overrides)
