@@ -564,10 +564,11 @@ def test_eval_tokenizer_reads_a_world_models_tokenizer_half(tmp_path):
     from tiny_models import write_tiny_checkpoints
 
     from rodyn_ros import cli
-    from rodyn_ros.model.checkpoint_kinds import load_tokenizer_of, load_world_model
+    from rodyn_ros.model.checkpoint_kinds import load_tokenizer_with_meta, load_world_model
 
     wm, mask = write_tiny_checkpoints(tmp_path)
-    tok = load_tokenizer_of(wm)
+    tok, meta = load_tokenizer_with_meta(wm)
+    assert meta['sha256'] == ckpt.read_meta(wm, 'world_model')['config']['tokenizer_sha256']
     ref = load_world_model(wm).tokenizer
     assert all(torch.equal(a, b) for a, b in zip(tok.state_dict().values(), ref.state_dict().values()))
     out = tmp_path / 'eval.json'

@@ -155,12 +155,12 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..model.checkpoint_kinds import load_tokenizer_of
+    from ..model.checkpoint_kinds import load_tokenizer_with_meta
     from ..runtime import loader, setup_distributed
 
     d = setup_distributed(args.device)
     try:
-        model = load_tokenizer_of(args.checkpoint, d.device)
+        model, _ = load_tokenizer_with_meta(args.checkpoint, d.device)
     except CheckpointError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2

@@ -50,21 +50,13 @@ def load_tokenizer(prefix: str | Path, device: torch.device | str = 'cpu') -> To
     return model.to(_device(device)).eval()
 
 
-def load_tokenizer_of(prefix: str | Path, device: torch.device | str = 'cpu') -> Tokenizer:
-    """The tokenizer of a `tokenizer` checkpoint, or the tokenizer half of a `world_model` one (so a shipped
-    model's reconstruction ceiling can be measured on its own)."""
-    if ckpt.read_meta(prefix).get('kind') == WORLD_MODEL:
-        return load_world_model(prefix, device).tokenizer
-    return load_tokenizer(prefix, device)
-
-
 def load_tokenizer_with_meta(prefix: str | Path, device: torch.device | str = 'cpu'
                              ) -> tuple[Tokenizer, dict[str, Any]]:
     """A tokenizer and the facts that training a world model on its codes records (`sha256`, `config.model`,
     `extra`): from a tokenizer checkpoint, or from the tokenizer half of a world-model one, so a shipped model
-    can be fine-tuned on new data without its separate tokenizer file. A world model's half answers to the
-    sha256 of the tokenizer it was trained on; its tensors are the exported ones (float16-rounded after `export
-    --half`), which is what serving it encodes with."""
+    can be fine-tuned on new data (or its reconstruction ceiling measured) without its separate tokenizer
+    file. A world model's half answers to the sha256 of the tokenizer it was trained on; its tensors are the
+    exported ones (float16-rounded after `export --half`), which is what serving it encodes with."""
     meta = ckpt.read_meta(prefix)
     if meta.get('kind') != WORLD_MODEL:
         tok = load_tokenizer(prefix, device)
