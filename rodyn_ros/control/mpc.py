@@ -250,6 +250,20 @@ def markdown(summary: dict[str, Any], cfg: MPCRunConfig, agreement: dict[str, An
     return '\n'.join(lines)
 
 
+def claim_folder(settings: Path, cfg: MPCRunConfig, what: str, free_keys: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The run's settings written to `settings`, after refusing a folder whose earlier run had other ones
+    (keys in `free_keys` may differ): results of two configs never mix in one folder."""
+    want = to_dict(cfg)
+    if settings.exists():
+        have = json.loads(settings.read_text())
+        diff = sorted(k for k in set(have) | set(want) if k not in free_keys and have.get(k) != want.get(k))
+        if diff:
+            raise ConfigError(f'{settings.parent} holds {what} with other settings ({", ".join(diff)}; {settings}): '
+                              'use another --out')
+    settings.write_text(json.dumps(want, indent=2))
+    return want
+
+
 def agreement_markdown(agreement: dict[str, Any], cfg: MPCRunConfig) -> str:
     lines = ['Do imagined returns rank candidate plans as the real ones do? From real states along scripted '
              f'episodes, {cfg.planner.population} random candidates (the planner\'s first draws, and the same '
@@ -296,11 +310,7 @@ def run_agreement(cfg: MPCRunConfig, out: str | Path, model=None) -> dict[str, A
         raise ConfigError('--agreement-only needs agreement_layouts >= 1')
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    settings = out / 'agreement_config.json'
-    want = to_dict(cfg)
-    if settings.exists() and json.loads(settings.read_text()) != want:
-        raise ConfigError(f'{out} holds an agreement run with other settings ({settings}): use another --out')
-    settings.write_text(json.dumps(want, indent=2))
+    claim_folder(out / 'agreement_config.json', cfg, 'an agreement run')
     agreement = agreement_of(cfg, out, model)
     (out / 'agreement.md').write_text(agreement_markdown(agreement, cfg) + '\n')
     return agreement
@@ -318,15 +328,7 @@ def run_experiment(cfg: MPCRunConfig, out: str | Path, progress: bool = True, mo
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    settings = out / 'config.json'
-    want = to_dict(cfg)
-    if settings.exists():
-        have = json.loads(settings.read_text())
-        diff = sorted(k for k in set(have) | set(want) if k not in FREE_KEYS and have.get(k) != want.get(k))
-        if diff:
-            raise ConfigError(f'{out} holds an MPC run with other settings ({", ".join(diff)}; {settings}): use '
-                              'another --out')
-    settings.write_text(json.dumps(want, indent=2))
+    want = claim_folder(out / 'config.json', cfg, 'an MPC run', FREE_KEYS)
     csv_path = out / 'episodes.csv'
     rows = _read_rows(csv_path)
     done = {(r['variant'], r['task'], r['layout_seed']) for r in rows}

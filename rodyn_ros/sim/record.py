@@ -158,11 +158,13 @@ def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False,
         # action_noise: one draw per dataset frame, held over its control steps (as a plan of per-frame actions
         # is), from the episode's own stream: the same seed gives the same episode
         rng = np.random.default_rng([seed, 7919]) if cfg.action_noise > 0 else None
-        noise = np.zeros(4)
         while True:
-            if rng is not None and k % cfg.stride == 0:
-                noise = rng.normal(0.0, cfg.action_noise, 4)
-            a = np.clip(policy.get_action(obs) + noise, -1.0, 1.0).astype(np.float32)
+            a = policy.get_action(obs)
+            if rng is not None:   # without noise the action is the policy's, bit for bit
+                if k % cfg.stride == 0:
+                    noise = rng.normal(0.0, cfg.action_noise, 4)
+                a = a + noise
+            a = np.clip(a, -1.0, 1.0).astype(np.float32)
             obs, r, _, _, info = env.step(a)
             k += 1
             acc_a.append(a)
