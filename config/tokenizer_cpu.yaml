@@ -42,6 +42,8 @@ loss:
                                    #   the unmoved one, shut where farther (by more than gate_margin)
   gate_margin: 0.02                # normalized rgb difference (mean over channels) that decides a gate target
                                    #   (motion: true, stores with object_mask)
+  gate_keep_exact: false           # gate_target also shuts the gate where the unmoved reference already matches the
+                                   #   target within gate_margin (still pixels, a moved object's unchanged interior)
   adversarial: 0.0                 # PatchGAN hinge loss; off at 64x64
   adversarial_start: 2000
 train:

@@ -541,6 +541,10 @@ def test_gate_target_opens_the_motion_gate_where_the_moved_reference_is_nearer()
     assert (g[:2] < 0).all() and (g[2:, :2] > 0).all() and (g[2:, 2:] == 0).all()   # open / shut / no say
     assert float(loss.detach()) == pytest.approx(float(torch.log(torch.tensor(2.0))), rel=1e-5)
     assert float(gate_target_loss(logit, target, target, target, 0.02)) == 0.0         # nothing decided
+    logit.grad = None                          # keep_exact: where the copy is already right, stay shut
+    gate_target_loss(logit, warped, unmoved, target, margin=0.02, keep_exact=True).backward()
+    g = logit.grad[0, 0]
+    assert (g[:2] < 0).all() and (g[2:] > 0).all()
 
     torch.manual_seed(0)
     cfg = TokenizerRunConfig(model=TokenizerConfig(**{**TINY, 'reference': True, 'motion': True,

@@ -38,6 +38,9 @@ class LossConfig:
                                     #   the warped rgb is nearer the target than the unmoved one, closed where it
                                     #   is farther, by more than gate_margin; undecided pixels do not count
     gate_margin: float = 0.02       # (normalized rgb units, mean over channels) the difference that decides
+    gate_keep_exact: bool = False   # gate_target also shuts the gate where the unmoved reference is already
+                                    #   within gate_margin of the target (still pixels, a moved object's
+                                    #   unchanged interior): a warp can only resample what a copy has exactly
 
     def __post_init__(self) -> None:
         if self.perceptual > 0 and not self.perceptual_weights:
@@ -80,19 +83,26 @@ def reconstruction_losses(pred: dict[str, torch.Tensor], target: dict[str, torch
 
 
 def gate_target_loss(moved_logit: torch.Tensor, warped: torch.Tensor, unmoved: torch.Tensor, target: torch.Tensor,
-                     margin: float) -> torch.Tensor:
+                     margin: float, keep_exact: bool = False) -> torch.Tensor:
     """The motion gate's own target (all (N, C, H, W), logit (N, 1, H, W)): 1 where the moved reference is
     nearer the real frame than the unmoved one by more than `margin` (mean absolute rgb error over channels), 0
     where it is farther by that much; BCE over the decided pixels (0 when none is). Why: the gate was left to
     learn from the reconstruction alone and barely opened (docs/model.md, "Objects that move"): where the content
-    path redraws a pixel anyway, choosing the moved reference changes the loss little."""
+    path redraws a pixel anyway, choosing the moved reference changes the loss little.
+
+    keep_exact: pixels where the unmoved reference is within `margin` of the target are decided too, as 0.
+    Without it they were free, and the gate opened on still objects and on the unchanged interior of moved ones,
+    where the warp resamples (and blurs) what a copy had exactly: moved objects as a whole lost 0.2-0.6 dB."""
     err_w = (warped.detach() - target).abs().mean(1, keepdim=True)
     err_u = (unmoved.detach() - target).abs().mean(1, keepdim=True)
-    decided = ((err_w - err_u).abs() > margin).to(moved_logit.dtype)
+    opens = err_w < err_u - margin
+    decided = opens | (err_w > err_u + margin)
+    if keep_exact:
+        decided = decided | (err_u <= margin)
     if not bool(decided.any()):
         return moved_logit.new_zeros(())
-    bce = F.binary_cross_entropy_with_logits(moved_logit, (err_w < err_u).to(moved_logit.dtype), reduction='none')
-    return _wmean(bce, decided)
+    bce = F.binary_cross_entropy_with_logits(moved_logit, opens.to(moved_logit.dtype), reduction='none')
+    return _wmean(bce, decided.to(moved_logit.dtype))
 
 
 class PerceptualLoss(nn.Module):

@@ -41,6 +41,7 @@ from ..data.clip_store import ClipStoreError
 from ..paths import sample_path
 from ..serving.params import ParamError, PlayerParams
 from .params import declare_typed
+from .sigint import orderly_sigint
 
 HEADER_FIRST = {'sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage', 'sensor_msgs/msg/CameraInfo',
                 'sensor_msgs/msg/JointState', 'geometry_msgs/msg/PoseStamped', 'geometry_msgs/msg/PoseArray',
@@ -340,6 +341,11 @@ def parse_cli(argv: list[str]) -> tuple[Path, list[Parameter]]:
 
 def main(args: list[str] | None = None) -> int:
     """args: the whole command line, program name first (default sys.argv), as for rclpy.init."""
+    with orderly_sigint():   # the first Ctrl-C is rclpy's shutdown alone, not a KeyboardInterrupt mid-call
+        return play(args)
+
+
+def play(args: list[str] | None) -> int:
     argv = sys.argv if args is None else args
     try:
         source, overrides = parse_cli(remove_ros_args(argv)[1:])

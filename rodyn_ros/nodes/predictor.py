@@ -81,6 +81,7 @@ from ..serving.robot_kinematics import RobotKinematics, needs_camera, needs_kine
 from ..serving.stats import EventWindow, Latency, RateMeter
 from ..serving.synchronizer import ApproximateSync, predictor_streams
 from .params import declare_typed
+from .sigint import orderly_sigint
 
 RELIABLE, BEST_EFFORT = 'reliable', 'best effort'
 CAMERA_QOS_CHECK_S = 1.0     # camera_qos auto: how often the camera topics' publishers are looked up
@@ -1089,6 +1090,11 @@ def wants_lifecycle() -> bool:
 def main(args: list[str] | None = None, early: EarlyChild | None = None) -> int:
     """args: the whole command line, program name first (default sys.argv), as for rclpy.init. early: an
     inference process already started (`launch_predictor`, the executable), else one is started here."""
+    with orderly_sigint():   # the first Ctrl-C is rclpy's shutdown alone, not a KeyboardInterrupt mid-call
+        return serve(args, early)
+
+
+def serve(args: list[str] | None, early: EarlyChild | None) -> int:
     argv = sys.argv if args is None else args
     try:
         build_parser().parse_args(remove_ros_args(argv)[1:])   # --help / a stray argument: exits here

@@ -113,7 +113,7 @@ def compute_loss(model: Tokenizer, out: dict, inputs: dict[str, torch.Tensor], b
             terms['gate_target'] = gate_target_loss(out[f'{part}_moved_logit'].flatten(0, 1).float(),
                                                     out[f'{part}_warped']['rgb'].flatten(0, 1).float(),
                                                     out[f'{part}_unmoved_rgb'].flatten(0, 1).float(),
-                                                    target['rgb'], lc.gate_margin)
+                                                    target['rgb'], lc.gate_margin, lc.gate_keep_exact)
         if lc.flow_object > 0 and f'{part}_flow' in out and 'object_mask' in batch:
             every = _present_mask(batch, 'object_mask')
             ref = every[:, t0 - 1:t0].expand(-1, every.shape[1] - t0, -1, -1, -1).flatten(0, 1)
