@@ -39,5 +39,14 @@ bag:                  # --bag: one rosbag2 (mcap) per episode with the real robo
   plan_horizon: 8            # future EE poses per /arm_target_trajectory message (at rate_hz)
   with_masks: false          # also publish /rodyn/robot_mask (mono8); a real robot has no such topic
   compress: true             # zstd-compressed mcap chunks
+branch:               # same-state contrasts for a planner's scorer (rodyn sim --branches K; docs/mbrl.md)
+  candidates: 0              # K > 0: instead of each layout's demo, K random candidate plans from each branch
+                             #   point, each its own clip (uid metaworld:TASK:SEED:branchP.CsSTD); 0: demos
+  points: 4                  # branch points per layout, along the scripted episode
+  every: 3                   # frames between branch points (the first is frame context - 1)
+  context: 2                 # scripted frames kept before the branch: the world model's context frames
+  frames: 8                  # frames of each candidate plan (the planner's horizon)
+  std: 0.6                   # Gaussian std of a candidate's 4-D action, one draw per frame, clipped to [-1, 1]
+                             #   (rodyn mpc's CEM init_std: the planner's own first draws)
 chunk_frames: 16      # zarr chunk length (frames) of image arrays
 workers: 2            # episodes recorded in parallel processes

@@ -117,6 +117,46 @@ def test_action_noise_is_reproducible_and_its_own_episode(sim):
     assert 'action noise std 0.5' in a.info['source']
 
 
+def test_branch_clips_share_their_context_and_differ_in_their_candidate(sim, tmp_path):
+    """branch: a clip is the demo's frames up to the branch point (bit for bit the demo's, the same for every
+    candidate of the point), then its random candidate's frames; rewards and actions follow the candidate. The
+    CLI writes points x K clips per layout under their own uids, resumes, and refuses bags."""
+    from rodyn_ros.cli import main
+    from rodyn_ros.sim.record import record_episode
+
+    base = {'max_steps': 64, 'tail_steps': 0, 'branch.points': 2, 'branch.every': 3, 'branch.frames': 4}
+    demo = record_episode(EpisodeSpec('push', 3, 'train'), small_cfg(**base)).episode.arrays
+    cfg = small_cfg(**base, **{'branch.candidates': 2})
+    clips = {(p, c): record_episode(EpisodeSpec('push', 3, 'train', (p, c)), cfg).episode
+             for p in range(2) for c in range(2)}
+    for (p, c), ep in clips.items():
+        at = 1 + 3 * p                                          # context 2: frames at - 1 and at, then 4 frames
+        assert len(ep.arrays['rgb']) == 6 and ep.info['branch']['frame'] == at
+        for k in ('rgb', 'depth', 'ee_pose', 'timestamp'):
+            np.testing.assert_array_equal(ep.arrays[k][:2], demo[k][at - 1:at + 1], err_msg=k)
+        np.testing.assert_array_equal(ep.arrays['mw_action'][0], demo['mw_action'][at - 1])
+        assert not np.allclose(ep.arrays['mw_action'][1:5], demo['mw_action'][at:at + 4])
+        assert ep.info['uid'] == f'metaworld:push:{EpisodeSpec("push", 3, "train").seed(0)}:branch{p}.{c}s0.6'
+        assert np.abs(ep.arrays['mw_action']).max() <= 1.0 and ep.arrays['reward'][-1] == 0.0
+    a, b = clips[(1, 0)], clips[(1, 1)]
+    assert not np.array_equal(a.arrays['rgb'][-1], b.arrays['rgb'][-1])
+    assert not np.array_equal(a.arrays['reward'][1:-1], b.arrays['reward'][1:-1])
+    again = record_episode(EpisodeSpec('push', 3, 'train', (1, 0)), cfg).episode.arrays
+    for k in again:
+        np.testing.assert_array_equal(again[k], a.arrays[k], err_msg=k)
+
+    out = tmp_path / 'branches.zarr'
+    (tmp_path / 'sim.yaml').write_text('max_steps: 64\ntail_steps: 0\nbranch: {points: 2, every: 3, frames: 4}\n')
+    args = ['sim', '--tasks', 'push', '--episodes', '1', '--val-episodes', '0', '--branches', '2', '--out', str(out),
+            '--workers', '1', '--no-progress', '--config', str(tmp_path / 'sim.yaml')]
+    assert main(args) == 0 and main(args) == 0
+    store = ClipStore(out)
+    assert store.n_episodes == 4 and store.n_frames == 24
+    assert sorted(e['uid'].split(':')[-1] for e in store.episodes) == [
+        'branch0.0s0.6', 'branch0.1s0.6', 'branch1.0s0.6', 'branch1.1s0.6']
+    assert main([*args, '--bag', str(tmp_path / 'bags')]) == 2
+
+
 def test_train_and_val_seeds_are_disjoint():
     train = {EpisodeSpec('push', i, 'train').seed(s) for s in range(3) for i in range(500)}
     val = {EpisodeSpec('push', i, 'val').seed(s) for s in range(3) for i in range(500)}
@@ -341,10 +381,12 @@ def test_list_tasks(sim, capsys):
 @pytest.mark.parametrize('override, match', [
     ({'rate_hz': 0.0}, 'must divide'), ({'rate_hz': float('nan')}, 'must divide'), ({'seed': -1}, 'seed must be'),
     ({'resolution': 100000}, '8..2048'), ({'val_episodes': -1}, 'must be >= 0'),
-    ({'action_noise': -0.1}, 'action_noise'), ({'action_noise': float('nan')}, 'action_noise')])
+    ({'action_noise': -0.1}, 'action_noise'), ({'action_noise': float('nan')}, 'action_noise'),
+    ({'branch.candidates': 2, 'branch.std': 0.0}, 'branch.std'), ({'branch.candidates': -1}, 'branch needs'),
+    ({'branch.candidates': 2, 'branch.points': 40, 'max_steps': 200}, 'past max_steps')])
 def test_impossible_sim_settings_are_refused_up_front(override, match):
     """rate 0 divided by zero, seed -1 and a 100000 px frame failed only after the store was created."""
     from rodyn_ros.sim.record import SimConfig
 
     with pytest.raises(ValueError, match=match):
-        SimConfig(**override)
+        load_config(SimConfig, config_path('sim.yaml'), override)

@@ -27,14 +27,20 @@ from ..config import load_config
 from ..data.actions import ACTION_DEFINITION, ACTION_NAMES
 from ..data.clip_store import ClipStore, EpisodeData
 from ..paths import config_path
-from .record import EpisodeSpec, SimConfig, bag_name, episode_uid, record_episode
+from .record import EpisodeSpec, SimConfig, bag_name, record_episode, spec_uid
 
 DROPPED_FILE = 'sim_unsolved.json'   # in the store folder: episodes left out by --drop-unsolved
 
 
 def episode_specs(cfg: SimConfig) -> list[EpisodeSpec]:
-    specs = [EpisodeSpec(t, i, 'train') for t in cfg.tasks for i in range(cfg.episodes)]
-    return specs + [EpisodeSpec(t, i, 'val') for t in cfg.tasks for i in range(cfg.val_episodes)]
+    """Every episode of `cfg`: a demo per (task, split, index); with branch.candidates K, instead K clips per
+    branch point of each such layout."""
+    layouts = [(t, i, 'train') for t in cfg.tasks for i in range(cfg.episodes)]
+    layouts += [(t, i, 'val') for t in cfg.tasks for i in range(cfg.val_episodes)]
+    if not cfg.branch.candidates:
+        return [EpisodeSpec(*x) for x in layouts]
+    return [EpisodeSpec(*x, branch=(p, c)) for x in layouts for p in range(cfg.branch.points)
+            for c in range(cfg.branch.candidates)]
 
 
 def _record(spec: EpisodeSpec, cfg: SimConfig, bag_dir: str | None) -> EpisodeData:
@@ -101,6 +107,8 @@ def generate(cfg: SimConfig, out: str | Path, bag_dir: str | Path | None = None,
 
     _import()   # fail early and clearly when the [sim] extra is missing
     cfg = resolve_config_tasks(cfg)
+    if bag_dir is not None and cfg.branch.candidates:
+        raise ValueError('--bag records demonstrations; branch clips (branch.candidates > 0) are not written as bags')
     if bag_dir is not None:
         Path(bag_dir).mkdir(parents=True, exist_ok=True)
     store = ClipStore.open_or_create(out, resolution=(cfg.resolution, cfg.resolution), rate_hz=cfg.rate_hz,
@@ -111,7 +119,7 @@ def generate(cfg: SimConfig, out: str | Path, bag_dir: str | Path | None = None,
     dropped_uids = {d['uid'] for d in dropped} if not cfg.keep_unsolved else set()
 
     def done(s: EpisodeSpec) -> bool:   # in the store (or dropped), and its bag written when bags are asked for
-        uid = episode_uid(s.task, s.seed(cfg.seed), cfg.action_noise)
+        uid = spec_uid(s, cfg)
         if uid in dropped_uids:
             return True
         bag_ok = bag_dir is None or (Path(bag_dir) / bag_name(s, cfg.seed)).is_dir()
@@ -210,6 +218,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--seed', type=int, help='base seed: same seed, bit-identical episodes')
     p.add_argument('--action-noise', type=float, metavar='STD',
                    help='Gaussian noise std on the scripted 4-D action (off-demo actions; config action_noise)')
+    p.add_argument('--branches', type=int, metavar='K',
+                   help='instead of demos, K random candidate plans from each branch point of every layout, each a '
+                        'short clip (same-state contrasts for a scorer; config branch.*)')
     unsolved = p.add_mutually_exclusive_group()
     unsolved.add_argument('--keep-unsolved', dest='keep_unsolved', action='store_true', default=None,
                           help='keep episodes the scripted policy did not solve (the default: keep_unsolved)')
@@ -224,7 +235,7 @@ def run(args: argparse.Namespace) -> int:
     for key, value in (('tasks', args.tasks.split(',') if args.tasks else None), ('episodes', args.episodes),
                        ('val_episodes', args.val_episodes), ('resolution', args.resolution), ('rate_hz', args.rate),
                        ('workers', args.workers), ('seed', args.seed), ('keep_unsolved', args.keep_unsolved),
-                       ('action_noise', args.action_noise)):
+                       ('action_noise', args.action_noise), ('branch.candidates', args.branches)):
         if value is not None:
             overrides[key] = value
     cfg = load_config(SimConfig, args.config or config_path('sim.yaml'), overrides)
@@ -254,7 +265,10 @@ def run(args: argparse.Namespace) -> int:
         dropped = f', {row["dropped"]} dropped' if row['dropped'] else ''
         print(f'  {key:34s} {row["episodes"]:4d} episodes, solved {row["solved"]:4d} '
               f'({100 * row["success_rate"]:3.0f}%{dropped}), {row["mean_frames"]:.1f} frames on average')
-    if summary['unsolved']:
+    if cfg.branch.candidates:   # a candidate plan is not meant to solve the task: no list of unsolved clips
+        print(f'branch clips: {cfg.branch.candidates} candidate(s) x {cfg.branch.points} point(s) per layout, '
+              f'{cfg.branch.context} + {cfg.branch.frames} frames each')
+    elif summary['unsolved']:
         what = 'kept in the store' if cfg.keep_unsolved else 'left out (--drop-unsolved)'
         print(f'{len(summary["unsolved"])} episode(s) not solved by the scripted policy, {what}: '
               + ', '.join(summary['unsolved']))

@@ -38,6 +38,30 @@ class BagConfig:
 
 
 @dataclass
+class BranchConfig:
+    """Same-state contrasts for a planner's scorer: from real states along each scripted episode, several random
+    candidate plans, each recorded as its own short clip (the states' context frames, then the candidate's)."""
+    candidates: int = 0            # candidate plans per branch point; 0: plain demonstrations
+    points: int = 4                # branch points per layout: frames context - 1, + every, + 2 every, ...
+    every: int = 3                 # frames between branch points along the scripted episode
+    context: int = 2               # scripted frames kept before the branch (the world model's context frames)
+    frames: int = 8                # frames of each candidate plan (a planner's horizon)
+    std: float = 0.6               # Gaussian std of a candidate's 4-D action per frame (then clipped to [-1, 1])
+
+    def __post_init__(self) -> None:
+        if not (0 <= self.candidates <= 1000 and 1 <= self.points <= 100 and 1 <= self.every <= 100
+                and 1 <= self.context <= 32 and 1 <= self.frames <= 64):
+            raise ValueError('branch needs 0 <= candidates <= 1000, 1 <= points, every <= 100, 1 <= context <= 32, '
+                             f'1 <= frames <= 64, got {self}')
+        if not (math.isfinite(self.std) and 0.0 < self.std <= 2.0):
+            raise ValueError(f'branch.std must be in (0, 2] (action units), got {self.std}')
+
+    def point_frame(self, p: int) -> int:
+        """The newest context frame of branch point p: the last frame the scripted policy reaches."""
+        return self.context - 1 + p * self.every
+
+
+@dataclass
 class SimConfig:
     tasks: list[str] = field(default_factory=lambda: ['push', 'pick-place', 'hammer', 'drawer-open'])
     families: dict[str, list[str]] = field(default_factory=lambda: {k: list(v) for k, v in TASK_FAMILIES.items()})
@@ -54,6 +78,7 @@ class SimConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     max_depth_m: float = 10.0
     bag: BagConfig = field(default_factory=BagConfig)
+    branch: BranchConfig = field(default_factory=BranchConfig)
     chunk_frames: int = 16
     workers: int = 2
 
@@ -76,6 +101,10 @@ class SimConfig:
                 raise ValueError(f'families.{name} must be a list of task selectors, got {sels!r}')
         if not (math.isfinite(self.action_noise) and 0.0 <= self.action_noise <= 2.0):
             raise ValueError(f'action_noise must be in [0, 2] (a std in action units), got {self.action_noise}')
+        last = self.branch.point_frame(self.branch.points - 1) + self.branch.frames
+        if self.branch.candidates and last * self.stride > self.max_steps:
+            raise ValueError(f'branch: the last candidate ends at frame {last}, past max_steps ({self.max_steps} '
+                             f'control steps = {self.max_steps // self.stride} frames)')
         if not 8 <= self.resolution <= 2048:   # MuJoCo's offscreen buffer; beyond it rendering fails obscurely
             raise ValueError(f'resolution must be in 8..2048, got {self.resolution}')
 
@@ -89,15 +118,23 @@ class EpisodeSpec:
     task: str
     index: int      # within (task, split)
     split: str      # train | val
+    branch: tuple[int, int] | None = None   # (point, candidate) of a branch clip (SimConfig.branch); None: a demo
 
     def seed(self, base_seed: int) -> int:
         """Training seeds are even, validation seeds odd: the two never share an object layout."""
         return 2 * (base_seed * 100_000 + self.index) + (self.split == 'val')
 
 
-def episode_uid(task: str, seed: int, action_noise: float = 0.0) -> str:
-    """A recorded episode's id in its store; noisy-action episodes of a layout are other episodes than its demo."""
-    return f'metaworld:{task}:{seed}' + (f':noise{action_noise:g}' if action_noise > 0 else '')
+def episode_uid(task: str, seed: int, action_noise: float = 0.0, branch: tuple[int, int] | None = None,
+                branch_std: float = 0.0) -> str:
+    """A recorded episode's id in its store; noisy-action episodes of a layout are other episodes than its demo,
+    and so is each branch clip (point, candidate, the candidates' std)."""
+    uid = f'metaworld:{task}:{seed}' + (f':noise{action_noise:g}' if action_noise > 0 else '')
+    return uid + (f':branch{branch[0]}.{branch[1]}s{branch_std:g}' if branch is not None else '')
+
+
+def spec_uid(spec: EpisodeSpec, cfg: SimConfig) -> str:
+    return episode_uid(spec.task, spec.seed(cfg.seed), cfg.action_noise, spec.branch, cfg.branch.std)
 
 
 @dataclass
@@ -108,6 +145,10 @@ class Recording:
 
 def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False,
                    description_dir: str | Path | None = None) -> Recording:
+    """One episode of the scripted policy; or, for a branch spec, the policy up to the branch point's frame, then
+    the candidate's random plan, keeping only the branch's context frames and the candidate's frames."""
+    if spec.branch is not None and with_bag:
+        raise ValueError('branch clips are not recorded as bags (they are a few frames of a planner\'s candidate)')
     seed = spec.seed(cfg.seed)
     env = make_env(spec.task, seed)
     policy = make_policy(spec.task)
@@ -131,7 +172,22 @@ def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False,
         q = np.asarray(hand.xquat, dtype=np.float64)          # MuJoCo: w, x, y, z
         return np.r_[np.asarray(hand.xpos, dtype=np.float64), q[1:], q[:1]], float(obs[3])
 
+    # a branch: frames before `first` are simulated, not kept; from frame `at` on the candidate plan acts
+    if spec.branch is not None:
+        p, c = spec.branch
+        at = cfg.branch.point_frame(p)
+        first, last = at - cfg.branch.context + 1, at + cfg.branch.frames
+        candidate = np.clip(np.random.default_rng([seed, 104729, p, c]).normal(0.0, cfg.branch.std,
+                                                                                (cfg.branch.frames, 4)), -1, 1)
+    else:
+        at = first = last = None
+
+    def kept(f: int) -> bool:   # frame f is in the clip
+        return first is None or f >= first
+
     def keep_frame(k: int, solved: bool):
+        if not kept(k // cfg.stride):
+            return
         frames.append(renderer.render())
         pose, grip = ee_state()
         poses.append(pose)
@@ -164,6 +220,8 @@ def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False,
                 if k % cfg.stride == 0:
                     noise = rng.normal(0.0, cfg.action_noise, 4)
                 a = a + noise
+            if at is not None and k // cfg.stride >= at:   # the branch: the candidate's action of this frame
+                a = candidate[k // cfg.stride - at]
             a = np.clip(a, -1.0, 1.0).astype(np.float32)
             obs, r, _, _, info = env.step(a)
             k += 1
@@ -175,12 +233,16 @@ def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False,
             if with_bag:
                 keep_bag(k)
             if k % cfg.stride == 0:
-                mw_action.append(np.mean(acc_a, axis=0))
-                reward.append(acc_r)
+                if kept(k // cfg.stride - 1):   # the transition from a kept frame
+                    mw_action.append(np.mean(acc_a, axis=0))
+                    reward.append(acc_r)
                 acc_a, acc_r = [], 0.0
                 keep_frame(k, solved)
                 done_tail = solved_at is not None and k >= solved_at + cfg.tail_steps
-                if k + cfg.stride > cfg.max_steps or done_tail:
+                if last is not None:   # a branch ends with its candidate, solved or not
+                    if k // cfg.stride >= last:
+                        break
+                elif k + cfg.stride > cfg.max_steps or done_tail:
                     break
         cam_pos, cam_rot = renderer.camera_pose()
         bag_intr = bag_renderer.intrinsics if with_bag else None
@@ -222,7 +284,7 @@ def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False,
         'success': np.asarray(success, bool),
     }
     info = {
-        'uid': episode_uid(spec.task, seed, cfg.action_noise),
+        'uid': spec_uid(spec, cfg),
         'source': f'metaworld {spec.task}-v3 (scripted policy {type(policy).__name__}'
                   + (f', action noise std {cfg.action_noise:g})' if cfg.action_noise > 0 else ')'),
         'action_noise': cfg.action_noise,
@@ -242,6 +304,11 @@ def record_episode(spec: EpisodeSpec, cfg: SimConfig, with_bag: bool = False,
         'start_ns': int(arrays['timestamp'][0]),
         'end_ns': int(arrays['timestamp'][-1]),
     }
+    if spec.branch is not None:
+        info['source'] = info['source'][:-1] + f', branch point {spec.branch[0]} (frame {at}), random candidate ' \
+            f'{spec.branch[1]} of std {cfg.branch.std:g} for {cfg.branch.frames} frames)'
+        info['branch'] = {'point': spec.branch[0], 'candidate': spec.branch[1], 'frame': at, 'first_frame': first,
+                          'context': cfg.branch.context, 'frames': cfg.branch.frames, 'std': cfg.branch.std}
     if with_bag:
         bag.update(start_ns=start_ns, step_ns=step_ns, intrinsics=bag_intr, plan=pose, plan_gripper=gripper,
                    plan_steps=np.asarray(steps), joint_names=joint_names, links=links, camera=(cam_pos, cam_rot),
