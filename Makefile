@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat setup.py | sha1sum | cut -c1-12)
 DEMO_OUT ?= out/demo
 
-.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation many-task motion gate-target reward-coverage clean
+.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation many-task motion gate-target reward-coverage reward-branches clean
 
 # Offscreen OpenGL for MuJoCo (rodyn sim): EGL on Mesa, OSMesa as the alternative backend.
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
@@ -170,9 +170,10 @@ motion: setup
 	$(R) eval-clouds --checkpoint $(MO)/motion --data $(DATA) --split val --out $(MO)/clouds
 
 # The motion gate's own target (docs/model.md "The gate target, measured"): the shipped default's dynamics pair
-# fine-tuned with loss.gate_target for 160 and for 800 steps, its control (160 steps without the target), a
-# world model on each gate-target tokenizer, and both beside the shipped default on held-out layouts. Every
-# step resumes. GT_LONG_STEPS is the longer run's total.
+# fine-tuned with loss.gate_target for 160 and for 800 steps, its control (160 steps without the target); then,
+# at 800 steps from the default each, the control without the target and the target with loss.gate_keep_exact;
+# a world model on each gate-target tokenizer and the 800-step control, all beside the shipped default on
+# held-out layouts. Every step resumes. GT_LONG_STEPS is the longer runs' total.
 GT := out/gate
 GT_LONG_STEPS ?= 800
 GT_TOK := $(MO_TOK) --set model.motion=true --set model.motion_gate=true --set loss.warp=0.5 --set loss.flow_object=0.1
@@ -185,12 +186,15 @@ gate-target: setup
 	# the long run continues the 160-step one (as measured: its first 160 steps on the 160-step schedule)
 	test -d $(GT)/tok_gate_long || cp -r $(GT)/tok_gate $(GT)/tok_gate_long
 	$(R) train-tokenizer $(GT_TOK) --out $(GT)/tok_gate_long --set loss.gate_target=1.0 --steps $(GT_LONG_STEPS)
-	for t in tok_control tok_gate tok_gate_long; do \
+	$(R) train-tokenizer $(GT_TOK) --out $(GT)/tok_control_long --steps $(GT_LONG_STEPS)
+	$(R) train-tokenizer $(GT_TOK) --out $(GT)/tok_exact_long --steps $(GT_LONG_STEPS) --set loss.gate_target=1.0 \
+	  --set loss.gate_keep_exact=true
+	for t in tok_control tok_gate tok_gate_long tok_control_long tok_exact_long; do \
 	  $(R) eval-tokenizer --checkpoint $(GT)/$$t/tokenizer --data $(DATA) --split val --future-frames 8 --max-batches 5 \
 	    --out $(GT)/$$t/eval_val.json && \
 	  $(R) eval-tokenizer --checkpoint $(GT)/$$t/tokenizer --data out/data/heldout.zarr --split all --future-frames 8 \
 	    --max-batches 5 --out $(GT)/$$t/eval_heldout.json || exit 1; done
-	for t in gate gate_long; do \
+	for t in gate gate_long control_long exact_long; do \
 	  $(R) train-ar $(MO_AR) --tokenizer $(GT)/tok_$$t/tokenizer --out $(GT)/ar_$$t && \
 	  $(R) export $(GT)/ar_$$t/world_model $(GT)/$$t --half --force && \
 	  $(R) evaluate --checkpoint $(GT)/$$t --ablation "shipped default=models/default/world_model" --data $(DATA) \
@@ -214,6 +218,21 @@ reward-coverage: setup
 	$(R) mpc --agreement-only --out $(NZ)/agree_default --set world_model=models/default/world_model
 	$(R) mpc --agreement-only --out $(NZ)/agree_noisy --set world_model=$(NZ)/world_model
 	$(R) mpc --out $(NZ)/mpc --set world_model=$(NZ)/world_model --set layouts=5 --set 'variants=[world_model]' \
+	  --set agreement_layouts=0
+
+# Same-state contrasts for the reward head (docs/mbrl.md "Same-state contrasts"): 8 random candidate plans from
+# 4 real states of each of 16 layouts of push and drawer-open (rodyn sim --branches), the noisy fine-tune's recipe
+# with those clips added, its score agreement, and MPC with it on 5 layouts per task. Every step resumes.
+BR := out/branches
+reward-branches: reward-coverage
+	$(R) sim --tasks push,drawer-open --episodes 16 --val-episodes 0 --branches 8 --seed 31 --workers 1 \
+	  --out $(BR)/branches.zarr
+	$(R) train-ar --data $(DATA),$(NZ)/noisy_0.3.zarr,$(NZ)/noisy_0.6.zarr,$(BR)/branches.zarr \
+	  --tokenizer models/default/world_model --init models/default/world_model --steps 300 --set train.lr=4.0e-4 \
+	  --set train.warmup_steps=20 --set train.ckpt_every=50 --set train.val_every=100 --out $(BR)/ar
+	$(R) export $(BR)/ar/world_model $(BR)/world_model --half --force
+	$(R) mpc --agreement-only --out $(BR)/agree --set world_model=$(BR)/world_model
+	$(R) mpc --out $(BR)/mpc --set world_model=$(BR)/world_model --set layouts=5 --set 'variants=[world_model]' \
 	  --set agreement_layouts=0
 
 # Regenerates the small sample data shipped in samples/ (see samples/README.md).
