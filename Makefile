@@ -222,14 +222,16 @@ reward-coverage: setup
 
 # Same-state contrasts for the reward head (docs/mbrl.md "Same-state contrasts"): 8 random candidate plans from
 # 4 real states of each of 16 layouts of push and drawer-open (rodyn sim --branches), the noisy fine-tune's recipe
-# with those clips added, its score agreement, and MPC with it on 5 layouts per task. Every step resumes.
+# with those clips added (every 4th window of the longer episodes, so a quarter of the windows are branch clips),
+# its score agreement, and MPC with it on 5 layouts per task. Every step resumes.
 BR := out/branches
 reward-branches: reward-coverage
 	$(R) sim --tasks push,drawer-open --episodes 16 --val-episodes 0 --branches 8 --seed 31 --workers 1 \
 	  --out $(BR)/branches.zarr
 	$(R) train-ar --data $(DATA),$(NZ)/noisy_0.3.zarr,$(NZ)/noisy_0.6.zarr,$(BR)/branches.zarr \
 	  --tokenizer models/default/world_model --init models/default/world_model --steps 300 --set train.lr=4.0e-4 \
-	  --set train.warmup_steps=20 --set train.ckpt_every=50 --set train.val_every=100 --out $(BR)/ar
+	  --set train.warmup_steps=20 --set train.ckpt_every=50 --set train.val_every=100 --set train.window_stride=4 \
+	  --out $(BR)/ar
 	$(R) export $(BR)/ar/world_model $(BR)/world_model --half --force
 	$(R) mpc --agreement-only --out $(BR)/agree --set world_model=$(BR)/world_model
 	$(R) mpc --out $(BR)/mpc --set world_model=$(BR)/world_model --set layouts=5 --set 'variants=[world_model]' \
