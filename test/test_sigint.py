@@ -12,6 +12,14 @@ PRELUDE = textwrap.dedent('''
     from rodyn_ros.nodes.sigint import orderly_sigint
     ctrl_c = lambda: os.kill(os.getpid(), signal.SIGINT)
     before = signal.getsignal(signal.SIGINT)
+
+    def probe(h):   # one Ctrl-C; the handler runs in the main thread between bytecodes
+        try:
+            ctrl_c()
+            time.sleep(0.1)
+            print('not interrupted')
+        except KeyboardInterrupt:
+            print('interrupted', h.count)
 ''')
 
 
@@ -58,13 +66,8 @@ def test_a_second_ctrl_c_interrupts():
         with orderly_sigint() as h:
             rclpy.init()
             ctrl_c()
-            time.sleep(0.1)   # the handler runs in the main thread between bytecodes
-            try:
-                ctrl_c()
-                time.sleep(0.1)
-                print('not interrupted')
-            except KeyboardInterrupt:
-                print('interrupted', h.count)
+            time.sleep(0.1)
+            probe(h)
             rclpy.try_shutdown()
     ''')
     assert out == ['interrupted', '2']
@@ -73,11 +76,6 @@ def test_a_second_ctrl_c_interrupts():
 def test_ctrl_c_before_rclpy_init_interrupts():
     out = run('''
         with orderly_sigint() as h:
-            try:
-                ctrl_c()
-                time.sleep(0.1)
-                print('not interrupted')
-            except KeyboardInterrupt:
-                print('interrupted', h.count)
+            probe(h)
     ''')
     assert out == ['interrupted', '1']
