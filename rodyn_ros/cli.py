@@ -17,6 +17,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .data.bag_source import BagError
     from .data.clip_store import ClipStoreError
     from .eval import clouds as eval_clouds
+    from .eval import motion_oracle
     from .eval import ranking as eval_ranking
     from .eval import reconstruction as eval_tokenizer
     from .eval import rewards as eval_rewards
@@ -58,6 +59,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                          'the reward head: predicted vs real step reward on held-out windows'),
         'eval-clouds': (eval_clouds.build_parser, eval_clouds.run,
                         'imagined whole episodes as point clouds: real object / robot points kept within 2 cm'),
+        'motion-oracle': (motion_oracle.build_parser, motion_oracle.run,
+                          'how much moving the reference could gain on moved objects: copy, centroid and best shift'),
         'eval-ranking': (eval_ranking.build_parser, eval_ranking.run,
                          'imagined vs real returns of noisy scripted episodes on held-out layouts (Spearman per task)'),
         'mbrl': (mbrl.build_parser, mbrl.run,
