@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat setup.py | sha1sum | cut -c1-12)
 DEMO_OUT ?= out/demo
 
-.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation many-task motion gate-target reward-coverage reward-branches clean
+.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation many-task motion gate-target object-motion reward-coverage reward-branches clean
 
 # Offscreen OpenGL for MuJoCo (rodyn sim): EGL on Mesa, OSMesa as the alternative backend.
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
@@ -201,6 +201,36 @@ gate-target: setup
 	    $(MO_EVAL) --split val --out $(GT)/$$t/eval_val && \
 	  $(R) evaluate --checkpoint $(GT)/$$t --ablation "shipped default=models/default/world_model" \
 	    --data out/data/heldout.zarr $(MO_EVAL) --out $(GT)/$$t/eval_heldout || exit 1; done
+
+# A per-object displacement (docs/model.md "A warp per object"): first what moving the reference could gain at
+# all (rodyn motion-oracle: copy, the mask centroid's shift, the best single shift), then the shipped default's
+# dynamics pair fine-tuned with model.object_motion (an object layer segmented from the reference, moved rigidly by
+# one shift per frame) and, at the identical budget, the same fine-tune without it; each one's world model; one
+# table of both beside the shipped default on held-out layouts. Every step resumes.
+OM := out/object_motion
+OM_TOK_STEPS ?= 400
+OM_TOK := $(MO_TOK) --steps $(OM_TOK_STEPS) --set model.motion=true --set model.motion_gate=true \
+  --set loss.warp=0.5 --set loss.flow_object=0.1
+object-motion: setup
+	$(R) sim --episodes 50 --val-episodes 5 --seed 1 --out $(DATA)
+	$(R) sim --tasks family:train --episodes 6 --val-episodes 1 --seed 11 --out out/data/train46.zarr
+	$(R) sim --tasks family:heldout --episodes 0 --val-episodes 10 --seed 7 --out out/data/heldout.zarr
+	$(R) motion-oracle --data $(DATA) --split val --out $(OM)/oracle_val
+	$(R) motion-oracle --data out/data/heldout.zarr --split all --out $(OM)/oracle_heldout
+	$(R) train-tokenizer $(OM_TOK) --out $(OM)/tok_object --set model.object_motion=true --set loss.object_layer=1.0
+	$(R) train-tokenizer $(OM_TOK) --out $(OM)/tok_control
+	for t in object control; do \
+	  $(R) eval-tokenizer --checkpoint $(OM)/tok_$$t/tokenizer --data $(DATA) --split val --future-frames 8 \
+	    --max-batches 5 --out $(OM)/tok_$$t/eval_val.json && \
+	  $(R) eval-tokenizer --checkpoint $(OM)/tok_$$t/tokenizer --data out/data/heldout.zarr --split all \
+	    --future-frames 8 --max-batches 5 --out $(OM)/tok_$$t/eval_heldout.json && \
+	  $(R) train-ar $(MO_AR) --tokenizer $(OM)/tok_$$t/tokenizer --out $(OM)/ar_$$t && \
+	  $(R) export $(OM)/ar_$$t/world_model $(OM)/$$t --half --force || exit 1; done
+	$(R) evaluate --checkpoint $(OM)/object --ablation "same budget, no object layer=$(OM)/control" \
+	  --ablation "shipped default=models/default/world_model" --data $(DATA) $(MO_EVAL) --split val --out $(OM)/eval_val
+	$(R) evaluate --checkpoint $(OM)/object --ablation "same budget, no object layer=$(OM)/control" \
+	  --ablation "shipped default=models/default/world_model" --data out/data/heldout.zarr $(MO_EVAL) \
+	  --out $(OM)/eval_heldout
 
 # Off-demo actions for the reward head (docs/mbrl.md "Off-demo actions"): noisy scripted episodes of push and
 # drawer-open (rodyn sim --action-noise), the shipped default's transformer fine-tuned on them beside the demos

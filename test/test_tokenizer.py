@@ -580,3 +580,72 @@ def test_eval_tokenizer_reads_a_world_models_tokenizer_half(tmp_path):
                      '--batch-size', '2', '--future-frames', '2', '--out', str(out)]) == 0
     assert np.isfinite(json.loads(out.read_text())['results']['dynamics']['psnr'])
     assert cli.main(['eval-tokenizer', '--checkpoint', str(mask), '--data', str(SAMPLE_DATASET)]) == 2
+
+
+def test_object_motion_starts_at_the_checkpoint_and_moves_the_object_layer_rigidly():
+    """model.object_motion: added by a fine-tune it changes nothing at first (no pixel is the object, zero
+    shift); a layer that covers a square, given a shift, pulls exactly the square's moved pixels from where it
+    was (in front of the dense field) and draws them from the moved reference; loss.object_layer trains the
+    layer towards the reference's object mask and the flow_object loss reaches the shift head."""
+    from rodyn_ros.model.losses import object_layer_loss
+    from rodyn_ros.model.tokenizer import OBJECT_LAYER_LOGIT
+    from rodyn_ros.train.reconstruction import load_init
+
+    torch.manual_seed(0)
+    base = {**TINY, 'reference': True, 'motion': True, 'motion_gate': True}
+    plain = Tokenizer(TokenizerConfig(**base)).eval()
+    obj = Tokenizer(TokenizerConfig(**base, object_motion=True)).eval()
+    load_init(obj, {f'model.{k}': v for k, v in plain.state_dict().items()})
+    batch = sample_batch()
+    with torch.no_grad():
+        a, b = plain(plain.prepare(batch), 2), obj(obj.prepare(batch), 2)
+    for m in plain.cfg.modalities:   # sigmoid(-6) of the dense field is replaced by a zero shift: 1e-3 close
+        assert torch.allclose(a['dynamics'][m], b['dynamics'][m], atol=2e-3), m
+    assert b['dynamics_object_shift'].abs().max() == 0
+    assert torch.all(torch.sigmoid(b['dynamics_object_layer_logit']) < 0.01)
+    with pytest.raises(ValueError, match='needs motion: true'):
+        TokenizerConfig(**{**TINY, 'reference': True, 'object_motion': True})
+
+    # a layer that is exactly the square at rows 4-7, cols 4-7; a shift of +4 px right (grid units: 4 * 2 / 16)
+    dec = obj.dynamics_decoder
+    res = obj.cfg.resolution
+    square = torch.full((1, 1, res, res), -40.0)
+    square[..., 4:8, 4:8] = 40.0
+    dec.flow_object_layer.forward = lambda x: square.expand(x.shape[0], -1, -1, -1)
+    shift = torch.tensor([[4 * 2 / res, 0.0]])
+    dec.object_shift = lambda x, layer: shift.expand(x.shape[0], -1)
+    inputs = obj.prepare(batch)
+    with torch.no_grad():
+        out = obj(inputs, 2)
+    flow = out['dynamics_flow'][0, 0]
+    assert torch.allclose(flow[0, 4:8, 8:12], torch.full((4, 4), -4 * 2 / res), atol=1e-5)   # pulls 4 px left
+    ref = inputs['rgb'][0, 1]
+    warped = out['dynamics_warped']['rgb'][0, 0]
+    assert torch.allclose(warped[:, 4:8, 8:12], ref[:, 4:8, 4:8], atol=1e-5)   # the square, moved rigidly
+    del dec.flow_object_layer.forward, dec.object_shift
+
+    # the layer's loss: the object's pixels and the rest weigh the same; only frames with a mask count
+    logit = torch.full((2, 1, 8, 8), OBJECT_LAYER_LOGIT, requires_grad=True)
+    mask = torch.zeros(2, 1, 8, 8)
+    mask[:, :, 2:4, 2:4] = 1
+    loss = object_layer_loss(logit, mask, torch.tensor([True, False]))
+    loss.backward()
+    assert float(loss.detach()) > 2.5 and (logit.grad[0, 0, 2:4, 2:4] < 0).all() and (logit.grad[1] == 0).all()
+    assert float(object_layer_loss(logit, mask, torch.tensor([False, False]))) == 0.0
+
+    cfg = TokenizerRunConfig(model=TokenizerConfig(**base, object_motion=True),
+                             loss=LossConfig(warp=0.5, flow_object=1.0, object_layer=1.0),
+                             train=TrainConfig(context_frames=2, future_frames=2))
+    model = Tokenizer(cfg.model)
+    with torch.no_grad():   # a layer that already sees something, so the shift matters to the flow
+        model.dynamics_decoder.flow_object_layer[-1].bias.fill_(0.0)
+    batch['object_mask'] = torch.zeros_like(batch['robot_mask'])
+    batch['object_mask'][:, :2, 20:26, 20:26] = 1
+    batch['object_mask'][:, 2:, 23:29, 20:26] = 1
+    batch['object_mask_valid'] = torch.ones_like(batch['robot_mask_valid'])
+    inputs = model.prepare(batch)
+    loss, logs = compute_loss(model, model(inputs, 2), inputs, batch, cfg)
+    assert logs['dynamics/object_layer'] > 0 and logs['dynamics/flow_object'] > 0
+    loss.backward()
+    assert float(model.dynamics_decoder.flow_object_shift.weight.grad.abs().sum()) > 0
+    assert float(model.dynamics_decoder.flow_object_layer[-1].weight.grad.abs().sum()) > 0

@@ -34,6 +34,7 @@ IN_CHANNELS = {'rgb': 3, 'depth': 2, 'mask': 2}     # depth: value + valid flag;
 OUT_CHANNELS = {'rgb': 3, 'depth': 2, 'mask': 1}    # depth: value + valid logit; mask: logit
 REFERENCE_LOGIT = 6.0   # a reference frame's 0/1 validity or mask bit, as a decoder logit (sigmoid 0.9975)
 MOTION_STAY_LOGIT = -4.0   # motion_gate's initial logit: the unmoved reference (see Decoder)
+OBJECT_LAYER_LOGIT = -6.0  # object_motion's initial layer logit: no pixel is the object (sigmoid 0.0025)
 
 
 @dataclass
@@ -69,6 +70,14 @@ class TokenizerConfig:
     # copied exactly (a bilinear warp by a flow that is small but not zero blurs it). Off by default so that
     # motion checkpoints saved before it existed load unchanged.
     motion_gate: bool = False
+    # With motion: a per-object displacement. A small convolutional net segments the reference frame into the
+    # movable object (one layer, trained on the store's object_mask by loss.object_layer) and the rest; the tokens
+    # give that layer one translation per future frame (pooled over the tokens that cover it); the layer's pixels,
+    # moved by it, take the reference translated rigidly, in front of the dense field, and are drawn from the moved
+    # reference. Why: the dense field, one vector per 8x8 patch shared with the arm beside it, was wrong often
+    # enough on small objects that copying them did better (docs/model.md "Objects that move"). Off by default so
+    # that checkpoints saved before it existed load unchanged; a fine-tune adds it (train-tokenizer --init).
+    object_motion: bool = False
     depth_mean: float = 1.0        # metres; set from the dataset statistics when training starts
     depth_std: float = 0.5
 
@@ -97,6 +106,8 @@ class TokenizerConfig:
         L.check_float('max_flow', self.max_flow, 0.0, 2.0, lo_open=True)
         if self.motion and not self.reference:
             raise ValueError('motion: true moves the reference frame and needs reference: true')
+        if self.object_motion and not self.motion:
+            raise ValueError('object_motion: true moves an object layer of the reference and needs motion: true')
         if self.motion_gate and not self.motion:
             raise ValueError('motion_gate: true chooses between the moved and the unmoved reference and needs '
                              'motion: true')
@@ -294,6 +305,24 @@ class Decoder(nn.Module):
             if self.flow_stay is not None:
                 nn.init.zeros_(self.flow_stay.weight)
                 nn.init.constant_(self.flow_stay.bias, MOTION_STAY_LOGIT)
+        self.object_motion = self.motion and cfg.object_motion
+        if self.object_motion:
+            # object_motion (TokenizerConfig): the layer from the reference alone (it is known before any future
+            # token), at full resolution so that its edge is the object's; its translation from the trunk (dx, dy
+            # and a pooling logit per token); and a term of every gate from (layer in the reference, layer moved):
+            # what the object uncovers is not in the reference and must go to the new content. All start at
+            # 'no object', zero shift and no gate change: the fine-tune begins at the checkpoint's outputs.
+            ref_ch = sum(OUT_CHANNELS[m] for m in cfg.modalities)
+            self.flow_object_layer = nn.Sequential(
+                nn.Conv2d(ref_ch, 16, 3, padding=1), nn.SiLU(), nn.Conv2d(16, 16, 3, padding=1), nn.SiLU(),
+                FewOutConv2d(16, 1, 3, padding=1))
+            nn.init.zeros_(self.flow_object_layer[-1].weight)
+            nn.init.constant_(self.flow_object_layer[-1].bias, OBJECT_LAYER_LOGIT)
+            self.flow_object_shift = nn.Linear(cfg.width, 3)
+            self.flow_uncover = nn.Conv2d(2, 1, 3, padding=1)
+            for head in (self.flow_object_shift, self.flow_uncover):
+                nn.init.zeros_(head.weight)
+                nn.init.zeros_(head.bias)
 
     def _unpatchify(self, x: torch.Tensor, ch: int) -> torch.Tensor:
         b, g, p = x.shape[0], self.cfg.context_grid, self.cfg.patch
@@ -309,6 +338,16 @@ class Decoder(nn.Module):
         coarse = nn.functional.interpolate(coarse, size=(size, size), mode='bilinear', align_corners=False)
         raw = coarse + self._unpatchify(self.flow_fine(x), 2)
         return 2.0 * self.cfg.max_flow * torch.tanh(raw)
+
+    def object_shift(self, x: torch.Tensor, layer: torch.Tensor) -> torch.Tensor:
+        """Trunk features (B, N, C) and the reference's object layer (B, 1, H, W) in [0, 1] -> the object's
+        motion (B, 2) in grid_sample units (x, y; its content moves by +shift), bounded by cfg.max_flow. Each token
+        proposes a shift; they are pooled by a learned logit plus the log of the layer's share of the token's
+        patch, so the tokens that cover the object in the reference speak for it."""
+        o = self.flow_object_shift(x)                                               # (B, N, 3)
+        share = nn.functional.avg_pool2d(layer, self.cfg.patch).flatten(1)          # (B, N)
+        w = torch.softmax(o[..., 2] + torch.log(share + 1e-4), dim=1)
+        return 2.0 * self.cfg.max_flow * torch.tanh((w[..., None] * o[..., :2]).sum(1))
 
     def forward(self, z_q: torch.Tensor, memory: torch.Tensor | None = None,
                 reference: dict[str, torch.Tensor] | None = None, return_content: bool = False,
@@ -338,16 +377,30 @@ class Decoder(nn.Module):
         else:
             chunks = {m: x for m in cfg.modalities}
         heads = [m for m in chunks if outputs is None or m in outputs]
+        full_reference = reference
         if reference is not None and outputs is not None:
             reference = {m: reference[m] for m in heads}   # only those are blended (and moved)
         out, content = {}, {}
+        uncover = None
         if self.motion:   # fused: one grid; per modality otherwise, the rgb stream's motion moves every modality
             flow = self.flow(chunks['rgb'])
+            if self.object_motion:   # the object layer, moved rigidly, in front of the dense field
+                layer_logit = self.flow_object_layer(
+                    torch.cat([full_reference[m].to(flow.dtype) for m in cfg.modalities], dim=1))
+                layer = torch.sigmoid(layer_logit)
+                shift = self.object_shift(chunks['rgb'], layer)
+                pull = (-shift)[:, :, None, None].expand_as(flow)                   # take it from where it was
+                moved_layer = warp_reference({'layer': layer}, pull)['layer']
+                flow = (1 - moved_layer) * flow + moved_layer * pull
+                uncover = self.flow_uncover(torch.cat([layer, moved_layer], dim=1))
+                content['object_layer_logit'], content['object_shift'] = layer_logit, shift
             warped = warp_reference(reference, flow)
             content['warped'], content['flow'] = warped, flow
             if self.flow_stay is not None:
                 moved_logit = self._unpatchify(self.flow_stay(chunks['rgb']), 1)
                 moved = torch.sigmoid(moved_logit)
+                if self.object_motion:   # the moved object layer is drawn from the moved reference
+                    moved = 1 - (1 - moved) * (1 - moved_layer)
                 # for loss.gate_target: the gate's logit and the unmoved rgb it chooses against
                 if 'rgb' in reference:   # (a mask-only decode blends the mask alone)
                     content['moved_logit'], content['unmoved_rgb'] = moved_logit, reference['rgb']
@@ -364,6 +417,8 @@ class Decoder(nn.Module):
                 ref = reference[m].to(img.dtype)
                 logit = self._unpatchify(self.gate_heads[m](xm), 1)
                 logit = logit + self.gate_refine[m](torch.cat([logit, img, ref], dim=1))
+                if uncover is not None:
+                    logit = logit + uncover.to(logit.dtype)
                 g = torch.sigmoid(logit)
                 img = g * ref + (1 - g) * img
             out[m] = img
@@ -569,6 +624,9 @@ class Tokenizer(nn.Module):
                 if 'moved_logit' in content:
                     out['dynamics_moved_logit'] = content.pop('moved_logit')
                     out['dynamics_unmoved_rgb'] = content.pop('unmoved_rgb')
+                if 'object_layer_logit' in content:   # for loss.object_layer
+                    out['dynamics_object_layer_logit'] = content.pop('object_layer_logit')
+                    out['dynamics_object_shift'] = content.pop('object_shift')
                 out['dynamics_content'] = content
         return out
 

@@ -31,6 +31,7 @@ from ..model.losses import (
     hinge_d_loss,
     hinge_g_loss,
     object_flow_loss,
+    object_layer_loss,
     reconstruction_losses,
 )
 from ..model.tokenizer import Tokenizer, TokenizerConfig, count_parameters
@@ -119,6 +120,12 @@ def compute_loss(model: Tokenizer, out: dict, inputs: dict[str, torch.Tensor], b
             ref = every[:, t0 - 1:t0].expand(-1, every.shape[1] - t0, -1, -1, -1).flatten(0, 1)
             terms['flow_object'] = object_flow_loss(out[f'{part}_flow'].flatten(0, 1).float(),
                                                     every[:, sl].flatten(0, 1), ref)
+        if lc.object_layer > 0 and f'{part}_object_layer_logit' in out and 'object_mask' in batch:
+            k = out[f'{part}_object_layer_logit'].shape[1]
+            ref = batch['object_mask'][:, t0 - 1].float()[:, None, None].expand(-1, k, -1, -1, -1).flatten(0, 1)
+            present = batch['object_mask_valid'][:, t0 - 1][:, None].expand(-1, k).flatten()
+            terms['object_layer'] = object_layer_loss(out[f'{part}_object_layer_logit'].flatten(0, 1).float(),
+                                                      ref, present)
         enc = out[f'{part}_enc']
         terms['vq'] = enc.vq_loss
         if perceptual is not None:
@@ -142,7 +149,7 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
     out = Path(out)
     torch.manual_seed(tc.seed + d.rank)
     # the object masks are read for training only when their loss weight needs them
-    train_keys = keys_for(data) if cfg.loss.object_weight or cfg.loss.flow_object else KEYS
+    train_keys = keys_for(data) if cfg.loss.object_weight or cfg.loss.flow_object or cfg.loss.object_layer else KEYS
     train_ds = ClipDataset(data, tc.context_frames, tc.future_frames, 'train', tc.val_fraction, tc.seed,
                            keys=train_keys)
     val_ds = ClipDataset(data, tc.context_frames, tc.future_frames, 'val', tc.val_fraction, tc.seed,
@@ -169,6 +176,8 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
             model_cfg = dataclasses.replace(model_cfg, motion=True, max_flow=cfg.model.max_flow)
         if cfg.model.motion_gate and model_cfg.motion and not model_cfg.motion_gate:   # and its stay/move gate
             model_cfg = dataclasses.replace(model_cfg, motion_gate=True)
+        if cfg.model.object_motion and model_cfg.motion and not model_cfg.object_motion:   # and its object layer
+            model_cfg = dataclasses.replace(model_cfg, object_motion=True)
         cfg = dataclasses.replace(cfg, model=model_cfg)
     else:
         stats = train_ds.stats.get('depth')
