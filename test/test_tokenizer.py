@@ -649,3 +649,21 @@ def test_object_motion_starts_at_the_checkpoint_and_moves_the_object_layer_rigid
     loss.backward()
     assert float(model.dynamics_decoder.flow_object_shift.weight.grad.abs().sum()) > 0
     assert float(model.dynamics_decoder.flow_object_layer[-1].weight.grad.abs().sum()) > 0
+
+
+def test_object_motion_heads_get_their_own_learning_rate_scale():
+    """train.object_motion_lr_scale: the optimizer's second group holds exactly object_motion's heads, with the
+    scale that engine.run_loop multiplies the schedule's rate by; a model without them has one group."""
+    from rodyn_ros.model.tokenizer import OBJECT_MOTION_HEADS
+    from rodyn_ros.train.reconstruction import param_groups
+
+    tc = TrainConfig(object_motion_lr_scale=25.0)
+    base = {**TINY, 'reference': True, 'motion': True, 'motion_gate': True}
+    model = Tokenizer(TokenizerConfig(**base, object_motion=True))
+    groups = param_groups(model, tc)
+    heads = {id(p) for n, p in model.named_parameters() if n.split('.')[1] in OBJECT_MOTION_HEADS}
+    assert len(groups) == 2 and groups[1]['lr_scale'] == 25.0 and {id(p) for p in groups[1]['params']} == heads
+    assert len(groups[0]['params']) + len(heads) == len(list(model.parameters()))
+    assert len(param_groups(Tokenizer(TokenizerConfig(**base)), tc)) == 1
+    with pytest.raises(Exception, match='object_motion_lr_scale'):
+        TrainConfig(object_motion_lr_scale=0.0)

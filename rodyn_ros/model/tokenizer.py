@@ -35,6 +35,7 @@ OUT_CHANNELS = {'rgb': 3, 'depth': 2, 'mask': 1}    # depth: value + valid logit
 REFERENCE_LOGIT = 6.0   # a reference frame's 0/1 validity or mask bit, as a decoder logit (sigmoid 0.9975)
 MOTION_STAY_LOGIT = -4.0   # motion_gate's initial logit: the unmoved reference (see Decoder)
 OBJECT_LAYER_LOGIT = -6.0  # object_motion's initial layer logit: no pixel is the object (sigmoid 0.0025)
+OBJECT_MOTION_HEADS = ('flow_object_layer', 'flow_object_shift', 'flow_uncover')   # object_motion's modules
 
 
 @dataclass

@@ -96,8 +96,8 @@ def run_loop(name: str, cadence: Cadence, start_step: int, step_fn: StepFn, *, d
         while step < cadence.steps:
             lr = lr_at(step, cadence.lr, cadence.warmup_steps, cadence.steps)
             for opt in optimizers:
-                for g in opt.param_groups:
-                    g['lr'] = lr
+                for g in opt.param_groups:   # a group may scale the schedule (heads trained from scratch)
+                    g['lr'] = lr * g.get('lr_scale', 1.0)
             logs, items = step_fn(step, lr)
             step += 1
             speed.add(items * d.world)

@@ -34,7 +34,7 @@ from ..model.losses import (
     object_layer_loss,
     reconstruction_losses,
 )
-from ..model.tokenizer import Tokenizer, TokenizerConfig, count_parameters
+from ..model.tokenizer import OBJECT_MOTION_HEADS, Tokenizer, TokenizerConfig, count_parameters
 from ..runtime import autocast, infinite, loader, setup_distributed, to_device
 from . import engine
 
@@ -61,11 +61,15 @@ class TrainConfig:
     init: str = ''                  # tokenizer or world-model checkpoint a new run starts from (--init)
     freeze_context: bool = False    # train the dynamics pair only: context tokens stay those of the start
                                     #   checkpoint (and cost no backward pass)
+    object_motion_lr_scale: float = 1.0   # lr multiplier of model.object_motion's heads, which a fine-tune
+                                    #   trains from scratch: at 2e-4, Adam moves the object layer's logit from
+                                    #   its 'no object' start (-6) by ~0.02 per 100 steps
 
     def __post_init__(self) -> None:
         engine.check_train_section(self, ('context_frames', 'batch_size', 'steps', 'val_every', 'val_batches',
                                           'ckpt_every', 'log_every'), ('future_frames', 'warmup_steps', 'num_workers'),
-                                   ('lr', 'grad_clip', 'disc_lr'), ('val_fraction',))
+                                   ('lr', 'grad_clip', 'disc_lr', 'object_motion_lr_scale'),
+                                   ('val_fraction',))
 
 
 @dataclass
@@ -191,7 +195,7 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
     if d.main:
         out.mkdir(parents=True, exist_ok=True)
     model = Tokenizer(cfg.model).to(d.device)
-    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, betas=(0.9, 0.95))
+    opt = torch.optim.AdamW(param_groups(model, tc), lr=tc.lr, weight_decay=tc.weight_decay, betas=(0.9, 0.95))
     perceptual = PerceptualLoss(cfg.loss.perceptual_weights).to(d.device) if cfg.loss.perceptual > 0 else None
     disc = PatchDiscriminator().to(d.device) if cfg.loss.adversarial > 0 else None
     disc_opt = torch.optim.AdamW(disc.parameters(), lr=tc.disc_lr, betas=(0.5, 0.9)) if disc is not None else None
@@ -298,6 +302,19 @@ def init_from(init: str) -> tuple[TokenizerConfig, dict[str, torch.Tensor], dict
     if not weights:
         raise ckpt.CheckpointError(f'--init {init}: no tokenizer weights ({prefix}*) in it')
     return model_cfg, weights, {'from': str(init), 'kind': kind, 'tokenizer_sha256': sha}
+
+
+def param_groups(model: Tokenizer, tc: TrainConfig) -> list[dict[str, Any]]:
+    """The optimizer's groups: everything at the schedule's lr, and model.object_motion's heads (when the model
+    has them) at `object_motion_lr_scale` times it (engine.run_loop applies 'lr_scale'). The same split on a
+    resume, so the saved optimizer state matches."""
+    scratch, rest = [], []
+    for name, p in model.named_parameters():
+        (scratch if any(f'.{h}.' in f'.{name}' for h in OBJECT_MOTION_HEADS) else rest).append(p)
+    groups = [{'params': rest}]
+    if scratch:
+        groups.append({'params': scratch, 'lr_scale': tc.object_motion_lr_scale})
+    return groups
 
 
 def load_init(model: Tokenizer, tensors: dict[str, torch.Tensor]) -> None:
