@@ -42,8 +42,8 @@ loss:
   content: 0.5                     # the same terms on the blend's new content alone (reference: true; keeps it learning)
   warp: 0.0                        # the same terms on the moved reference alone (motion: true; keeps the flow learning)
   flow_object: 0.0                 # L1 (px) of the flow on moved-object pixels vs their mask's centroid shift
-  object_layer: 0.0                # BCE of object_motion's layer vs the reference's object_mask (object and rest
-                                   #   weighted equally; stores with object_mask)
+  object_layer: 0.0                # BCE + dice of object_motion's layer vs the reference's object_mask (stores
+                                   #   with object_mask)
   gate_target: 0.0                 # BCE on model.motion_gate: open where the warped rgb is nearer the target than
                                    #   the unmoved one, shut where farther (by more than gate_margin)
   gate_margin: 0.02                # normalized rgb difference (mean over channels) that decides a gate target

@@ -624,13 +624,13 @@ def test_object_motion_starts_at_the_checkpoint_and_moves_the_object_layer_rigid
     assert torch.allclose(warped[:, 4:8, 8:12], ref[:, 4:8, 4:8], atol=1e-5)   # the square, moved rigidly
     del dec.flow_object_layer.forward, dec.object_shift
 
-    # the layer's loss: the object's pixels and the rest weigh the same; only frames with a mask count
+    # the layer's loss (BCE + dice): it pulls the object's pixels in; only frames with a mask count
     logit = torch.full((2, 1, 8, 8), OBJECT_LAYER_LOGIT, requires_grad=True)
     mask = torch.zeros(2, 1, 8, 8)
     mask[:, :, 2:4, 2:4] = 1
     loss = object_layer_loss(logit, mask, torch.tensor([True, False]))
     loss.backward()
-    assert float(loss.detach()) > 2.5 and (logit.grad[0, 0, 2:4, 2:4] < 0).all() and (logit.grad[1] == 0).all()
+    assert float(loss.detach()) > 1.0 and (logit.grad[0, 0, 2:4, 2:4] < 0).all() and (logit.grad[1] == 0).all()
     assert float(object_layer_loss(logit, mask, torch.tensor([False, False]))) == 0.0
 
     cfg = TokenizerRunConfig(model=TokenizerConfig(**base, object_motion=True),

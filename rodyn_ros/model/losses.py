@@ -34,8 +34,8 @@ class LossConfig:
                                     #   learning where the gate hands a pixel to the new content)
     flow_object: float = 0.0        # L1 (pixels) between the flow on a moved object's pixels and its mask's
                                     #   centroid shift (stores with object_mask; model.motion)
-    object_layer: float = 0.0       # BCE of model.object_motion's layer (from the reference frame) against the
-                                    #   reference's object mask (stores with object_mask; frames that have one)
+    object_layer: float = 0.0       # BCE + dice of model.object_motion's layer (from the reference frame) against
+                                    #   the reference's object mask (stores with object_mask; frames with one)
     gate_target: float = 0.0        # BCE supervising model.motion_gate per pixel: open (moved reference) where
                                     #   the warped rgb is nearer the target than the unmoved one, closed where it
                                     #   is farther, by more than gate_margin; undecided pixels do not count
@@ -108,19 +108,15 @@ def gate_target_loss(moved_logit: torch.Tensor, warped: torch.Tensor, unmoved: t
 
 
 def object_layer_loss(layer_logit: torch.Tensor, reference: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
-    """model.object_motion's segmentation of the reference frame: BCE of its logit (N, 1, H, W) against the
-    reference's 0/1 object mask (N, 1, H, W), over the frames (N,) whose mask is present, the object's pixels and
-    the rest weighted equally (an object covers 5-364 of 4096 pixels: unweighted, 'no object' would win).
-    0 when no frame has a mask."""
+    """model.object_motion's segmentation of the reference frame: BCE plus soft dice of its logit (N, 1, H, W)
+    against the reference's 0/1 object mask (N, 1, H, W), over the frames (N,) whose mask is present; 0 when no
+    frame has one. Not class-balanced: every pixel the layer claims is moved with the object, so a false
+    positive costs more than a missed edge pixel (balanced BCE gave a layer with IoU 0.07 at 100 steps)."""
     if not bool(present.any()):
         return layer_logit.new_zeros(())
     logit, target = layer_logit[present], reference[present].to(layer_logit.dtype)
-    bce = F.binary_cross_entropy_with_logits(logit, target, reduction='none')
-    on = target.sum()
-    if float(on) == 0:
-        return bce.mean()
-    off = target.numel() - on
-    return 0.5 * (bce * target).sum() / on + 0.5 * (bce * (1 - target)).sum() / off.clamp(min=1)
+    bce = F.binary_cross_entropy_with_logits(logit, target)
+    return bce + dice_loss(logit, target, torch.ones_like(target))
 
 
 class PerceptualLoss(nn.Module):
