@@ -44,6 +44,8 @@ loss:
   flow_object: 0.0                 # L1 (px) of the flow on moved-object pixels vs their mask's centroid shift
   object_layer: 0.0                # BCE + dice of object_motion's layer vs the reference's object_mask (stores
                                    #   with object_mask)
+  object_shift: 0.0                # L1 (px) of object_motion's shift per future frame vs the object mask's
+                                   #   centroid shift (0 for a still object; stores with object_mask)
   gate_target: 0.0                 # BCE on model.motion_gate: open where the warped rgb is nearer the target than
                                    #   the unmoved one, shut where farther (by more than gate_margin)
   gate_margin: 0.02                # normalized rgb difference (mean over channels) that decides a gate target

@@ -586,7 +586,8 @@ def test_object_motion_starts_at_the_checkpoint_and_moves_the_object_layer_rigid
     """model.object_motion: added by a fine-tune it changes nothing at first (no pixel is the object, zero
     shift); a layer that covers a square, given a shift, pulls exactly the square's moved pixels from where it
     was (in front of the dense field) and draws them from the moved reference; loss.object_layer trains the
-    layer towards the reference's object mask and the flow_object loss reaches the shift head."""
+    layer towards the reference's object mask and loss.object_shift the shift towards the mask's centroid
+    shift."""
     from rodyn_ros.model.losses import object_layer_loss
     from rodyn_ros.model.tokenizer import OBJECT_LAYER_LOGIT
     from rodyn_ros.train.reconstruction import load_init
@@ -634,7 +635,7 @@ def test_object_motion_starts_at_the_checkpoint_and_moves_the_object_layer_rigid
     assert float(object_layer_loss(logit, mask, torch.tensor([False, False]))) == 0.0
 
     cfg = TokenizerRunConfig(model=TokenizerConfig(**base, object_motion=True),
-                             loss=LossConfig(warp=0.5, flow_object=1.0, object_layer=1.0),
+                             loss=LossConfig(warp=0.5, flow_object=1.0, object_layer=1.0, object_shift=1.0),
                              train=TrainConfig(context_frames=2, future_frames=2))
     model = Tokenizer(cfg.model)
     with torch.no_grad():   # a layer that already sees something, so the shift matters to the flow
@@ -646,6 +647,7 @@ def test_object_motion_starts_at_the_checkpoint_and_moves_the_object_layer_rigid
     inputs = model.prepare(batch)
     loss, logs = compute_loss(model, model(inputs, 2), inputs, batch, cfg)
     assert logs['dynamics/object_layer'] > 0 and logs['dynamics/flow_object'] > 0
+    assert logs['dynamics/object_shift'] == pytest.approx(3.0, rel=1e-3)   # zero shift, 3 px down
     loss.backward()
     assert float(model.dynamics_decoder.flow_object_shift.weight.grad.abs().sum()) > 0
     assert float(model.dynamics_decoder.flow_object_layer[-1].weight.grad.abs().sum()) > 0
@@ -667,3 +669,19 @@ def test_object_motion_heads_get_their_own_learning_rate_scale():
     assert len(param_groups(Tokenizer(TokenizerConfig(**base)), tc)) == 1
     with pytest.raises(Exception, match='object_motion_lr_scale'):
         TrainConfig(object_motion_lr_scale=0.0)
+
+
+def test_object_shift_loss_counts_only_frames_whose_object_is_in_view():
+    """loss.object_shift: the shift that matches the mask's centroid shift costs nothing, a still object's
+    target is zero, and a frame whose object vanished or halved does not count."""
+    from rodyn_ros.model.losses import object_shift_loss
+
+    ref, fut = torch.zeros(3, 1, 32, 32), torch.zeros(3, 1, 32, 32)
+    ref[:, :, 10:16, 8:14] = 1
+    fut[0, :, 12:18, 13:19] = 1                  # moved 5 px right, 2 px down
+    fut[1, :, 10:16, 8:14] = 1                   # still
+    fut[2, :, 10:12, 8:10] = 1                   # mostly hidden: not counted
+    right = torch.tensor([[5 * 2 / 32, 2 * 2 / 32], [0.0, 0.0], [9.0, 9.0]])
+    assert float(object_shift_loss(right, fut, ref)) == pytest.approx(0.0, abs=1e-5)
+    assert float(object_shift_loss(torch.zeros(3, 2), fut, ref)) == pytest.approx(3.5, rel=1e-5)   # (7 + 0) / 2
+    assert float(object_shift_loss(right, torch.zeros_like(fut), ref)) == 0.0

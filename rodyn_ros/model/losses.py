@@ -36,6 +36,8 @@ class LossConfig:
                                     #   centroid shift (stores with object_mask; model.motion)
     object_layer: float = 0.0       # BCE + dice of model.object_motion's layer (from the reference frame) against
                                     #   the reference's object mask (stores with object_mask; frames with one)
+    object_shift: float = 0.0       # L1 (pixels) of model.object_motion's shift per future frame vs the object
+                                    #   mask's centroid shift (0 for a still object; stores with object_mask)
     gate_target: float = 0.0        # BCE supervising model.motion_gate per pixel: open (moved reference) where
                                     #   the warped rgb is nearer the target than the unmoved one, closed where it
                                     #   is farther, by more than gate_margin; undecided pixels do not count
@@ -105,6 +107,38 @@ def gate_target_loss(moved_logit: torch.Tensor, warped: torch.Tensor, unmoved: t
         return moved_logit.new_zeros(())
     bce = F.binary_cross_entropy_with_logits(moved_logit, opens.to(moved_logit.dtype), reduction='none')
     return _wmean(bce, decided.to(moved_logit.dtype))
+
+
+def centroid_shift(future: torch.Tensor, reference: torch.Tensor, min_pixels: float = 3.0
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The object's motion from its masks (N, 1, H, W) 0/1 in the future frame and in its reference frame:
+    (N, 2) centroid shift in pixels (x, y), and (N,) whether it counts (either mask has fewer than `min_pixels`
+    pixels, or the area changes by more than 2x: occluded by the arm, out of view)."""
+    n, _, h, w = future.shape
+    ys = torch.arange(h, device=future.device, dtype=torch.float32) + 0.5
+    xs = torch.arange(w, device=future.device, dtype=torch.float32) + 0.5
+    grid = torch.stack(torch.meshgrid(xs, ys, indexing='xy'), dim=0)[None]      # (1, 2, H, W): x, y
+
+    def centroid(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        m = m.float()
+        area = m.flatten(1).sum(1)
+        return (grid * m).flatten(2).sum(2) / area.clamp(min=1)[:, None], area
+
+    c_fut, a_fut = centroid(future)
+    c_ref, a_ref = centroid(reference)
+    ok = (a_fut >= min_pixels) & (a_ref >= min_pixels) & (a_fut <= 2 * a_ref) & (a_ref <= 2 * a_fut)
+    return c_fut - c_ref, ok
+
+
+def object_shift_loss(shift: torch.Tensor, future: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """model.object_motion's shift (N, 2) in grid_sample units against the centroid shift of the object's
+    masks (`centroid_shift`), L1 in pixels over the frames that count; 0 when none does."""
+    target, ok = centroid_shift(future, reference)
+    if not bool(ok.any()):
+        return shift.new_zeros(())
+    h, w = future.shape[-2:]
+    px = shift * shift.new_tensor([w / 2, h / 2])
+    return (px[ok] - target[ok].to(px.dtype)).abs().sum(1).mean()
 
 
 def object_layer_loss(layer_logit: torch.Tensor, reference: torch.Tensor, present: torch.Tensor) -> torch.Tensor:

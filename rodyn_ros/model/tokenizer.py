@@ -388,10 +388,13 @@ class Decoder(nn.Module):
             if self.object_motion:   # the object layer, moved rigidly, in front of the dense field
                 layer_logit = self.flow_object_layer(
                     torch.cat([full_reference[m].to(flow.dtype) for m in cfg.modalities], dim=1))
-                layer = torch.sigmoid(layer_logit)
-                shift = self.object_shift(chunks['rgb'], layer)
-                pull = (-shift)[:, :, None, None].expand_as(flow)                   # take it from where it was
-                moved_layer = warp_reference({'layer': layer}, pull)['layer']
+                shift = self.object_shift(chunks['rgb'], torch.sigmoid(layer_logit).detach())
+                # Layer and shift learn from their own targets only (loss.object_layer, loss.object_shift), not
+                # through the frame: from the reconstruction, a layer that claimed the wrong pixels learnt to
+                # shove itself out of view (the shift ran to max_flow), not to find the object.
+                layer, moved_by = torch.sigmoid(layer_logit).detach(), shift.detach()
+                pull = (-moved_by)[:, :, None, None].expand_as(flow)                # take it from where it was
+                moved_layer = move_layer(layer, pull)
                 flow = (1 - moved_layer) * flow + moved_layer * pull
                 uncover = self.flow_uncover(torch.cat([layer, moved_layer], dim=1))
                 content['object_layer_logit'], content['object_shift'] = layer_logit, shift
@@ -456,6 +459,17 @@ def warp_reference(reference: dict[str, torch.Tensor], flow: torch.Tensor) -> di
     grid = base[None] + flow.permute(0, 2, 3, 1)
     return {m: nn.functional.grid_sample(v.to(flow.dtype), grid, mode='bilinear', padding_mode='border',
                                          align_corners=False) for m, v in reference.items()}
+
+
+def move_layer(layer: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
+    """A (B, 1, H, W) layer backward-warped like the reference, but zero past the edge: a layer moved off the
+    frame leaves nothing behind, where border padding would smear its edge pixels inwards."""
+    b, _, h, w = layer.shape
+    ys = (torch.arange(h, device=flow.device, dtype=flow.dtype) + 0.5) / h * 2 - 1
+    xs = (torch.arange(w, device=flow.device, dtype=flow.dtype) + 0.5) / w * 2 - 1
+    grid = torch.stack(torch.meshgrid(xs, ys, indexing='xy'), dim=-1)[None] + flow.permute(0, 2, 3, 1)
+    return nn.functional.grid_sample(layer.to(flow.dtype), grid, mode='bilinear', padding_mode='zeros',
+                                     align_corners=False)
 
 
 @dataclass

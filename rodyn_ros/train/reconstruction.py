@@ -32,6 +32,7 @@ from ..model.losses import (
     hinge_g_loss,
     object_flow_loss,
     object_layer_loss,
+    object_shift_loss,
     reconstruction_losses,
 )
 from ..model.tokenizer import OBJECT_MOTION_HEADS, Tokenizer, TokenizerConfig, count_parameters
@@ -130,6 +131,11 @@ def compute_loss(model: Tokenizer, out: dict, inputs: dict[str, torch.Tensor], b
             present = batch['object_mask_valid'][:, t0 - 1][:, None].expand(-1, k).flatten()
             terms['object_layer'] = object_layer_loss(out[f'{part}_object_layer_logit'].flatten(0, 1).float(),
                                                       ref, present)
+        if lc.object_shift > 0 and f'{part}_object_shift' in out and 'object_mask' in batch:
+            every = _present_mask(batch, 'object_mask')
+            ref = every[:, t0 - 1:t0].expand(-1, every.shape[1] - t0, -1, -1, -1).flatten(0, 1)
+            terms['object_shift'] = object_shift_loss(out[f'{part}_object_shift'].flatten(0, 1).float(),
+                                                      every[:, sl].flatten(0, 1), ref)
         enc = out[f'{part}_enc']
         terms['vq'] = enc.vq_loss
         if perceptual is not None:
@@ -153,7 +159,8 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
     out = Path(out)
     torch.manual_seed(tc.seed + d.rank)
     # the object masks are read for training only when their loss weight needs them
-    train_keys = keys_for(data) if cfg.loss.object_weight or cfg.loss.flow_object or cfg.loss.object_layer else KEYS
+    train_keys = keys_for(data) if (cfg.loss.object_weight or cfg.loss.flow_object or cfg.loss.object_layer
+                                         or cfg.loss.object_shift) else KEYS
     train_ds = ClipDataset(data, tc.context_frames, tc.future_frames, 'train', tc.val_fraction, tc.seed,
                            keys=train_keys)
     val_ds = ClipDataset(data, tc.context_frames, tc.future_frames, 'val', tc.val_fraction, tc.seed,
