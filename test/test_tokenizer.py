@@ -649,7 +649,7 @@ def test_object_motion_starts_at_the_checkpoint_and_moves_the_object_layer_rigid
     assert logs['dynamics/object_layer'] > 0 and logs['dynamics/flow_object'] > 0
     assert logs['dynamics/object_shift'] == pytest.approx(3.0, rel=1e-3)   # zero shift, 3 px down
     loss.backward()
-    assert float(model.dynamics_decoder.flow_object_shift.weight.grad.abs().sum()) > 0
+    assert float(model.dynamics_decoder.flow_object_shift[-1].weight.grad.abs().sum()) > 0
     assert float(model.dynamics_decoder.flow_object_layer[-1].weight.grad.abs().sum()) > 0
 
 

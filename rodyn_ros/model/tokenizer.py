@@ -314,14 +314,15 @@ class Decoder(nn.Module):
             # what the object uncovers is not in the reference and must go to the new content. All start at
             # 'no object', zero shift and no gate change: the fine-tune begins at the checkpoint's outputs.
             ref_ch = sum(OUT_CHANNELS[m] for m in cfg.modalities)
+            # (dilated: a 17-pixel view, enough to tell a small object from the gripper beside it)
             self.flow_object_layer = nn.Sequential(
-                nn.Conv2d(ref_ch, 16, 3, padding=1), nn.SiLU(), nn.Conv2d(16, 16, 3, padding=1), nn.SiLU(),
-                FewOutConv2d(16, 1, 3, padding=1))
+                nn.Conv2d(ref_ch, 16, 3, padding=1), nn.SiLU(), nn.Conv2d(16, 16, 3, padding=2, dilation=2),
+                nn.SiLU(), nn.Conv2d(16, 16, 3, padding=4, dilation=4), nn.SiLU(), FewOutConv2d(16, 1, 3, padding=1))
             nn.init.zeros_(self.flow_object_layer[-1].weight)
             nn.init.constant_(self.flow_object_layer[-1].bias, OBJECT_LAYER_LOGIT)
-            self.flow_object_shift = nn.Linear(cfg.width, 3)
+            self.flow_object_shift = nn.Sequential(nn.Linear(cfg.width, cfg.width), nn.SiLU(), nn.Linear(cfg.width, 3))
             self.flow_uncover = nn.Conv2d(2, 1, 3, padding=1)
-            for head in (self.flow_object_shift, self.flow_uncover):
+            for head in (self.flow_object_shift[-1], self.flow_uncover):
                 nn.init.zeros_(head.weight)
                 nn.init.zeros_(head.bias)
 
@@ -345,7 +346,9 @@ class Decoder(nn.Module):
         motion (B, 2) in grid_sample units (x, y; its content moves by +shift), bounded by cfg.max_flow. Each token
         proposes a shift; they are pooled by a learned logit plus the log of the layer's share of the token's
         patch, so the tokens that cover the object in the reference speak for it."""
-        o = self.flow_object_shift(x)                                               # (B, N, 3)
+        # a read-out of the trunk (detached): its pixel-sized targets would otherwise outweigh the frame's terms in
+        # the trunk's gradient (norm 120-170 against 8-12), and depth and mask fell behind the same fine-tune without
+        o = self.flow_object_shift(x.detach())                                      # (B, N, 3)
         share = nn.functional.avg_pool2d(layer, self.cfg.patch).flatten(1)          # (B, N)
         w = torch.softmax(o[..., 2] + torch.log(share + 1e-4), dim=1)
         return 2.0 * self.cfg.max_flow * torch.tanh((w[..., None] * o[..., :2]).sum(1))
