@@ -218,7 +218,8 @@ object-motion: setup
 	$(R) motion-oracle --data $(DATA) --split val --out $(OM)/oracle_val
 	$(R) motion-oracle --data out/data/heldout.zarr --split all --out $(OM)/oracle_heldout
 	$(R) train-tokenizer $(OM_TOK) --out $(OM)/tok_object --set model.object_motion=true --set loss.object_layer=1.0 \
-	  --set loss.object_shift=0.1 --set train.object_motion_lr_scale=10
+	  --set loss.object_shift=0.1 --set train.object_motion_lr_scale=10 \
+	  --set train.object_layer_warmup=2000
 	$(R) train-tokenizer $(OM_TOK) --out $(OM)/tok_control
 	for t in object control; do \
 	  $(R) eval-tokenizer --checkpoint $(OM)/tok_$$t/tokenizer --data $(DATA) --split val --future-frames 8 \

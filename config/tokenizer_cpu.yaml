@@ -75,5 +75,7 @@ train:
                                    #   its architecture, depth normalization and weights replace model:; the run
                                    #   records it, so train-ar --init accepts world models of that tokenizer
   freeze_context: false            # train the dynamics pair only (context tokens stay the init's; no context backward)
+  object_layer_warmup: 0           # steps fitting object_motion's layer alone on single frames (batch 32) before
+                                   #   step 1 of a fine-tune that adds it (the layer learns from object_layer only)
   object_motion_lr_scale: 1.0      # lr multiplier of model.object_motion's heads (a fine-tune trains them from
                                    #   scratch; at 2e-4 the object layer's logit moves ~0.02 per 100 steps)

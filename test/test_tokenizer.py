@@ -685,3 +685,17 @@ def test_object_shift_loss_counts_only_frames_whose_object_is_in_view():
     assert float(object_shift_loss(right, fut, ref)) == pytest.approx(0.0, abs=1e-5)
     assert float(object_shift_loss(torch.zeros(3, 2), fut, ref)) == pytest.approx(3.5, rel=1e-5)   # (7 + 0) / 2
     assert float(object_shift_loss(right, torch.zeros_like(fut), ref)) == 0.0
+
+
+def test_object_layer_warmup_fits_the_layer_alone_on_single_frames():
+    """train.object_layer_warmup: before a fine-tune's first step the object layer is fitted alone on single
+    training frames of the store's object masks; its loss falls, and nothing but the layer changes."""
+    from rodyn_ros.train.reconstruction import fit_object_layer
+
+    torch.manual_seed(0)
+    model = Tokenizer(TokenizerConfig(**{**TINY, 'reference': True, 'motion': True, 'object_motion': True}))
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    res = fit_object_layer(model, SAMPLE_DATASET, TrainConfig(object_layer_warmup=40), 'cpu', progress=False)
+    assert res['last'] < res['first']
+    changed = {k for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
+    assert changed and all(k.startswith('dynamics_decoder.flow_object_layer.') for k in changed)

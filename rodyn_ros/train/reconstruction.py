@@ -35,8 +35,8 @@ from ..model.losses import (
     object_shift_loss,
     reconstruction_losses,
 )
-from ..model.tokenizer import OBJECT_MOTION_HEADS, Tokenizer, TokenizerConfig, count_parameters
-from ..runtime import autocast, infinite, loader, setup_distributed, to_device
+from ..model.tokenizer import OBJECT_MOTION_HEADS, Tokenizer, TokenizerConfig, count_parameters, reference_outputs
+from ..runtime import autocast, collate, infinite, loader, setup_distributed, to_device
 from . import engine
 
 
@@ -62,13 +62,18 @@ class TrainConfig:
     init: str = ''                  # tokenizer or world-model checkpoint a new run starts from (--init)
     freeze_context: bool = False    # train the dynamics pair only: context tokens stay those of the start
                                     #   checkpoint (and cost no backward pass)
+    object_layer_warmup: int = 0    # with model.object_motion added by this fine-tune: steps that fit its object
+                                    #   layer alone on single frames (batch 32, lr 3e-3) before step 1; the layer
+                                    #   learns from loss.object_layer only, so it can be trained apart, on many
+                                    #   more frames than the fine-tune's references
     object_motion_lr_scale: float = 1.0   # lr multiplier of model.object_motion's heads, which a fine-tune
                                     #   trains from scratch: at 2e-4, Adam moves the object layer's logit from
                                     #   its 'no object' start (-6) by ~0.02 per 100 steps
 
     def __post_init__(self) -> None:
         engine.check_train_section(self, ('context_frames', 'batch_size', 'steps', 'val_every', 'val_batches',
-                                          'ckpt_every', 'log_every'), ('future_frames', 'warmup_steps', 'num_workers'),
+                                          'ckpt_every', 'log_every'), ('future_frames', 'warmup_steps', 'num_workers',
+                                                                         'object_layer_warmup'),
                                    ('lr', 'grad_clip', 'disc_lr', 'object_motion_lr_scale'),
                                    ('val_fraction',))
 
@@ -214,6 +219,8 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
         if disc is not None and 'disc_optim' in meta['extra']:
             ckpt.load_into(disc, tensors, 'disc.')
             ckpt.load_optimizer(disc_opt, tensors, meta['extra']['disc_optim'], 'disc_optim.')
+    if not resume and tc.object_layer_warmup and model.dynamics_decoder.object_motion and 'object_mask' in train_keys:
+        fit_object_layer(model, data, tc, d.device, progress and d.main)
     context_modules = (model.context_encoder, model.context_decoder, model.context_vq)
     if tc.freeze_context:
         for p in (p for mod in context_modules for p in mod.parameters()):
@@ -309,6 +316,32 @@ def init_from(init: str) -> tuple[TokenizerConfig, dict[str, torch.Tensor], dict
     if not weights:
         raise ckpt.CheckpointError(f'--init {init}: no tokenizer weights ({prefix}*) in it')
     return model_cfg, weights, {'from': str(init), 'kind': kind, 'tokenizer_sha256': sha}
+
+
+def fit_object_layer(model: Tokenizer, data: str | Path, tc: TrainConfig, device, progress: bool) -> dict[str, float]:
+    """model.object_motion's object layer fitted alone, `tc.object_layer_warmup` steps of 32 single training
+    frames (every frame of the train split, shuffled), AdamW at 3e-3 on `loss.object_layer`'s objective. The layer
+    sees only the reference frame and learns from that target alone (the tokenizer detaches it where it
+    composes a frame), so this is the same training on ~30x the frames. Returns the first and last losses."""
+    from tqdm import tqdm
+
+    dec = model.dynamics_decoder
+    frames = ClipDataset(data, 1, 0, 'train', tc.val_fraction, tc.seed, keys=keys_for(data))
+    dl = torch.utils.data.DataLoader(frames, batch_size=32, shuffle=True, drop_last=True, collate_fn=collate,
+                                     generator=torch.Generator().manual_seed(tc.seed))
+    opt = torch.optim.AdamW(dec.flow_object_layer.parameters(), lr=3e-3, weight_decay=0.0)
+    it, losses = infinite(dl, 0), []
+    for _ in tqdm(range(tc.object_layer_warmup), desc='object layer', unit='step', disable=not progress):
+        _, batch = next(it)
+        batch = to_device(batch, device)
+        ref = reference_outputs({m: v[:, 0] for m, v in model.prepare(batch).items()})
+        logit = dec.flow_object_layer(torch.cat([ref[m] for m in model.cfg.modalities], dim=1))
+        loss = object_layer_loss(logit, batch['object_mask'][:, 0, None].float(), batch['object_mask_valid'][:, 0])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    return {'first': losses[0], 'last': losses[-1]} if losses else {}
 
 
 def param_groups(model: Tokenizer, tc: TrainConfig) -> list[dict[str, Any]]:
