@@ -27,6 +27,8 @@ model:
   object_motion: false             # a per-object displacement (needs motion): an object layer segmented from the
                                    #   reference, moved rigidly by one shift per future frame from the tokens, in
                                    #   front of the dense field; starts at "no object" (docs/model.md)
+  object_min_shift: 0.0            # object_motion: shifts under this many pixels count as none (the object is
+                                   #   copied where it was); 0 keeps every shift
 loss:
   rgb_l1: 1.0
   depth_l1: 1.0                    # L1 on valid depth, normalized by the dataset's depth mean / std

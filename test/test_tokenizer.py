@@ -699,3 +699,23 @@ def test_object_layer_warmup_fits_the_layer_alone_on_single_frames():
     assert res['last'] < res['first']
     changed = {k for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
     assert changed and all(k.startswith('dynamics_decoder.flow_object_layer.') for k in changed)
+
+
+def test_object_min_shift_treats_sub_threshold_shifts_as_none():
+    """model.object_min_shift: a shift under the threshold (pixels, on both axes) becomes zero, so the object is
+    copied where it was; a longer one is kept as it is."""
+    torch.manual_seed(0)
+    base = {**TINY, 'reference': True, 'motion': True, 'motion_gate': True, 'object_motion': True}
+    dec = Tokenizer(TokenizerConfig(**base, object_min_shift=1.0)).dynamics_decoder
+    res = dec.cfg.resolution
+    with torch.no_grad():
+        head = dec.flow_object_shift[-1]
+        raw = lambda px: float(torch.atanh(torch.tensor(px * 2 / res / (2 * dec.cfg.max_flow))))  # noqa: E731
+        head.bias.copy_(torch.tensor([raw(0.4), 0.0, 0.0]))            # 0.4 px right: under the threshold
+        x, layer = torch.randn(2, dec.cfg.context_grid ** 2, dec.cfg.width), torch.ones(2, 1, res, res)
+        assert torch.equal(dec.object_shift(x, layer), torch.zeros(2, 2))
+        head.bias.copy_(torch.tensor([0.0, raw(3.0), 0.0]))            # 3 px down: kept
+        shift = dec.object_shift(x, layer)
+        assert torch.allclose(shift[:, 1] * res / 2, torch.full((2,), 3.0), rtol=1e-4) and (shift[:, 0] == 0).all()
+    with pytest.raises(ValueError, match='object_min_shift'):
+        TokenizerConfig(**base, object_min_shift=-1.0)

@@ -79,6 +79,10 @@ class TokenizerConfig:
     # enough on small objects that copying them did better (docs/model.md "Objects that move"). Off by default so
     # that checkpoints saved before it existed load unchanged; a fine-tune adds it (train-tokenizer --init).
     object_motion: bool = False
+    # object_motion's shifts shorter than this many pixels (on either axis) count as none: the object is copied
+    # where it was. Its read-out is least sure under a pixel, and a still object copied exactly is worth more than
+    # one moved a little by mistake (docs/model.md "A warp per object"). 0 keeps every shift.
+    object_min_shift: float = 0.0
     depth_mean: float = 1.0        # metres; set from the dataset statistics when training starts
     depth_std: float = 0.5
 
@@ -105,6 +109,7 @@ class TokenizerConfig:
         L.check_int('restart_every', self.restart_every, 0, 10 ** 9)
         L.check_int('refine_channels', self.refine_channels, 0, L.MAX_CHANNELS)
         L.check_float('max_flow', self.max_flow, 0.0, 2.0, lo_open=True)
+        L.check_float('object_min_shift', self.object_min_shift, 0.0, float(self.resolution))
         if self.motion and not self.reference:
             raise ValueError('motion: true moves the reference frame and needs reference: true')
         if self.object_motion and not self.motion:
@@ -351,7 +356,11 @@ class Decoder(nn.Module):
         o = self.flow_object_shift(x.detach())                                      # (B, N, 3)
         share = nn.functional.avg_pool2d(layer, self.cfg.patch).flatten(1)          # (B, N)
         w = torch.softmax(o[..., 2] + torch.log(share + 1e-4), dim=1)
-        return 2.0 * self.cfg.max_flow * torch.tanh((w[..., None] * o[..., :2]).sum(1))
+        shift = 2.0 * self.cfg.max_flow * torch.tanh((w[..., None] * o[..., :2]).sum(1))
+        if self.cfg.object_min_shift > 0:   # grid units -> pixels: 2 grid units are the frame side
+            px = shift.abs() * shift.new_tensor([self.cfg.resolution / 2, self.cfg.resolution / 2])
+            shift = torch.where(px.amax(1, keepdim=True) < self.cfg.object_min_shift, torch.zeros_like(shift), shift)
+        return shift
 
     def forward(self, z_q: torch.Tensor, memory: torch.Tensor | None = None,
                 reference: dict[str, torch.Tensor] | None = None, return_content: bool = False,
