@@ -719,3 +719,32 @@ def test_object_min_shift_treats_sub_threshold_shifts_as_none():
         assert torch.allclose(shift[:, 1] * res / 2, torch.full((2,), 3.0), rtol=1e-4) and (shift[:, 0] == 0).all()
     with pytest.raises(ValueError, match='object_min_shift'):
         TokenizerConfig(**base, object_min_shift=-1.0)
+
+
+def test_eval_tokenizer_object_shift_oracle_and_min_shift(tmp_path, capsys):
+    """rodyn eval-tokenizer --object-shift oracle (the masks' centroid shift in place of the read-out) and
+    --object-min-shift run on an object_motion checkpoint and say so in their JSON; a checkpoint without
+    object_motion is refused with a clear error."""
+    import json
+
+    from rodyn_ros import cli
+    from rodyn_ros.config import to_dict
+
+    torch.manual_seed(0)
+    for name, extra in (('obj', {'object_motion': True}), ('plain', {})):
+        run = TokenizerRunConfig(model=TokenizerConfig(**{**TINY, 'reference': True, 'motion': True, **extra}))
+        ckpt.save(tmp_path / name, 'tokenizer', to_dict(run),
+                  {f'model.{k}': v for k, v in Tokenizer(run.model).state_dict().items()})
+    base = ['eval-tokenizer', '--data', str(SAMPLE_DATASET), '--split', 'all', '--batch-size', '2', '--max-batches',
+            '1']
+    for extra in (['--object-shift', 'oracle'], ['--object-min-shift', '1.0']):
+        out = tmp_path / f'{extra[0][2:]}.json'
+        assert cli.main([*base, '--checkpoint', str(tmp_path / 'obj'), *extra, '--out', str(out)]) == 0
+        res = json.loads(out.read_text())
+        assert res['object_shift'] == ('oracle' if 'oracle' in extra else 'model')
+        assert res['object_min_shift'] == (1.0 if '1.0' in extra else 0.0) and 'dynamics' in res['results']
+    capsys.readouterr()
+    assert cli.main([*base, '--checkpoint', str(tmp_path / 'plain'), '--object-shift', 'oracle']) == 2
+    assert 'no model.object_motion' in capsys.readouterr().err
+    assert cli.main([*base, '--checkpoint', str(tmp_path / 'obj'), '--object-min-shift', '-2']) == 2
+    assert 'object_min_shift' in capsys.readouterr().err

@@ -11,6 +11,8 @@ import argparse
 import json
 import sys
 from collections import defaultdict
+from contextlib import contextmanager, nullcontext
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +22,7 @@ import torch
 from ..cli_types import positive_int
 from ..data.clip_dataset import ClipDataset
 from ..model.checkpoint import CheckpointError
+from ..model.tokenizer import TokenizerConfig
 from ..viz import frame_tile, grid, save_png
 from . import metrics
 
@@ -87,14 +90,43 @@ def summarize(values: dict[str, list[float]]) -> dict[str, float]:
 
 
 @torch.no_grad()
+@contextmanager
+def oracle_object_shift(model, batch: dict[str, torch.Tensor], context_frames: int):
+    """Within it, model.object_motion's shift is the object masks' centroid shift (losses.centroid_shift) in
+    every future frame where that counts, the model's own elsewhere: the design's ceiling with a perfect shift
+    read-out, the layer and everything else as trained."""
+    from ..model.losses import centroid_shift
+
+    dec = model.dynamics_decoder
+    om = (batch['object_mask'] * batch['object_mask_valid'][:, :, None, None]).float()
+    t0, (h, w) = context_frames, om.shape[-2:]
+    fut = om[:, t0:].flatten(0, 1)[:, None]
+    ref = om[:, t0 - 1:t0].expand(-1, om.shape[1] - t0, -1, -1).flatten(0, 1)[:, None]
+    target, ok = centroid_shift(fut, ref)
+    exact = target / target.new_tensor([w / 2, h / 2])
+    own = dec.object_shift
+
+    def shift(x, layer):
+        s = own(x, layer)
+        return torch.where(ok[:, None].to(s.device), exact.to(s.device, s.dtype), s)
+
+    dec.object_shift = shift
+    try:
+        yield
+    finally:
+        del dec.object_shift
+
+
 def evaluate(model, loader, context_frames: int, device: torch.device, max_batches: int | None = None,
-             lpips_fn=None) -> dict[str, dict[str, float]]:
+             lpips_fn=None, object_shift: str = 'model') -> dict[str, dict[str, float]]:
+    """object_shift='oracle': model.object_motion's shift replaced by the masks' (`oracle_object_shift`)."""
     model.eval()
     acc: dict[str, dict[str, list[float]]] = {'context': defaultdict(list), 'dynamics': defaultdict(list)}
     for i, batch in enumerate(loader):
         if max_batches is not None and i >= max_batches:
             break
-        rec = reconstruct(model, {k: v.to(device) for k, v in batch.items()}, context_frames)
+        with oracle_object_shift(model, batch, context_frames) if object_shift == 'oracle' else nullcontext():
+            rec = reconstruct(model, {k: v.to(device) for k, v in batch.items()}, context_frames)
         for part, sl in (('context', slice(0, context_frames)), ('dynamics', slice(context_frames, None))):
             if part in rec:
                 for k, v in frame_metrics(rec[part], batch, sl, lpips_fn).items():
@@ -149,6 +181,11 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--max-batches', type=positive_int, help='evaluate at most this many batches')
     p.add_argument('--lpips-vgg', help='torchvision vgg16 weights (.pth / .safetensors) for LPIPS')
     p.add_argument('--lpips-lin', help="LPIPS linear-layer weights (the lpips package's weights/v0.1/vgg.pth)")
+    p.add_argument('--object-shift', choices=['model', 'oracle'], default='model',
+                   help="model.object_motion's shift: the model's own, or the object masks' centroid shift (the "
+                        "design's ceiling with a perfect read-out; stores with object_mask)")
+    p.add_argument('--object-min-shift', type=float, metavar='PX',
+                   help="override model.object_min_shift: object shifts under PX pixels count as none")
     p.add_argument('--device', default='auto')
     p.add_argument('--out', help='write the results as JSON here (and a PNG grid beside it)')
     return p
@@ -164,6 +201,21 @@ def run(args: argparse.Namespace) -> int:
     except CheckpointError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2
+    if args.object_shift == 'oracle' or args.object_min_shift is not None:
+        if not model.dynamics_decoder.object_motion:
+            print(f'error: --object-shift / --object-min-shift: {args.checkpoint} has no model.object_motion',
+                  file=sys.stderr)
+            return 2
+        if args.object_min_shift is not None:
+            try:
+                checked = TokenizerConfig(**{**asdict(model.cfg), 'object_min_shift': args.object_min_shift})
+                model.cfg.object_min_shift = checked.object_min_shift   # the decoder shares this config
+            except ValueError as exc:
+                print(f'error: --object-min-shift: {exc}', file=sys.stderr)
+                return 2
+    if args.object_shift == 'oracle' and 'object_mask' not in keys_for(args.data):
+        print(f'error: --object-shift oracle needs a store with object_mask; {args.data} has none', file=sys.stderr)
+        return 2
     lpips_fn = None
     if args.lpips_vgg or args.lpips_lin:
         if not (args.lpips_vgg and args.lpips_lin):
@@ -174,7 +226,7 @@ def run(args: argparse.Namespace) -> int:
     ds = ClipDataset(args.data, args.context_frames, args.future_frames, split=args.split,
                      keys=keys_for(args.data), stride=args.context_frames + args.future_frames)
     dl = loader(ds, args.batch_size, d, seed=0, shuffle=False, drop_last=False)
-    results = evaluate(model, dl, args.context_frames, d.device, args.max_batches, lpips_fn)
+    results = evaluate(model, dl, args.context_frames, d.device, args.max_batches, lpips_fn, args.object_shift)
     print(f'{args.checkpoint} on {args.data} [{args.split}]: {len(ds)} windows')
     print(format_table(results))
     if lpips_fn is None:
@@ -183,7 +235,8 @@ def run(args: argparse.Namespace) -> int:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         payload: dict[str, Any] = {'checkpoint': args.checkpoint, 'data': args.data, 'split': args.split,
-                                   'windows': len(ds), 'results': results,
+                                   'windows': len(ds), 'results': results, 'object_shift': args.object_shift,
+                                   'object_min_shift': getattr(model.cfg, 'object_min_shift', 0.0),
                                    'lpips': 'computed' if lpips_fn else 'skipped'}
         out.write_text(json.dumps(payload, indent=2))
         save_grid(model, next(iter(dl)), args.context_frames, out.with_suffix('.png'))
