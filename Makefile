@@ -205,12 +205,16 @@ gate-target: setup
 # A per-object displacement (docs/model.md "A warp per object"): first what moving the reference could gain at
 # all (rodyn motion-oracle: copy, the mask centroid's shift, the best single shift), then the shipped default's
 # dynamics pair fine-tuned with model.object_motion (an object layer segmented from the reference, moved rigidly by
-# one shift per frame) and, at the identical budget, the same fine-tune without it; each one's world model; one
-# table of both beside the shipped default on held-out layouts. Every step resumes.
+# one shift per frame) and, at the identical budget, the same fine-tune without it; the object layer's tokenizer
+# also with shifts under 1 px as none and with the masks' exact shift; each one's world model; one table of them
+# beside the shipped default on held-out layouts. Every step resumes (about 2 hours on 2 cores).
 OM := out/object_motion
 OM_TOK_STEPS ?= 400
 OM_TOK := $(MO_TOK) --steps $(OM_TOK_STEPS) --set model.motion=true --set model.motion_gate=true \
   --set loss.warp=0.5 --set loss.flow_object=0.1
+OM_EVT := $(R) eval-tokenizer --future-frames 8 --batch-size 8 --max-batches 5
+OM_VAL := --data $(DATA) --split val
+OM_HELDOUT := --data out/data/heldout.zarr --split all
 object-motion: setup
 	$(R) sim --episodes 50 --val-episodes 5 --seed 1 --out $(DATA)
 	$(R) sim --tasks family:train --episodes 6 --val-episodes 1 --seed 11 --out out/data/train46.zarr
@@ -221,18 +225,25 @@ object-motion: setup
 	  --set loss.object_shift=0.1 --set train.object_motion_lr_scale=10 \
 	  --set train.object_layer_warmup=2000
 	$(R) train-tokenizer $(OM_TOK) --out $(OM)/tok_control
+	# tokenizer rows: both tokenizers, and the object layer with shifts under 1 px as none and with the exact shift
+	$(OM_EVT) $(OM_VAL) --checkpoint $(OM)/tok_control/tokenizer --out $(OM)/tok_eval/control_val.json
+	$(OM_EVT) $(OM_HELDOUT) --checkpoint $(OM)/tok_control/tokenizer --out $(OM)/tok_eval/control_heldout.json
+	$(OM_EVT) $(OM_VAL) --checkpoint $(OM)/tok_object/tokenizer --out $(OM)/tok_eval/object_val.json
+	$(OM_EVT) $(OM_HELDOUT) --checkpoint $(OM)/tok_object/tokenizer --out $(OM)/tok_eval/object_heldout.json
+	$(OM_EVT) $(OM_VAL) --checkpoint $(OM)/tok_object/tokenizer --object-min-shift 1 --out $(OM)/tok_eval/object_min1_val.json
+	$(OM_EVT) $(OM_HELDOUT) --checkpoint $(OM)/tok_object/tokenizer --object-min-shift 1 --out $(OM)/tok_eval/object_min1_heldout.json
+	$(OM_EVT) $(OM_VAL) --checkpoint $(OM)/tok_object/tokenizer --object-shift oracle --out $(OM)/tok_eval/object_oracle_val.json
+	$(OM_EVT) $(OM_HELDOUT) --checkpoint $(OM)/tok_object/tokenizer --object-shift oracle --out $(OM)/tok_eval/object_oracle_heldout.json
 	for t in object control; do \
-	  $(R) eval-tokenizer --checkpoint $(OM)/tok_$$t/tokenizer --data $(DATA) --split val --future-frames 8 \
-	    --max-batches 5 --out $(OM)/tok_$$t/eval_val.json && \
-	  $(R) eval-tokenizer --checkpoint $(OM)/tok_$$t/tokenizer --data out/data/heldout.zarr --split all \
-	    --future-frames 8 --max-batches 5 --out $(OM)/tok_$$t/eval_heldout.json && \
 	  $(R) train-ar $(MO_AR) --tokenizer $(OM)/tok_$$t/tokenizer --out $(OM)/ar_$$t && \
 	  $(R) export $(OM)/ar_$$t/world_model $(OM)/$$t --half --force || exit 1; done
-	$(R) evaluate --checkpoint $(OM)/object --ablation "same budget, no object layer=$(OM)/control" \
-	  --ablation "shipped default=models/default/world_model" --data $(DATA) $(MO_EVAL) --split val --out $(OM)/eval_val
-	$(R) evaluate --checkpoint $(OM)/object --ablation "same budget, no object layer=$(OM)/control" \
-	  --ablation "shipped default=models/default/world_model" --data out/data/heldout.zarr $(MO_EVAL) \
-	  --out $(OM)/eval_heldout
+	$(R) export $(OM)/ar_object/world_model $(OM)/object_min1 --half --force --object-min-shift 1
+	$(R) evaluate --checkpoint $(OM)/object --ablation "object layer, shifts under 1 px as none=$(OM)/object_min1" \
+	  --ablation "same budget, no object layer=$(OM)/control" --ablation "shipped default=models/default/world_model" \
+	  --data $(DATA) $(MO_EVAL) --split val --out $(OM)/eval_val
+	$(R) evaluate --checkpoint $(OM)/object --ablation "object layer, shifts under 1 px as none=$(OM)/object_min1" \
+	  --ablation "same budget, no object layer=$(OM)/control" --ablation "shipped default=models/default/world_model" \
+	  --data out/data/heldout.zarr $(MO_EVAL) --out $(OM)/eval_heldout
 
 # Off-demo actions for the reward head (docs/mbrl.md "Off-demo actions"): noisy scripted episodes of push and
 # drawer-open (rodyn sim --action-noise), the shipped default's transformer fine-tuned on them beside the demos

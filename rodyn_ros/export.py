@@ -12,9 +12,11 @@ from pathlib import Path
 from .model import checkpoint as ckpt
 
 
-def export(src: str | Path, dst: str | Path, half: bool = False, force: bool = False) -> Path:
+def export(src: str | Path, dst: str | Path, half: bool = False, force: bool = False,
+           object_min_shift: float | None = None) -> Path:
     """Copy checkpoint `src` to `dst` (prefixes). An existing `dst` is replaced only with `force`, never by
-    its own source."""
+    its own source. object_min_shift: set the tokenizer's `model.object_min_shift` (a decode-time threshold of
+    model.object_motion, no weight changes) in the copy."""
     src_files, dst_files = ckpt.paths(src), ckpt.paths(dst)
     if any(Path(a).resolve() == Path(b).resolve() for a, b in zip(src_files, dst_files)):
         raise ckpt.CheckpointError(f'{dst} is the checkpoint being exported: choose another destination')
@@ -22,13 +24,32 @@ def export(src: str | Path, dst: str | Path, half: bool = False, force: bool = F
     if existing and not force:
         raise ckpt.CheckpointError(f'{", ".join(existing)} already exist(s): pass --force to replace')
     meta, tensors = ckpt.load(src)
+    config = meta['config']
+    if object_min_shift is not None:
+        config = set_object_min_shift(meta['kind'], config, object_min_shift, src)
     keep = {k: v for k, v in tensors.items() if not k.startswith(('optim.', 'disc_optim.', 'disc.'))}
     if half:
         keep = {k: v.half() if v.is_floating_point() else v for k, v in keep.items()}
     extra = {k: v for k, v in meta['extra'].items() if k not in ('optim', 'disc_optim')}
     extra['exported_from'] = str(src)
     extra['dtype'] = 'float16' if half else 'as trained'
-    return ckpt.save(dst, meta['kind'], meta['config'], keep, extra)
+    return ckpt.save(dst, meta['kind'], config, keep, extra)
+
+
+def set_object_min_shift(kind: str, config: dict, px: float, src: str | Path) -> dict:
+    """A copy of a tokenizer's or world model's config with model.object_min_shift = px, checked."""
+    from dataclasses import asdict
+
+    from .model.tokenizer import TokenizerConfig
+
+    key = {'tokenizer': 'model', 'world_model': 'tokenizer'}.get(kind)
+    if key is None or not config.get(key, {}).get('object_motion'):
+        raise ckpt.CheckpointError(f'--object-min-shift: {src} has no tokenizer with model.object_motion')
+    try:
+        checked = TokenizerConfig(**{**config[key], 'object_min_shift': px})
+    except (TypeError, ValueError) as exc:
+        raise ckpt.CheckpointError(f'--object-min-shift: {exc}') from exc
+    return {**config, key: asdict(checked)}
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
@@ -37,11 +58,14 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('out', help='destination prefix (e.g. models/default/world_model)')
     p.add_argument('--half', action='store_true', help='store float tensors as float16')
     p.add_argument('--force', action='store_true', help='replace an existing checkpoint at OUT')
+    p.add_argument('--object-min-shift', type=float, metavar='PX',
+                   help="set model.object_min_shift in the copy (model.object_motion: shifts under PX pixels count "
+                        "as none)")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    path = export(args.checkpoint, args.out, args.half, args.force)
+    path = export(args.checkpoint, args.out, args.half, args.force, args.object_min_shift)
     print(f'{path}: {path.stat().st_size / 1e6:.1f} MB')
     return 0
 

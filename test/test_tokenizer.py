@@ -748,3 +748,9 @@ def test_eval_tokenizer_object_shift_oracle_and_min_shift(tmp_path, capsys):
     assert 'no model.object_motion' in capsys.readouterr().err
     assert cli.main([*base, '--checkpoint', str(tmp_path / 'obj'), '--object-min-shift', '-2']) == 2
     assert 'object_min_shift' in capsys.readouterr().err
+    # rodyn export --object-min-shift: the threshold set in the copy's config, the weights unchanged
+    assert cli.main(['export', str(tmp_path / 'obj'), str(tmp_path / 'obj_min'), '--object-min-shift', '1.5']) == 0
+    copy = load_tokenizer(tmp_path / 'obj_min')
+    assert copy.cfg.object_min_shift == 1.5 and load_tokenizer(tmp_path / 'obj').cfg.object_min_shift == 0.0
+    assert cli.main(['export', str(tmp_path / 'plain'), str(tmp_path / 'p2'), '--object-min-shift', '1']) == 2
+    assert 'no tokenizer with model.object_motion' in capsys.readouterr().err
