@@ -201,24 +201,15 @@ def object_flow_loss(flow: torch.Tensor, future: torch.Tensor, reference: torch.
     (a rigid translation; the photometric loss alone finds only motions of about a pixel on small, flat objects).
 
     flow (N, 2, H, W) in grid_sample units (2 = the frame side); future / reference (N, 1, H, W) 0/1 object
-    masks of the future frame and of its reference frame. Frames where either mask has fewer than `min_pixels`
-    pixels, or the area changes by more than 2x (occluded by the arm, out of view), do not count. In pixels."""
-    n, _, h, w = flow.shape
-    ys = (torch.arange(h, device=flow.device, dtype=flow.dtype) + 0.5) / h * 2 - 1
-    xs = (torch.arange(w, device=flow.device, dtype=flow.dtype) + 0.5) / w * 2 - 1
-    grid = torch.stack(torch.meshgrid(xs, ys, indexing='xy'), dim=0)[None]      # (1, 2, H, W): x, y
-
-    def centroid(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        area = m.flatten(1).sum(1)
-        return (grid * m).flatten(2).sum(2) / area.clamp(min=1)[:, None], area
-
-    c_fut, a_fut = centroid(future.to(flow.dtype))
-    c_ref, a_ref = centroid(reference.to(flow.dtype))
-    ok = (a_fut >= min_pixels) & (a_ref >= min_pixels) & (a_fut <= 2 * a_ref) & (a_ref <= 2 * a_fut)
+    masks of the future frame and of its reference frame. Frames that do not count for `centroid_shift`
+    (a mask under `min_pixels`, or its area changed by more than 2x) are left out. In pixels."""
+    moved, ok = centroid_shift(future, reference, min_pixels)
     if not bool(ok.any()):
         return flow.new_zeros(())
-    target = (c_ref - c_fut)[:, :, None, None]                                  # pull from where it was
+    h, w = flow.shape[-2:]
     scale = flow.new_tensor([w / 2, h / 2])[None, :, None, None]                # grid units -> pixels
-    err = ((flow - target) * scale).abs().sum(1, keepdim=True) * future
-    per = err.flatten(1).sum(1) / a_fut.clamp(min=1)
+    target = -moved.to(flow.dtype)[:, :, None, None] / scale                    # pull from where it was
+    fut = future.to(flow.dtype)
+    err = ((flow - target) * scale).abs().sum(1, keepdim=True) * fut
+    per = err.flatten(1).sum(1) / fut.flatten(1).sum(1).clamp(min=1)
     return per[ok].mean()

@@ -362,15 +362,22 @@ class Decoder(nn.Module):
             shift = torch.where(px.amax(1, keepdim=True) < self.cfg.object_min_shift, torch.zeros_like(shift), shift)
         return shift
 
+    def object_layer_logit(self, reference: dict[str, torch.Tensor]) -> torch.Tensor:
+        """model.object_motion's object layer of a reference frame (per modality (B, OUT_CHANNELS, H, W) in
+        decoder-output space): a logit (B, 1, H, W)."""
+        dtype = self.flow_object_layer[0].weight.dtype
+        return self.flow_object_layer(torch.cat([reference[m].to(dtype) for m in self.cfg.modalities], dim=1))
+
     def forward(self, z_q: torch.Tensor, memory: torch.Tensor | None = None,
                 reference: dict[str, torch.Tensor] | None = None, return_content: bool = False,
-                outputs: Collection[str] | None = None):
+                outputs: Collection[str] | None = None, object_layer_logit: torch.Tensor | None = None):
         """reference: per modality (B, OUT_CHANNELS, H, W) in decoder-output space (see `reference_outputs`),
         required when this decoder blends (a dynamics decoder with cfg.reference). With return_content, also
         the new content before the blend (for the training loss that keeps that path learning) and, with
         cfg.motion, the moved reference ('warped', per modality) and the displacement field ('flow').
         outputs: only these modalities' pixel heads run (a scores-only rollout needs the mask alone); the
-        trunk, and so every output it gives, is the same as with all of them."""
+        trunk, and so every output it gives, is the same as with all of them. object_layer_logit: the
+        reference's object layer when the caller has it (`object_layer_logit`; computed here otherwise)."""
         cfg = self.cfg
         if self.blend and reference is None:
             raise ValueError('this dynamics decoder blends with the newest context frame and needs its reference')
@@ -398,14 +405,14 @@ class Decoder(nn.Module):
         if self.motion:   # fused: one grid; per modality otherwise, the rgb stream's motion moves every modality
             flow = self.flow(chunks['rgb'])
             if self.object_motion:   # the object layer, moved rigidly, in front of the dense field
-                layer_logit = self.flow_object_layer(
-                    torch.cat([full_reference[m].to(flow.dtype) for m in cfg.modalities], dim=1))
-                shift = self.object_shift(chunks['rgb'], torch.sigmoid(layer_logit).detach())
+                layer_logit = (object_layer_logit if object_layer_logit is not None
+                               else self.object_layer_logit(full_reference))
                 # Layer and shift learn from their own targets only (loss.object_layer, loss.object_shift), not
                 # through the frame: from the reconstruction, a layer that claimed the wrong pixels learnt to
                 # shove itself out of view (the shift ran to max_flow), not to find the object.
-                layer, moved_by = torch.sigmoid(layer_logit).detach(), shift.detach()
-                pull = (-moved_by)[:, :, None, None].expand_as(flow)                # take it from where it was
+                layer = torch.sigmoid(layer_logit).to(flow.dtype).detach()
+                shift = self.object_shift(chunks['rgb'], layer)
+                pull = (-shift.detach())[:, :, None, None].expand_as(flow)         # take it from where it was
                 moved_layer = move_layer(layer, pull)
                 flow = (1 - moved_layer) * flow + moved_layer * pull
                 uncover = self.flow_uncover(torch.cat([layer, moved_layer], dim=1))
@@ -463,25 +470,25 @@ def warp_reference(reference: dict[str, torch.Tensor], flow: torch.Tensor) -> di
     hidden in the reference (the table behind a pushed object): the gate hands those pixels to the new content.
     Depth and mask logits are resampled as values; at an object's edge a bilinear mix of near and far depth
     lies between the two, which the gate and the loss on depth correct where it matters."""
-    any_ref = next(iter(reference.values()))
-    b, _, h, w = any_ref.shape
+    grid = sampling_grid(flow)
+    return {m: nn.functional.grid_sample(v.to(flow.dtype), grid, mode='bilinear', padding_mode='border',
+                                         align_corners=False) for m, v in reference.items()}
+
+
+def sampling_grid(flow: torch.Tensor) -> torch.Tensor:
+    """A backward warp's grid_sample grid (B, H, W, 2): each pixel centre (x, y in [-1, 1]) plus flow (B, 2, H, W)."""
+    h, w = flow.shape[-2:]
     ys = (torch.arange(h, device=flow.device, dtype=flow.dtype) + 0.5) / h * 2 - 1
     xs = (torch.arange(w, device=flow.device, dtype=flow.dtype) + 0.5) / w * 2 - 1
     base = torch.stack(torch.meshgrid(xs, ys, indexing='xy'), dim=-1)          # (H, W, 2): x, y
-    grid = base[None] + flow.permute(0, 2, 3, 1)
-    return {m: nn.functional.grid_sample(v.to(flow.dtype), grid, mode='bilinear', padding_mode='border',
-                                         align_corners=False) for m, v in reference.items()}
+    return base[None] + flow.permute(0, 2, 3, 1)
 
 
 def move_layer(layer: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
     """A (B, 1, H, W) layer backward-warped like the reference, but zero past the edge: a layer moved off the
     frame leaves nothing behind, where border padding would smear its edge pixels inwards."""
-    b, _, h, w = layer.shape
-    ys = (torch.arange(h, device=flow.device, dtype=flow.dtype) + 0.5) / h * 2 - 1
-    xs = (torch.arange(w, device=flow.device, dtype=flow.dtype) + 0.5) / w * 2 - 1
-    grid = torch.stack(torch.meshgrid(xs, ys, indexing='xy'), dim=-1)[None] + flow.permute(0, 2, 3, 1)
-    return nn.functional.grid_sample(layer.to(flow.dtype), grid, mode='bilinear', padding_mode='zeros',
-                                     align_corners=False)
+    return nn.functional.grid_sample(layer.to(flow.dtype), sampling_grid(flow), mode='bilinear',
+                                     padding_mode='zeros', align_corners=False)
 
 
 @dataclass
@@ -490,6 +497,9 @@ class ContextMemory:
     cross-attention and, when the tokenizer blends, the newest context frame in decoder-output space."""
     features: torch.Tensor
     reference: dict[str, torch.Tensor] | None = None
+    # model.object_motion's layer logit (B, 1, H, W) of the reference, computed by the first decode that needs it
+    # and kept: a rollout decodes every imagined frame of a context against the same reference
+    object_layer: torch.Tensor | None = None
 
     @property
     def batch(self) -> int:
@@ -500,11 +510,13 @@ class ContextMemory:
         if dim != 0:
             raise ValueError('a context memory repeats along the batch only')
         ref = None if self.reference is None else {m: v.repeat_interleave(n, 0) for m, v in self.reference.items()}
-        return ContextMemory(self.features.repeat_interleave(n, 0), ref)
+        layer = None if self.object_layer is None else self.object_layer.repeat_interleave(n, 0)
+        return ContextMemory(self.features.repeat_interleave(n, 0), ref, layer)
 
     def select(self, index: torch.Tensor | slice) -> ContextMemory:
         ref = None if self.reference is None else {m: v[index] for m, v in self.reference.items()}
-        return ContextMemory(self.features[index], ref)
+        layer = None if self.object_layer is None else self.object_layer[index]
+        return ContextMemory(self.features[index], ref, layer)
 
 
 @dataclass
@@ -593,9 +605,13 @@ class Tokenizer(nn.Module):
         """Future frames (B, K, ...) per modality (`outputs`: only those); with return_content also the
         pre-blend content."""
         b, k = z_q.shape[:2]
-        out, content = self.dynamics_decoder(self._streams(z_q), self._expand_memory(memory, k),
-                                             self._expand_reference(memory, k), return_content=True,
-                                             outputs=outputs)
+        dec, layer = self.dynamics_decoder, None
+        if dec.object_motion and memory.reference is not None:   # once per context, not per future frame
+            if memory.object_layer is None:
+                memory.object_layer = dec.object_layer_logit(memory.reference)
+            layer = memory.object_layer.repeat_interleave(k, 0)
+        out, content = dec(self._streams(z_q), self._expand_memory(memory, k), self._expand_reference(memory, k),
+                           return_content=True, outputs=outputs, object_layer_logit=layer)
         per_frame = lambda d: {m: v.view(b, k, *v.shape[1:]) for m, v in d.items()}  # noqa: E731
         out = per_frame(out)
         if return_content:

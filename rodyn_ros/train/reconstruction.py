@@ -125,22 +125,19 @@ def compute_loss(model: Tokenizer, out: dict, inputs: dict[str, torch.Tensor], b
                                                     out[f'{part}_warped']['rgb'].flatten(0, 1).float(),
                                                     out[f'{part}_unmoved_rgb'].flatten(0, 1).float(),
                                                     target['rgb'], lc.gate_margin, lc.gate_keep_exact)
-        if lc.flow_object > 0 and f'{part}_flow' in out and 'object_mask' in batch:
+        if part == 'dynamics' and 'object_mask' in batch:   # the object's masks: each future frame, its reference
             every = _present_mask(batch, 'object_mask')
-            ref = every[:, t0 - 1:t0].expand(-1, every.shape[1] - t0, -1, -1, -1).flatten(0, 1)
-            terms['flow_object'] = object_flow_loss(out[f'{part}_flow'].flatten(0, 1).float(),
-                                                    every[:, sl].flatten(0, 1), ref)
-        if lc.object_layer > 0 and f'{part}_object_layer_logit' in out and 'object_mask' in batch:
-            k = out[f'{part}_object_layer_logit'].shape[1]
-            ref = batch['object_mask'][:, t0 - 1].float()[:, None, None].expand(-1, k, -1, -1, -1).flatten(0, 1)
-            present = batch['object_mask_valid'][:, t0 - 1][:, None].expand(-1, k).flatten()
-            terms['object_layer'] = object_layer_loss(out[f'{part}_object_layer_logit'].flatten(0, 1).float(),
-                                                      ref, present)
-        if lc.object_shift > 0 and f'{part}_object_shift' in out and 'object_mask' in batch:
-            every = _present_mask(batch, 'object_mask')
-            ref = every[:, t0 - 1:t0].expand(-1, every.shape[1] - t0, -1, -1, -1).flatten(0, 1)
-            terms['object_shift'] = object_shift_loss(out[f'{part}_object_shift'].flatten(0, 1).float(),
-                                                      every[:, sl].flatten(0, 1), ref)
+            fut_obj = every[:, sl].flatten(0, 1)
+            ref_obj = every[:, t0 - 1:t0].expand(-1, every.shape[1] - t0, -1, -1, -1).flatten(0, 1)
+            if lc.flow_object > 0 and f'{part}_flow' in out:
+                terms['flow_object'] = object_flow_loss(out[f'{part}_flow'].flatten(0, 1).float(), fut_obj, ref_obj)
+            if lc.object_layer > 0 and f'{part}_object_layer_logit' in out:
+                present = batch['object_mask_valid'][:, t0 - 1][:, None].expand(-1, every.shape[1] - t0).flatten()
+                terms['object_layer'] = object_layer_loss(
+                    out[f'{part}_object_layer_logit'].flatten(0, 1).float(), ref_obj, present)
+            if lc.object_shift > 0 and f'{part}_object_shift' in out:
+                terms['object_shift'] = object_shift_loss(out[f'{part}_object_shift'].flatten(0, 1).float(),
+                                                          fut_obj, ref_obj)
         enc = out[f'{part}_enc']
         terms['vq'] = enc.vq_loss
         if perceptual is not None:
@@ -334,8 +331,7 @@ def fit_object_layer(model: Tokenizer, data: str | Path, tc: TrainConfig, device
     for _ in tqdm(range(tc.object_layer_warmup), desc='object layer', unit='step', disable=not progress):
         _, batch = next(it)
         batch = to_device(batch, device)
-        ref = reference_outputs({m: v[:, 0] for m, v in model.prepare(batch).items()})
-        logit = dec.flow_object_layer(torch.cat([ref[m] for m in model.cfg.modalities], dim=1))
+        logit = dec.object_layer_logit(reference_outputs({m: v[:, 0] for m, v in model.prepare(batch).items()}))
         loss = object_layer_loss(logit, batch['object_mask'][:, 0, None].float(), batch['object_mask_valid'][:, 0])
         opt.zero_grad(set_to_none=True)
         loss.backward()
