@@ -29,6 +29,7 @@ import torch
 
 from ..cli_types import positive_int
 from ..data.clip_dataset import ClipDataset
+from ..model.tokenizer import sampling_grid
 from . import metrics
 from .rollouts import frame_scores
 
@@ -53,11 +54,8 @@ def translate(ref: torch.Tensor, shifts: torch.Tensor) -> torch.Tensor:
     reference at p - shift (bilinear, border repeated), i.e. the content moved by +shift."""
     h, w = ref.shape[:2]
     img = ref.permute(2, 0, 1)[None].double().expand(len(shifts), -1, -1, -1)
-    ys = (torch.arange(h, dtype=torch.float64) + 0.5) / h * 2 - 1
-    xs = (torch.arange(w, dtype=torch.float64) + 0.5) / w * 2 - 1
-    base = torch.stack(torch.meshgrid(xs, ys, indexing='xy'), dim=-1)             # (H, W, 2)
     off = torch.stack([shifts[:, 0] * 2 / w, shifts[:, 1] * 2 / h], dim=-1)        # pixels -> grid units
-    grid = base[None] - off[:, None, None, :]
+    grid = sampling_grid(-off[:, :, None, None].expand(-1, -1, h, w))             # pull from p - shift
     out = torch.nn.functional.grid_sample(img, grid, mode='bilinear', padding_mode='border', align_corners=False)
     return out.permute(0, 2, 3, 1)
 
