@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat setup.py | sha1sum | cut -c1-12)
 DEMO_OUT ?= out/demo
 
-.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation many-task motion gate-target object-motion reward-coverage reward-branches clean
+.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation many-task motion gate-target object-motion object-code reward-coverage reward-branches clean
 
 # Offscreen OpenGL for MuJoCo (rodyn sim): EGL on Mesa, OSMesa as the alternative backend.
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
@@ -244,6 +244,28 @@ object-motion: setup
 	$(R) evaluate --checkpoint $(OM)/object --ablation "object layer, shifts under 1 px as none=$(OM)/object_min1" \
 	  --ablation "same budget, no object layer=$(OM)/control" --ablation "shipped default=models/default/world_model" \
 	  --data out/data/heldout.zarr $(MO_EVAL) --out $(OM)/eval_heldout
+
+# The object's shift coded at the encoder (docs/model.md "A coded shift"): the object layer's tokenizer of
+# `make object-motion` with its shift found by block matching against the future frame (eval-tokenizer
+# --object-shift code, no retraining), then fine-tuned with model.object_code (two shift tokens per future frame),
+# its world model (the shipped default's transformer, widened to the new tokens, the same 300 steps as the others)
+# and one table beside the others on held-out layouts. Needs `make object-motion` first; every step resumes.
+object-code: setup
+	test -f $(OM)/tok_object/tokenizer.safetensors && test -f $(OM)/control.safetensors || $(MAKE) object-motion
+	$(OM_EVT) $(OM_VAL) --checkpoint $(OM)/tok_object/tokenizer --object-shift code --out $(OM)/tok_eval/object_code_val.json
+	$(OM_EVT) $(OM_HELDOUT) --checkpoint $(OM)/tok_object/tokenizer --object-shift code --out $(OM)/tok_eval/object_code_heldout.json
+	$(R) train-tokenizer $(MO_TOK) --init $(OM)/tok_object/tokenizer --steps 200 --set model.motion=true \
+	  --set model.motion_gate=true --set loss.warp=0.5 --set loss.flow_object=0.1 --set model.object_motion=true \
+	  --set model.object_code=true --set loss.object_layer=1.0 --out $(OM)/tok_code
+	$(OM_EVT) $(OM_VAL) --checkpoint $(OM)/tok_code/tokenizer --out $(OM)/tok_eval/code_val.json
+	$(OM_EVT) $(OM_HELDOUT) --checkpoint $(OM)/tok_code/tokenizer --out $(OM)/tok_eval/code_heldout.json
+	$(R) train-ar $(MO_AR) --tokenizer $(OM)/tok_code/tokenizer --out $(OM)/ar_code
+	$(R) export $(OM)/ar_code/world_model $(OM)/code --half --force
+	$(R) evaluate --checkpoint $(OM)/code --ablation "same budget, no object layer=$(OM)/control" \
+	  --ablation "shipped default=models/default/world_model" --data $(DATA) $(MO_EVAL) --split val --out $(OM)/eval_code_val
+	$(R) evaluate --checkpoint $(OM)/code --ablation "same budget, no object layer=$(OM)/control" \
+	  --ablation "shipped default=models/default/world_model" --data out/data/heldout.zarr $(MO_EVAL) \
+	  --out $(OM)/eval_code_heldout
 
 # Off-demo actions for the reward head (docs/mbrl.md "Off-demo actions"): noisy scripted episodes of push and
 # drawer-open (rodyn sim --action-noise), the shipped default's transformer fine-tuned on them beside the demos

@@ -55,7 +55,8 @@ def build(fusion: str, patch: int | None = None, device='cpu') -> WorldModel:
     tcfg = load_config(TokenizerRunConfig, config_path('tokenizer_cpu.yaml'), overrides).model
     wcfg = load_config(ARRunConfig, config_path('world_model_cpu.yaml')).model
     wcfg.context_tokens, wcfg.dynamics_tokens = tcfg.context_tokens, tcfg.dynamics_tokens
-    wcfg.context_vocab, wcfg.dynamics_vocab = tcfg.context_codebook, tcfg.dynamics_codebook
+    wcfg.context_vocab, wcfg.dynamics_vocab = tcfg.context_codebook, tcfg.dynamics_vocab
+    wcfg.code_tokens, wcfg.code_vocab = tcfg.code_tokens, tcfg.code_vocab
     torch.manual_seed(0)
     return WorldModel(Tokenizer(tcfg), WorldTransformer(wcfg)).to(device).eval()
 

@@ -70,7 +70,7 @@ def bench_variant(cfg: TokenizerRunConfig, train_batch: int, device: torch.devic
             t_ec = timeit(lambda c=ctx: model.encode_context(c), device, args.repeats) / (2 * b)
             t_dc = timeit(lambda z=enc.z_q: model.decode_context(z), device, args.repeats) / (2 * b)
             t_ed = timeit(lambda f=fut, m=memory: model.encode_dynamics(f, m), device, args.repeats) / b
-            t_dd = timeit(lambda i=dyn.ids, m=memory: model.decode_dynamics(model.dynamics_embed(i), m), device,
+            t_dd = timeit(lambda i=dyn.ids, m=memory: model.decode_ids(i, m), device,
                           args.repeats) / b
         lines.append(f'  batch {b:2d} per frame: context enc {t_ec * 1e3:.2f} ms, dec {t_dc * 1e3:.2f} ms; '
                      f'future enc {t_ed * 1e3:.2f} ms, dec {t_dd * 1e3:.2f} ms')

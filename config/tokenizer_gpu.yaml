@@ -30,6 +30,15 @@ model:
                                    #   front of the dense field; starts at "no object" (docs/model.md)
   object_min_shift: 0.0            # object_motion: shifts under this many pixels count as none (the object is
                                    #   copied where it was); 0 keeps every shift
+  object_code: false               # object_motion's shift coded, not read out: the encoder block-matches the
+                                   #   object layer against the future frame and codes the shift as 2 more tokens
+                                   #   per future frame (x, y), which the world model predicts (docs/model.md
+                                   #   "A coded shift"); needs object_motion
+  object_code_bins: [0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 10.0, 12.0, 16.0]
+                                   # object_code: the non-zero magnitudes (px, increasing, at most max_flow of
+                                   #   the frame) a coded shift takes per axis, with either sign or 0
+  object_code_margin: 0.2          # object_code: a shift is coded only where its matching error is at most
+                                   #   (1 - margin) times the unmoved object's (else 0: the object stays)
 loss:
   rgb_l1: 1.0
   depth_l1: 1.0

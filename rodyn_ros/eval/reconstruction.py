@@ -181,9 +181,11 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--max-batches', type=positive_int, help='evaluate at most this many batches')
     p.add_argument('--lpips-vgg', help='torchvision vgg16 weights (.pth / .safetensors) for LPIPS')
     p.add_argument('--lpips-lin', help="LPIPS linear-layer weights (the lpips package's weights/v0.1/vgg.pth)")
-    p.add_argument('--object-shift', choices=['model', 'oracle'], default='model',
-                   help="model.object_motion's shift: the model's own, or the object masks' centroid shift (the "
-                        "design's ceiling with a perfect read-out; stores with object_mask)")
+    p.add_argument('--object-shift', choices=['model', 'oracle', 'code'], default='model',
+                   help="model.object_motion's shift: the model's own; the object masks' centroid shift (the "
+                        "design's ceiling with a perfect read-out; stores with object_mask); or 'code', the "
+                        "encoder's block-matched shift coded as object_code does (for a checkpoint trained "
+                        "without it)")
     p.add_argument('--object-min-shift', type=float, metavar='PX',
                    help="override model.object_min_shift: object shifts under PX pixels count as none")
     p.add_argument('--device', default='auto')
@@ -201,11 +203,17 @@ def run(args: argparse.Namespace) -> int:
     except CheckpointError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return 2
-    if args.object_shift == 'oracle' or args.object_min_shift is not None:
+    if args.object_shift != 'model' or args.object_min_shift is not None:
         if not model.dynamics_decoder.object_motion:
             print(f'error: --object-shift / --object-min-shift: {args.checkpoint} has no model.object_motion',
                   file=sys.stderr)
             return 2
+        if args.object_shift == 'oracle' and model.cfg.object_code:
+            print(f'error: --object-shift oracle replaces the read-out of the shift; {args.checkpoint} codes it '
+                  '(model.object_code)', file=sys.stderr)
+            return 2
+        if args.object_shift == 'code':
+            model.cfg.object_code = True   # the encoder and decoder share this config
         if args.object_min_shift is not None:
             try:
                 checked = TokenizerConfig(**{**asdict(model.cfg), 'object_min_shift': args.object_min_shift})
@@ -237,6 +245,7 @@ def run(args: argparse.Namespace) -> int:
         payload: dict[str, Any] = {'checkpoint': args.checkpoint, 'data': args.data, 'split': args.split,
                                    'windows': len(ds), 'results': results, 'object_shift': args.object_shift,
                                    'object_min_shift': getattr(model.cfg, 'object_min_shift', 0.0),
+                                   'object_code': bool(getattr(model.cfg, 'object_code', False)),
                                    'lpips': 'computed' if lpips_fn else 'skipped'}
         out.write_text(json.dumps(payload, indent=2))
         save_grid(model, next(iter(dl)), args.context_frames, out.with_suffix('.png'))

@@ -352,7 +352,7 @@ def reconstruct_future(model, batch: dict[str, torch.Tensor], t0: int) -> dict[s
     inputs = tok.prepare({k: v.to(device) for k, v in batch.items() if k in KEYS})
     enc, memory = tok.encode_context({m: v[:, :t0] for m, v in inputs.items()})
     dyn = tok.encode_dynamics({m: v[:, t0:] for m, v in inputs.items()}, memory)
-    phys = tok.to_physical(tok.decode_dynamics(dyn.z_q, memory))
+    phys = tok.to_physical(tok.decode_dynamics(dyn.z_q, memory, shift=dyn.shift))
     return {'rgb': phys['rgb'][0].cpu(), 'depth': phys['depth'][0].cpu() if 'depth' in phys else None,
             'mask': phys['mask'][0].cpu() if 'mask' in phys else None}
 

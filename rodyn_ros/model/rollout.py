@@ -257,7 +257,7 @@ class RolloutSession:
             h = tr.step(torch.cat(self.seq, 1), self.cache)
         ids_all = torch.zeros(self.flat_batch, cfg.dynamics_tokens, dtype=torch.long, device=self.device)
         for j in range(cfg.dynamics_tokens):
-            logits = tr.logits(h)
+            logits = tr.logits(h, j)
             if self.trace is not None:
                 self.trace.append(logits.float().cpu())
             ids = self._sample(logits)
@@ -339,7 +339,7 @@ class RolloutSession:
     # -- frames ------------------------------------------------------------------------------------------
     def _decode(self, ids: torch.Tensor, memory, outputs=None) -> dict[str, torch.Tensor]:
         tok = self.model.tokenizer
-        return tok.to_physical(tok.decode_dynamics(tok.dynamics_embed(ids), memory, outputs=outputs))
+        return tok.to_physical(tok.decode_ids(ids, memory, outputs=outputs))
 
     def _decode_many(self, pending: list[tuple[torch.Tensor, object]], outputs=None) -> list[dict[str, torch.Tensor]]:
         """Frames of one context window decode together (one batched decoder call per window)."""

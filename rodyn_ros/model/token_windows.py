@@ -33,7 +33,7 @@ def encode_windows(tok: Tokenizer, ds: ClipDataset, mask_size: int, batch: int, 
         inputs = tok.prepare(b)
         enc, memory = tok.encode_context({m: v[:, :t0] for m, v in inputs.items()})
         dyn = tok.encode_dynamics({m: v[:, t0:] for m, v in inputs.items()}, memory)
-        rec = tok.to_physical(tok.decode_dynamics(dyn.z_q, memory))
+        rec = tok.to_physical(tok.decode_dynamics(dyn.z_q, memory, shift=dyn.shift))
         ctx_masks = pooled_mask(b['robot_mask'][:, :t0], b['robot_mask_valid'][:, :t0], mask_size)
         fut_masks = (pooled_mask(rec['mask'], None, mask_size) if 'mask' in rec else
                      pooled_mask(b['robot_mask'][:, t0:], b['robot_mask_valid'][:, t0:], mask_size))

@@ -83,6 +83,21 @@ class TokenizerConfig:
     # where it was. Its read-out is least sure under a pixel, and a still object copied exactly is worth more than
     # one moved a little by mistake (docs/model.md "A warp per object"). 0 keeps every shift.
     object_min_shift: float = 0.0
+    # With object_motion: the object's shift is coded, not read out. The dynamics encoder sees the future frame, so
+    # it finds the shift by matching the reference's object layer against that frame (block matching, as a video
+    # codec's encoder finds its motion vectors), and codes it as two more tokens per future frame (x, then y), each
+    # one of the signed magnitudes below or zero. The world model predicts them like any other token; the decoder
+    # moves the layer by the code. Why: read out of the decoder's trunk the shift was 2.7-4.8 px off, and a wrong
+    # shift of a still object cost more than the right ones gained; with the exact shift the same decoder drew
+    # moved objects +2.7 / +3.8 dB better (docs/model.md "A warp per object"). Off by default so that checkpoints
+    # saved before it existed load unchanged.
+    object_code: bool = False
+    # the non-zero magnitudes (pixels, increasing) a coded shift may take on each axis: finer where most moves are
+    object_code_bins: list[float] = field(default_factory=lambda: [0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0,
+                                                                   7.0, 8.0, 10.0, 12.0, 16.0])
+    # a shift is coded only where its matching error is at most (1 - margin) times the unmoved object's: a still
+    # object copied exactly is worth more than one moved a little by mistake
+    object_code_margin: float = 0.2
     depth_mean: float = 1.0        # metres; set from the dataset statistics when training starts
     depth_std: float = 0.5
 
@@ -114,6 +129,19 @@ class TokenizerConfig:
             raise ValueError('motion: true moves the reference frame and needs reference: true')
         if self.object_motion and not self.motion:
             raise ValueError('object_motion: true moves an object layer of the reference and needs motion: true')
+        if self.object_code and not self.object_motion:
+            raise ValueError("object_code: true codes the shift of object_motion's layer; needs object_motion: true")
+        bins = self.object_code_bins
+        if not isinstance(bins, (list, tuple)) or not bins or len(bins) > L.MAX_CODEBOOK // 4:
+            raise ValueError(f'object_code_bins must be a non-empty list of at most {L.MAX_CODEBOOK // 4} '
+                             f'magnitudes, got {bins!r}')
+        L.check_floats('object_code_bins', bins, 0.0, float(self.resolution))
+        if any(b <= 0 for b in bins) or any(b2 <= b1 for b1, b2 in zip(bins, bins[1:])):
+            raise ValueError(f'object_code_bins must be positive and increasing, got {list(bins)}')
+        if self.object_code and bins[-1] > self.max_flow * self.resolution:
+            raise ValueError(f'object_code_bins reach {bins[-1]} px, past max_flow ({self.max_flow} of '
+                             f'{self.resolution} px = {self.max_flow * self.resolution:g} px)')
+        L.check_float('object_code_margin', self.object_code_margin, 0.0, 0.99)
         if self.motion_gate and not self.motion:
             raise ValueError('motion_gate: true chooses between the moved and the unmoved reference and needs '
                              'motion: true')
@@ -152,8 +180,34 @@ class TokenizerConfig:
         return self.streams * self.context_grid ** 2
 
     @property
-    def dynamics_tokens(self) -> int:
+    def code_tokens(self) -> int:
+        """object_code's tokens per future frame (x, y), after the quantized ones."""
+        return 2 if self.object_code else 0
+
+    @property
+    def code_vocab(self) -> int:
+        """The values one code token takes: each magnitude with either sign, and zero."""
+        return 2 * len(self.object_code_bins) + 1 if self.object_code else 0
+
+    @property
+    def shift_values(self) -> list[float]:
+        """Pixels per code index, increasing: -bins[-1] .. 0 .. bins[-1]."""
+        b = [float(v) for v in self.object_code_bins]
+        return [-v for v in reversed(b)] + [0.0] + b
+
+    @property
+    def quantized_tokens(self) -> int:
+        """The vector-quantized tokens per future frame."""
         return self.streams * self.dynamics_grid ** 2
+
+    @property
+    def dynamics_tokens(self) -> int:
+        return self.quantized_tokens + self.code_tokens
+
+    @property
+    def dynamics_vocab(self) -> int:
+        """Ids of a future frame's tokens: the codebook's, then object_code's (dynamics_codebook + index)."""
+        return self.dynamics_codebook + self.code_vocab
 
 
 class PatchStem(nn.Module):
@@ -370,17 +424,22 @@ class Decoder(nn.Module):
 
     def forward(self, z_q: torch.Tensor, memory: torch.Tensor | None = None,
                 reference: dict[str, torch.Tensor] | None = None, return_content: bool = False,
-                outputs: Collection[str] | None = None, object_layer_logit: torch.Tensor | None = None):
+                outputs: Collection[str] | None = None, object_layer_logit: torch.Tensor | None = None,
+                object_shift: torch.Tensor | None = None):
         """reference: per modality (B, OUT_CHANNELS, H, W) in decoder-output space (see `reference_outputs`),
         required when this decoder blends (a dynamics decoder with cfg.reference). With return_content, also
         the new content before the blend (for the training loss that keeps that path learning) and, with
         cfg.motion, the moved reference ('warped', per modality) and the displacement field ('flow').
         outputs: only these modalities' pixel heads run (a scores-only rollout needs the mask alone); the
         trunk, and so every output it gives, is the same as with all of them. object_layer_logit: the
-        reference's object layer when the caller has it (`object_layer_logit`; computed here otherwise)."""
+        reference's object layer when the caller has it (`object_layer_logit`; computed here otherwise).
+        object_shift: the object's coded motion (B, 2) in grid_sample units, required with cfg.object_code (and
+        then used instead of the trunk's read-out)."""
         cfg = self.cfg
         if self.blend and reference is None:
             raise ValueError('this dynamics decoder blends with the newest context frame and needs its reference')
+        if self.object_motion and cfg.object_code and object_shift is None:
+            raise ValueError('this dynamics decoder moves the object by its coded shift (object_code) and needs it')
         x = self.post_quant(z_q)
         if self.dynamics:
             x = unmerge(x, cfg.context_grid, self.f)
@@ -411,7 +470,8 @@ class Decoder(nn.Module):
                 # through the frame: from the reconstruction, a layer that claimed the wrong pixels learnt to
                 # shove itself out of view (the shift ran to max_flow), not to find the object.
                 layer = torch.sigmoid(layer_logit).to(flow.dtype).detach()
-                shift = self.object_shift(chunks['rgb'], layer)
+                shift = (object_shift.to(flow.dtype) if object_shift is not None
+                         else self.object_shift(chunks['rgb'], layer))
                 pull = (-shift.detach())[:, :, None, None].expand_as(flow)         # take it from where it was
                 moved_layer = move_layer(layer, pull)
                 flow = (1 - moved_layer) * flow + moved_layer * pull
@@ -491,6 +551,80 @@ def move_layer(layer: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
                                      padding_mode='zeros', align_corners=False)
 
 
+def match_object_shift(reference: dict[str, torch.Tensor], future: dict[str, torch.Tensor], layer: torch.Tensor,
+                       max_px: float, margin: float, min_area: float = 4.0) -> torch.Tensor:
+    """The object's displacement in pixels (B, 2: x, y; its content moves by +shift) from the reference frame to a
+    future frame, both per modality (B, OUT_CHANNELS, H, W) in decoder-output space, and the reference's object
+    layer (B, 1, H, W) in [0, 1]: object_code's block matching.
+
+    Every integer shift s with |s| <= max_px on both axes scores the mean squared difference (rgb, and depth where
+    valid) between the layer's pixels q in the reference and the future frame at q + s, leaving out pixels where the
+    future frame shows the robot (it passes over the object) or lies past the edge. The sums for all shifts at once
+    are cross-correlations, computed with FFTs. The best shift is refined to sub-pixel by a parabola through its
+    neighbours on each axis. It is kept only where its error is at most (1 - margin) times the zero shift's and more
+    than a third of the layer stays in view; a layer under min_area pixels is no object. Otherwise the shift is 0."""
+    fft = torch.fft
+    x = layer[:, 0].float()
+    b, h, w = x.shape
+    r = int(max_px)
+    lw = (x > 0.5).float() * x                               # the layer's sure pixels, weighted by certainty
+    fw = torch.ones_like(x)                                  # where the future frame may be compared
+    if 'mask' in future:
+        fw = fw * (future['mask'][:, 0].float() < 0)         # not the robot (a logit: > 0 is the robot)
+    rc, fc = [reference['rgb'].float()], [future['rgb'].float()]
+    if 'depth' in reference and 'depth' in future:
+        lw = lw * (reference['depth'][:, 1].float() > 0)
+        fw = fw * (future['depth'][:, 1].float() > 0)
+        rc.append(reference['depth'][:, :1].float())
+        fc.append(future['depth'][:, :1].float())
+    ref, fut = torch.cat(rc, 1), torch.cat(fc, 1)            # (B, C, H, W)
+    size = (h + r, w + r)                                    # zero padding: no shift up to r wraps around
+
+    def spec(v: torch.Tensor) -> torch.Tensor:
+        return fft.rfft2(v, s=size)
+
+    def corr(a_hat: torch.Tensor, b_hat: torch.Tensor) -> torch.Tensor:
+        """sum_q B(q) A(q + s) for every s, s mod size."""
+        return fft.irfft2(a_hat * b_hat.conj(), s=size)
+
+    fw_hat = spec(fw)
+    num = corr(fw_hat, spec(lw * (ref ** 2).sum(1)))
+    num = num + corr(spec(fw * (fut ** 2).sum(1)), spec(lw))
+    num = num - 2 * corr(spec(fw[:, None] * fut), spec(lw[:, None] * ref)).sum(1)
+    den = corr(fw_hat, spec(lw))
+    idx_y = torch.arange(-r, r + 1, device=x.device) % size[0]
+    idx_x = torch.arange(-r, r + 1, device=x.device) % size[1]
+    num, den = num[:, idx_y][:, :, idx_x], den[:, idx_y][:, :, idx_x]      # (B, 2r + 1, 2r + 1): [dy, dx]
+    area = lw.sum((1, 2))
+    err = torch.where(den > area[:, None, None] / 3, num.clamp(min=0) / den.clamp(min=1e-6),
+                      torch.full_like(num, float('inf')))
+    flat = err.flatten(1)
+    best = flat.argmin(1)
+    by, bx = best // (2 * r + 1), best % (2 * r + 1)
+    rows = torch.arange(b, device=x.device)
+
+    def refine(center: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        curv = lo - 2 * center + hi
+        ok = torch.isfinite(lo) & torch.isfinite(hi) & (curv > 1e-9)
+        return torch.where(ok, (0.5 * (lo - hi) / curv.clamp(min=1e-9)).clamp(-0.5, 0.5), torch.zeros_like(center))
+
+    e0 = err[rows, by, bx]
+    get = lambda yy, xx: err[rows, yy.clamp(0, 2 * r), xx.clamp(0, 2 * r)].masked_fill(   # noqa: E731
+        (yy < 0) | (yy > 2 * r) | (xx < 0) | (xx > 2 * r), float('inf'))
+    fx = refine(e0, get(by, bx - 1), get(by, bx + 1))
+    fy = refine(e0, get(by - 1, bx), get(by + 1, bx))
+    shift = torch.stack([bx - r + fx, by - r + fy], 1)
+    zero = err[:, r, r]
+    keep = torch.isfinite(e0) & (area >= min_area) & (e0 <= (1 - margin) * zero)
+    return torch.where(keep[:, None], shift, torch.zeros_like(shift))
+
+
+def quantize_shift(shift_px: torch.Tensor, values: list[float]) -> torch.Tensor:
+    """Pixels (..., 2) -> object_code indices (..., 2): the nearest of `values` (TokenizerConfig.shift_values)."""
+    v = shift_px.new_tensor(values)
+    return (shift_px[..., None] - v).abs().argmin(-1)
+
+
 @dataclass
 class ContextMemory:
     """What the dynamics pair conditions on: the context encoder's trunk features (B, S, T0 * N, C) for
@@ -525,6 +659,9 @@ class Encoded:
     z_q: torch.Tensor      # (B, T, n_tokens, code_dim)
     vq_loss: torch.Tensor
     perplexity: torch.Tensor
+    # object_code: the coded shift of each future frame (B, T, 2), in grid_sample units; its indices are the last
+    # code_tokens ids (after the vector-quantized ones, which alone have a z_q)
+    shift: torch.Tensor | None = None
 
 
 class Tokenizer(nn.Module):
@@ -598,12 +735,56 @@ class Tokenizer(nn.Module):
         """Future frames (B, K, ...) -> few tokens each, conditioned on the context memory."""
         x, b, k = self._frames(inputs, slice(None))
         z_e, _ = self.dynamics_encoder(x, self._expand_memory(memory, k))
-        return self._encoded(self.dynamics_vq(z_e), b, k)
+        enc = self._encoded(self.dynamics_vq(z_e), b, k)
+        if not self.cfg.object_code:
+            return enc
+        codes = self.code_object_shift(x, memory, k)                       # (B * K, 2) indices
+        enc.shift = self.code_shift(codes).view(b, k, 2)
+        enc.ids = torch.cat([enc.ids, codes.view(b, k, 2) + self.cfg.dynamics_codebook], dim=2)
+        return enc
+
+    def code_object_shift(self, frames: dict[str, torch.Tensor], memory: ContextMemory, k: int) -> torch.Tensor:
+        """object_code: future frames (B * K, C, H, W per modality, normalized inputs) -> the code indices (B * K, 2)
+        of the object's shift from the memory's reference (`match_object_shift`, then `quantize_shift`)."""
+        cfg = self.cfg
+        if memory.reference is None:
+            raise ValueError('object_code matches the object against the reference frame; the memory has none')
+        if memory.object_layer is None:   # kept with its graph: the decode of the same forward reuses it
+            memory.object_layer = self.dynamics_decoder.object_layer_logit(memory.reference)
+        with torch.no_grad():
+            layer = torch.sigmoid(memory.object_layer.detach().float()).repeat_interleave(k, 0)
+            px = match_object_shift(self._expand_reference(memory, k), reference_outputs(frames), layer,
+                                    cfg.object_code_bins[-1], cfg.object_code_margin)
+            return quantize_shift(px, cfg.shift_values)
+
+    def code_shift(self, codes: torch.Tensor) -> torch.Tensor:
+        """object_code indices (..., 2) -> the shift (..., 2) in grid_sample units (2 = the frame side)."""
+        px = codes.new_tensor(self.cfg.shift_values, dtype=torch.float32)[codes]
+        return px / (self.cfg.resolution / 2)
+
+    def split_ids(self, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Future-frame ids (B, K, dynamics_tokens) -> (z_q of the quantized ones, the coded shift or None)."""
+        n = self.cfg.quantized_tokens
+        if ids.shape[-1] != self.cfg.dynamics_tokens:
+            raise ValueError(f'future frames have {self.cfg.dynamics_tokens} tokens each, got {ids.shape[-1]}')
+        z_q = self.dynamics_vq.lookup(ids[..., :n])
+        if not self.cfg.object_code:
+            return z_q, None
+        codes = ids[..., n:] - self.cfg.dynamics_codebook
+        if codes.numel() and (int(codes.min()) < 0 or int(codes.max()) >= self.cfg.code_vocab):
+            raise ValueError(f'object_code ids must lie in [{self.cfg.dynamics_codebook}, {self.cfg.dynamics_vocab})')
+        return z_q, self.code_shift(codes)
+
+    def decode_ids(self, ids: torch.Tensor, memory: ContextMemory, outputs: Collection[str] | None = None
+                   ) -> dict[str, torch.Tensor]:
+        """Future frames from their token ids (B, K, dynamics_tokens), as a world model predicts them."""
+        z_q, shift = self.split_ids(ids)
+        return self.decode_dynamics(z_q, memory, outputs=outputs, shift=shift)
 
     def decode_dynamics(self, z_q: torch.Tensor, memory: ContextMemory, return_content: bool = False,
-                        outputs: Collection[str] | None = None):
+                        outputs: Collection[str] | None = None, shift: torch.Tensor | None = None):
         """Future frames (B, K, ...) per modality (`outputs`: only those); with return_content also the
-        pre-blend content."""
+        pre-blend content. shift: object_code's coded shift (B, K, 2) (`Encoded.shift`), required with it."""
         b, k = z_q.shape[:2]
         dec, layer = self.dynamics_decoder, None
         if dec.object_motion and memory.reference is not None:   # once per context, not per future frame
@@ -611,7 +792,8 @@ class Tokenizer(nn.Module):
                 memory.object_layer = dec.object_layer_logit(memory.reference)
             layer = memory.object_layer.repeat_interleave(k, 0)
         out, content = dec(self._streams(z_q), self._expand_memory(memory, k), self._expand_reference(memory, k),
-                           return_content=True, outputs=outputs, object_layer_logit=layer)
+                           return_content=True, outputs=outputs, object_layer_logit=layer,
+                           object_shift=None if shift is None else shift.reshape(b * k, 2))
         per_frame = lambda d: {m: v.view(b, k, *v.shape[1:]) for m, v in d.items()}  # noqa: E731
         out = per_frame(out)
         if return_content:
@@ -627,6 +809,7 @@ class Tokenizer(nn.Module):
         return self.context_vq.lookup(ids)
 
     def dynamics_embed(self, ids: torch.Tensor) -> torch.Tensor:
+        """The vector-quantized ids' embeddings (`split_ids` for a whole future frame's ids)."""
         return self.dynamics_vq.lookup(ids)
 
     # -- helpers ---------------------------------------------------------------------------------------
@@ -659,7 +842,8 @@ class Tokenizer(nn.Module):
             out = {}
         if next(iter(fut.values())).shape[1] > 0:
             enc_d = self.encode_dynamics(fut, memory)
-            out['dynamics'], content = self.decode_dynamics(enc_d.z_q, memory, return_content=True)
+            out['dynamics'], content = self.decode_dynamics(enc_d.z_q, memory, return_content=True,
+                                                            shift=enc_d.shift)
             out['dynamics_enc'] = enc_d
             if self.cfg.reference:
                 if self.cfg.motion:

@@ -52,6 +52,11 @@ class TransformerConfig:
     dynamics_tokens: int = 16
     context_vocab: int = 1024
     dynamics_vocab: int = 1024
+    # the tokenizer's object_code: the last code_tokens of a future frame's tokens code the object's shift, with ids in
+    # the vocabulary's last code_vocab entries; the others are the codebook's. Each slot's logits are limited to its
+    # own kind, so a rollout never draws a codebook id where a shift goes, or the reverse.
+    code_tokens: int = 0
+    code_vocab: int = 0
     action_dim: int = 8
     action_mean: list[float] = field(default_factory=lambda: [0.0] * 8)
     action_std: list[float] = field(default_factory=lambda: [1.0] * 8)
@@ -75,6 +80,10 @@ class TransformerConfig:
         L.check_int('dynamics_tokens', self.dynamics_tokens, 1, L.MAX_TOKENS)
         L.check_int('context_vocab', self.context_vocab, 1, L.MAX_CODEBOOK)
         L.check_int('dynamics_vocab', self.dynamics_vocab, 1, L.MAX_CODEBOOK)
+        L.check_int('code_tokens', self.code_tokens, 0, self.dynamics_tokens - 1)
+        L.check_int('code_vocab', self.code_vocab, 0, self.dynamics_vocab - 1)
+        if (self.code_tokens == 0) != (self.code_vocab == 0):
+            raise ValueError(f'code_tokens {self.code_tokens} and code_vocab {self.code_vocab}: both or neither')
         L.check_int('action_dim', self.action_dim, 1, L.MAX_ACTION_DIM)
         L.check_floats('action_mean', self.action_mean, -L.MAX_ABS_VALUE, L.MAX_ABS_VALUE)
         L.check_floats('action_std', self.action_std, 0.0, L.MAX_ABS_VALUE)
@@ -232,6 +241,14 @@ class WorldTransformer(nn.Module):
         self.reward = nn.Sequential(RMSNorm(c), nn.Linear(c, 1)) if cfg.reward_head else None
         self.register_buffer('action_mean', torch.tensor(cfg.action_mean, dtype=torch.float32))
         self.register_buffer('action_std', torch.tensor(cfg.action_std, dtype=torch.float32).clamp(min=1e-6))
+        if cfg.code_tokens:   # (Nd, V) True where a slot's logit may not go: the other kind of id (code_tokens)
+            n, split = cfg.dynamics_tokens - cfg.code_tokens, cfg.dynamics_vocab - cfg.code_vocab
+            barred = torch.zeros(cfg.dynamics_tokens, cfg.dynamics_vocab, dtype=torch.bool)
+            barred[:n, split:] = True
+            barred[n:, :split] = True
+            self.register_buffer('slot_barred', barred, persistent=False)
+        else:
+            self.slot_barred = None
         cos, sin = rope_tables(cfg.max_len, c // cfg.heads, cfg.rope_base)
         self.register_buffer('rope_cos', cos, persistent=False)
         self.register_buffer('rope_sin', sin, persistent=False)
@@ -336,12 +353,12 @@ class WorldTransformer(nn.Module):
             h = self.hidden(torch.cat([x, q], 1), positions=positions, attn_mask=attn_mask)
         else:
             h = self.hidden(x)
-        logits = self.head(h[:, where['predict']])                        # (B, K*Nd, V_d)
+        logits = self.logits(h[:, where['predict']])                      # (B, K*Nd, V_d)
         target = dyn_ids.flatten(1).masked_fill(ignore.flatten(1), -100)
         out = {'ce': F.cross_entropy(logits.flatten(0, 1).float(), target.flatten(), ignore_index=-100),
                'logits': logits}
         if cfg.parallel_decoding:
-            q_logits = self.head(h[:, n_clean:])                            # (B, K*Nd, V_d)
+            q_logits = self.logits(h[:, n_clean:])                          # (B, K*Nd, V_d)
             q_target = target.masked_fill(~masked.flatten(1), -100)
             out['ce_parallel'] = F.cross_entropy(q_logits.flatten(0, 1).float(), q_target.flatten(),
                                                  ignore_index=-100)
@@ -382,8 +399,20 @@ class WorldTransformer(nn.Module):
         """Feed embedded tokens (B, n, C) after what the cache holds; returns the last hidden state (B, C)."""
         return self.hidden(x, cache)[:, -1]
 
-    def logits(self, h: torch.Tensor) -> torch.Tensor:
-        return self.head(h)
+    def logits(self, h: torch.Tensor, slot: int | None = None) -> torch.Tensor:
+        """Logits over the dynamics vocabulary: of hidden states (B, C) predicting slot `slot` of a frame, or (B, m*Nd,
+        C) predicting whole frames' slots in order. With code tokens (TokenizerConfig.object_code) each slot's
+        logits outside its own kind of id are set to a floor any dtype holds."""
+        out = self.head(h)
+        if self.slot_barred is None:
+            return out
+        if h.dim() == 2:
+            if slot is None:
+                raise ValueError('this model has code tokens: logits of one hidden state need its slot')
+            barred = self.slot_barred[slot]
+        else:
+            barred = self.slot_barred.repeat(h.shape[1] // self.cfg.dynamics_tokens, 1)
+        return out.masked_fill(barred, -1e4)
 
     def predict_reward(self, h: torch.Tensor) -> torch.Tensor | None:
         return None if self.reward is None else self.reward(h).squeeze(-1) * self.cfg.reward_scale

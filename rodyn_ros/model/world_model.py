@@ -21,8 +21,9 @@ class WorldModel(nn.Module):
         self.tokenizer, self.transformer = tokenizer, transformer
         self.data_info: dict = {}   # filled by the loader: rate_hz, resolution, action names of the training data
         tc, wc = tokenizer.cfg, transformer.cfg
-        if (tc.context_tokens, tc.dynamics_tokens, tc.context_codebook, tc.dynamics_codebook) != (
-                wc.context_tokens, wc.dynamics_tokens, wc.context_vocab, wc.dynamics_vocab):
+        if (tc.context_tokens, tc.dynamics_tokens, tc.context_codebook, tc.dynamics_vocab, tc.code_tokens,
+                tc.code_vocab) != (wc.context_tokens, wc.dynamics_tokens, wc.context_vocab, wc.dynamics_vocab,
+                                   wc.code_tokens, wc.code_vocab):
             raise ValueError('transformer and tokenizer disagree on token counts or vocabularies')
 
     @property

@@ -25,7 +25,7 @@ from ..model import checkpoint as ckpt
 from ..model.checkpoint_kinds import WORLD_MODEL as KIND
 from ..model.checkpoint_kinds import load_tokenizer_with_meta, save_world_model, state_tensors, world_model_config
 from ..model.token_windows import WINDOW_KEYS, batch_from, encode_windows
-from ..model.tokenizer import Tokenizer, count_parameters
+from ..model.tokenizer import Tokenizer, TokenizerConfig, count_parameters
 from ..model.transformer import TransformerConfig, WorldTransformer
 from ..runtime import autocast, setup_distributed
 from . import engine
@@ -120,7 +120,7 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
         cfg = dataclasses.replace(cfg, model=saved.model)
     init_tensors = None
     if tc.init and not resume:   # before the token cache: its masks are pooled at the checkpoint's mask_size
-        cfg, init_tensors = init_from(cfg, tc.init, tok_meta)
+        cfg, init_tensors = init_from(cfg, tc.init, tok_meta, tok.cfg)
     train_tok = token_cache(tok, tok_meta['sha256'], data, 'train', tc, cfg.model.mask_size, out, d.device,
                             progress, d.main)
     val_tok = None
@@ -137,7 +137,8 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
             cfg.model, context_frames=tc.context_frames, max_future_frames=max(cfg.model.max_future_frames,
                                                                                tc.future_frames),
             context_tokens=tcfg.context_tokens, dynamics_tokens=tcfg.dynamics_tokens,
-            context_vocab=tcfg.context_codebook, dynamics_vocab=tcfg.dynamics_codebook,
+            context_vocab=tcfg.context_codebook, dynamics_vocab=tcfg.dynamics_vocab,
+            code_tokens=tcfg.code_tokens, code_vocab=tcfg.code_vocab,
             action_dim=train_tok['actions'].shape[-1],
             action_mean=[float(v) for v in a.get('mean', [0.0] * 8)],
             action_std=[max(float(v), 1e-3) for v in a.get('std', [1.0] * 8)],
@@ -206,14 +207,18 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
     return {'step': step, 'results': results, 'checkpoint': str(out / 'world_model')}
 
 
-def init_from(cfg: ARRunConfig, init: str, tok_meta: dict[str, Any]) -> tuple[ARRunConfig, dict[str, torch.Tensor]]:
+def init_from(cfg: ARRunConfig, init: str, tok_meta: dict[str, Any], tok_cfg: TokenizerConfig | None = None
+              ) -> tuple[ARRunConfig, dict[str, torch.Tensor]]:
     """The run config of a run that starts from the world-model checkpoint `init`: its transformer's
     architecture and data statistics (they must fit its weights), with the parallel-decoding keys of this
     config (what a fine-tune from it may add). The checkpoint must be of the same tokenizer, or of the one
-    train.tokenizer was fine-tuned from (`rodyn train-tokenizer --init`: its codes start as that one's)."""
+    train.tokenizer descends from by fine-tunes (`rodyn train-tokenizer --init`: its codes start as that one's).
+    A tokenizer that adds object_code tokens to the checkpoint's frames (`tok_cfg`) widens the token layout:
+    `load_init` then starts the new slots and ids fresh."""
     meta, tensors = ckpt.load(init, KIND)
     lineage = tok_meta.get('extra', {}).get('init') or {}
-    allowed = {tok_meta['sha256'], lineage.get('tokenizer_sha256')} - {None}
+    ancestors = lineage.get('ancestors') if isinstance(lineage.get('ancestors'), list) else []
+    allowed = {tok_meta['sha256'], lineage.get('tokenizer_sha256'), *ancestors} - {None}
     if meta['config'].get('tokenizer_sha256') not in allowed:
         raise ConfigError(f'--init {init} was trained on another tokenizer than train.tokenizer (nor on the one '
                           'train.tokenizer was fine-tuned from)')
@@ -225,6 +230,16 @@ def init_from(cfg: ARRunConfig, init: str, tok_meta: dict[str, Any]) -> tuple[AR
                           f'train.future_frames={tc.future_frames} must fit them')
     model = dataclasses.replace(saved, parallel_decoding=saved.parallel_decoding or cfg.model.parallel_decoding,
                                 parallel_weight=cfg.model.parallel_weight)
+    if tok_cfg is not None and (tok_cfg.dynamics_tokens, tok_cfg.dynamics_vocab) != (saved.dynamics_tokens,
+                                                                                   saved.dynamics_vocab):
+        if (saved.code_tokens or (saved.dynamics_tokens, saved.dynamics_vocab)
+                != (tok_cfg.quantized_tokens, tok_cfg.dynamics_codebook)):
+            raise ConfigError(f'--init {init} has {saved.dynamics_tokens} tokens per future frame over '
+                              f'{saved.dynamics_vocab} ids; train.tokenizer has {tok_cfg.dynamics_tokens} over '
+                              f'{tok_cfg.dynamics_vocab}, which is not the same frames with object_code added')
+        model = dataclasses.replace(model, dynamics_tokens=tok_cfg.dynamics_tokens,
+                                    dynamics_vocab=tok_cfg.dynamics_vocab, code_tokens=tok_cfg.code_tokens,
+                                    code_vocab=tok_cfg.code_vocab)
     return dataclasses.replace(cfg, model=model), {k[len('transformer.'):]: v.float() for k, v in tensors.items()
                                                    if k.startswith('transformer.')}
 
@@ -235,7 +250,32 @@ def load_init(model: WorldTransformer, tensors: dict[str, torch.Tensor]) -> None
     missing = sorted(set(own) - set(tensors))
     if set(missing) - {'mask_embed'}:
         raise ckpt.CheckpointError(f'--init checkpoint lacks {missing[:5]}')
+    tensors = {**tensors, **widen_token_layout(model, tensors)}
     ckpt.load_into(model, {**tensors, **{k: own[k] for k in missing}})
+
+
+def widen_token_layout(model: WorldTransformer, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A checkpoint's token tables widened to `model`'s object_code layout (`init_from`): the codebook's ids,
+    the context's, [E] and the quantized slots keep their trained rows; the code ids and code slots start as this
+    model's fresh initialization. Nothing when the layout is the checkpoint's."""
+    cfg, own = model.cfg, model.state_dict()
+    old_vocab = tensors['head.weight'].shape[0]
+    old_slots = tensors['dynamics_slot'].shape[0]
+    if (old_vocab, old_slots) == (cfg.dynamics_vocab, cfg.dynamics_tokens):
+        return {}
+    out = {}
+    embed = own['token_embed.weight'].clone()
+    n = cfg.context_vocab + old_vocab
+    embed[:n] = tensors['token_embed.weight'][:n]
+    embed[cfg.pad_id] = tensors['token_embed.weight'][n]                    # [E]
+    out['token_embed.weight'] = embed
+    head = own['head.weight'].clone()
+    head[:old_vocab] = tensors['head.weight']
+    out['head.weight'] = head
+    slots = own['dynamics_slot'].clone()
+    slots[:old_slots] = tensors['dynamics_slot']
+    out['dynamics_slot'] = slots
+    return out
 
 
 @torch.no_grad()

@@ -191,6 +191,9 @@ def train(cfg: TokenizerRunConfig, data: str | Path, out: str | Path, progress: 
             model_cfg = dataclasses.replace(model_cfg, motion_gate=True)
         if cfg.model.object_motion and model_cfg.motion and not model_cfg.object_motion:   # and its object layer
             model_cfg = dataclasses.replace(model_cfg, object_motion=True)
+        if cfg.model.object_code and model_cfg.object_motion and not model_cfg.object_code:   # and its coded shift
+            model_cfg = dataclasses.replace(model_cfg, object_code=True, object_code_bins=cfg.model.object_code_bins,
+                                            object_code_margin=cfg.model.object_code_margin)
         cfg = dataclasses.replace(cfg, model=model_cfg)
     else:
         stats = train_ds.stats.get('depth')
@@ -298,8 +301,9 @@ def init_from(init: str) -> tuple[TokenizerConfig, dict[str, torch.Tensor], dict
     """A fine-tune's start: the tokenizer of checkpoint `init` (a tokenizer, or a world model such as
     models/default/world_model, whose tokenizer half is used): its model config (the architecture and depth
     normalization its weights were trained with replace the config's), float32 weights, and the lineage
-    recorded in the new run's checkpoints ({'from', 'kind', 'tokenizer_sha256'}). The lineage lets `rodyn
-    train-ar --init` start from a world model of the tokenizer this one was fine-tuned from."""
+    recorded in the new run's checkpoints ({'from', 'kind', 'tokenizer_sha256', 'ancestors'}: the tokenizers
+    before that one, newest first). The lineage lets `rodyn train-ar --init` start from a world model of any
+    tokenizer this one descends from by fine-tunes."""
     kind = ckpt.read_meta(init).get('kind')
     if kind not in (KIND, WORLD_MODEL):
         raise ConfigError(f'--init {init}: a {kind!r} checkpoint; expected a tokenizer or a world model')
@@ -312,7 +316,11 @@ def init_from(init: str) -> tuple[TokenizerConfig, dict[str, torch.Tensor], dict
     weights = {'model.' + k[len(prefix):]: v.float() for k, v in tensors.items() if k.startswith(prefix)}
     if not weights:
         raise ckpt.CheckpointError(f'--init {init}: no tokenizer weights ({prefix}*) in it')
-    return model_cfg, weights, {'from': str(init), 'kind': kind, 'tokenizer_sha256': sha}
+    parent = (meta.get('extra') or {}).get('init') if kind == KIND else None
+    ancestors = []
+    if isinstance(parent, dict) and isinstance(parent.get('tokenizer_sha256'), str):
+        ancestors = [parent['tokenizer_sha256'], *[a for a in parent.get('ancestors') or [] if isinstance(a, str)]]
+    return model_cfg, weights, {'from': str(init), 'kind': kind, 'tokenizer_sha256': sha, 'ancestors': ancestors}
 
 
 def fit_object_layer(model: Tokenizer, data: str | Path, tc: TrainConfig, device, progress: bool) -> dict[str, float]:
