@@ -136,3 +136,16 @@ def test_the_transformer_draws_each_slot_from_its_own_ids_and_widens_a_plain_che
     assert (tr.logits(h, 0)[:, tc.dynamics_codebook:] <= -1e4).all()
     with pytest.raises(ValueError, match='slot'):
         tr.logits(h)
+
+
+def test_eval_tokenizer_scores_the_coded_shift_against_the_object_masks():
+    from rodyn_ros.eval.reconstruction import code_shift_errors
+
+    om = torch.zeros(1, 4, 64, 64)
+    om[:, :2, 10:20, 10:20] = 1            # context: still
+    om[:, 2, 10:20, 13:23] = 1             # future frame 1: moved 3 px right
+    om[:, 3, 10:20, 10:20] = 1             # future frame 2: back where it was
+    batch = {'object_mask': om, 'object_mask_valid': torch.ones(1, 4, dtype=torch.bool)}
+    px = torch.tensor([[[3.0, 0.0], [0.5, 0.0]]])                       # right; a still object moved by mistake
+    got = code_shift_errors(px / 32, batch, 2, 64)
+    assert got['object_code_error_px'] == [0.0] and got['object_code_still_moved'] == [1.0]

@@ -43,7 +43,27 @@ def reconstruct(model, batch: dict[str, torch.Tensor], context_frames: int) -> d
     res = {'context': model.to_physical(out['context'])}
     if 'dynamics' in out:
         res['dynamics'] = model.to_physical(out['dynamics'])
+        if out['dynamics_enc'].shift is not None:   # object_code: the encoder's coded shift, grid units
+            res['code_shift'] = out['dynamics_enc'].shift
     return res
+
+
+def code_shift_errors(shift: torch.Tensor, batch: dict[str, torch.Tensor], context_frames: int, resolution: int
+                      ) -> dict[str, list[float]]:
+    """object_code's coded shift (B, K, 2, grid units) against the object masks' centroid shift: the mean L1
+    error in pixels on frames where the object moved more than a pixel ('object_code_error_px'), and whether a
+    still object (under a quarter pixel) was coded as moved ('object_code_still_moved', 0 / 1 per frame)."""
+    from ..model.losses import centroid_shift
+
+    om = (batch['object_mask'] * batch['object_mask_valid'][:, :, None, None]).float()
+    t0 = context_frames
+    fut = om[:, t0:].flatten(0, 1)[:, None]
+    ref = om[:, t0 - 1:t0].expand(-1, om.shape[1] - t0, -1, -1).flatten(0, 1)[:, None]
+    target, ok = centroid_shift(fut, ref)
+    coded = shift.flatten(0, 1).float().cpu() * (resolution / 2)
+    moved, still = ok & (target.abs().amax(1) > 1), ok & (target.abs().amax(1) < 0.25)
+    return {'object_code_error_px': (coded - target).abs().mean(1)[moved].tolist(),
+            'object_code_still_moved': (coded[still].abs().amax(1) > 0).float().tolist()}
 
 
 def frame_metrics(phys: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], sl: slice,
@@ -131,6 +151,9 @@ def evaluate(model, loader, context_frames: int, device: torch.device, max_batch
             if part in rec:
                 for k, v in frame_metrics(rec[part], batch, sl, lpips_fn).items():
                     acc[part][k].extend(v)
+        if 'code_shift' in rec and 'object_mask' in batch:
+            for k, v in code_shift_errors(rec['code_shift'], batch, context_frames, model.cfg.resolution).items():
+                acc['dynamics'][k].extend(v)
     return {part: summarize(v) for part, v in acc.items() if v}
 
 
