@@ -149,3 +149,54 @@ def test_eval_tokenizer_scores_the_coded_shift_against_the_object_masks():
     px = torch.tensor([[[3.0, 0.0], [0.5, 0.0]]])                       # right; a still object moved by mistake
     got = code_shift_errors(px / 32, batch, 2, 64)
     assert got['object_code_error_px'] == [0.0] and got['object_code_still_moved'] == [1.0]
+
+
+def test_a_coded_tokenizer_two_fine_tunes_away_trains_a_world_model_from_a_plain_one(tmp_path):
+    """The whole path on the shipped sample: an object-layer tokenizer and a world model on it; a fine-tune
+    that adds object_code, and another one after it (its lineage lists both earlier tokenizers); train-ar on the
+    last one from the plain world model (the token tables widened), which reports the code slots' accuracy and
+    rolls out frames whose code ids decode."""
+    import json
+
+    from sample_paths import SAMPLE_DATASET
+
+    from rodyn_ros.config import load_config, to_dict
+    from rodyn_ros.model import checkpoint as ckpt
+    from rodyn_ros.model.checkpoint_kinds import load_world_model
+    from rodyn_ros.train import ar
+    from rodyn_ros.train.reconstruction import TokenizerRunConfig, train
+
+    plain = {k: v for k, v in CODED.items() if k != 'object_code'}
+    run = TokenizerRunConfig(model=TokenizerConfig(**plain, depth_mean=1.2, depth_std=0.3))
+    torch.manual_seed(0)
+    ckpt.save(tmp_path / 'tok', 'tokenizer', to_dict(run),
+              {f'model.{k}': v for k, v in Tokenizer(run.model).state_dict().items()})
+    tiny = {'train.steps': 1, 'train.batch_size': 2, 'train.val_every': 100, 'train.ckpt_every': 100,
+            'train.warmup_steps': 1, 'train.device': 'cpu', 'train.lr': 1e-4}
+    adds = {f'model.{k}': True for k in ('reference', 'motion', 'motion_gate', 'object_motion', 'object_code')}
+    train(load_config(TokenizerRunConfig, overrides={**tiny, **adds, 'train.init': str(tmp_path / 'tok')}),
+          SAMPLE_DATASET, tmp_path / 'coded', progress=False)
+    train(load_config(TokenizerRunConfig, overrides={**tiny, 'train.init': str(tmp_path / 'coded' / 'tokenizer')}),
+          SAMPLE_DATASET, tmp_path / 'coded2', progress=False)
+    meta = ckpt.read_meta(tmp_path / 'coded2' / 'tokenizer', 'tokenizer')
+    assert meta['config']['model']['object_code'] is True
+    assert meta['extra']['init']['ancestors'] == [ckpt.read_meta(tmp_path / 'tok')['sha256']]
+
+    common = {'train.future_frames': 2, 'train.batch_size': 4, 'train.steps': 2, 'train.val_every': 2,
+              'train.ckpt_every': 100, 'train.device': 'cpu', 'model.width': 32, 'model.depth': 1,
+              'model.heads': 2, 'model.max_future_frames': 2, 'model.parallel_decoding': True}
+    ar.train(load_config(ar.ARRunConfig, overrides={**common, 'train.tokenizer': str(tmp_path / 'tok')}),
+             SAMPLE_DATASET, tmp_path / 'ar', progress=False)
+    ar.train(load_config(ar.ARRunConfig, overrides={**common, 'train.tokenizer': str(tmp_path / 'coded2' / 'tokenizer'),
+                                                    'train.init': str(tmp_path / 'ar' / 'world_model')}),
+             SAMPLE_DATASET, tmp_path / 'ar_coded', progress=False)
+    log = [json.loads(x) for x in (tmp_path / 'ar_coded' / 'log.jsonl').read_text().splitlines()]
+    assert 0.0 <= [r for r in log if r['event'] == 'val'][-1]['val_code_acc'] <= 1.0
+    wm = load_world_model(tmp_path / 'ar_coded' / 'world_model')
+    tc = wm.tokenizer.cfg
+    assert wm.transformer.cfg.dynamics_tokens == tc.dynamics_tokens == tc.quantized_tokens + 2
+    batch = sample_batch(k=0)
+    ctx = {k: batch[k] for k in ('rgb', 'depth', 'robot_mask', 'robot_mask_valid')}
+    ctx.update(ee_pose=torch.zeros(2, 2, 7), gripper=torch.zeros(2, 2))
+    res = wm.rollout(ctx, torch.zeros(2, 2, 8), n_samples=1, passes=2)
+    assert int(res.tokens[..., -2:].min()) >= tc.dynamics_codebook and torch.isfinite(res.rgb.float()).all()

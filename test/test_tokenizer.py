@@ -326,7 +326,7 @@ def test_init_fine_tunes_from_a_tokenizer_or_a_world_model_and_train_ar_follows_
         meta = ckpt.read_meta(out / 'tokenizer', 'tokenizer')
         src_sha = ckpt.read_meta(source)['sha256'] if prefix == 'model.' else 'tiny'
         assert meta['extra']['init'] == {'from': str(source), 'kind': ckpt.read_meta(source)['kind'],
-                                         'tokenizer_sha256': src_sha}
+                                         'tokenizer_sha256': src_sha, 'ancestors': []}
         assert meta['config']['model']['width'] == 32
         start_event = json.loads((out / 'log.jsonl').read_text().splitlines()[0])
         assert start_event['init']['from'] == str(source)

@@ -280,11 +280,12 @@ def widen_token_layout(model: WorldTransformer, tensors: dict[str, torch.Tensor]
 
 @torch.no_grad()
 def validate(model: WorldTransformer, arrays: dict[str, np.ndarray], tc: ARTrainConfig, device) -> dict[str, float]:
-    """Teacher-forced cross-entropy and next-token accuracy on held-out windows."""
+    """Teacher-forced cross-entropy and next-token accuracy on held-out windows (with code tokens, also their
+    accuracy alone: 'val_code_acc')."""
     model.eval()
     n = arrays['ctx'].shape[0]
     idx_all = np.arange(n)[:: max(1, n // (tc.val_batches * tc.batch_size))][: tc.val_batches * tc.batch_size]
-    ce, acc, count, reward, par_ce, par_acc = 0.0, 0.0, 0, 0.0, 0.0, 0.0
+    ce, acc, count, reward, par_ce, par_acc, code_acc = 0.0, 0.0, 0, 0.0, 0.0, 0.0, 0.0
     gen = torch.Generator().manual_seed(0)    # the same [M] slots at every validation
     for start in range(0, len(idx_all), tc.batch_size):
         idx = idx_all[start:start + tc.batch_size]
@@ -297,10 +298,15 @@ def validate(model: WorldTransformer, arrays: dict[str, np.ndarray], tc: ARTrain
             par_ce += float(res['ce_parallel']) * len(idx)
             par_acc += float(hit.sum() / m.sum().clamp(min=1)) * len(idx)
         acc += float((pred == b['dyn_ids'].flatten(1)).float().mean()) * len(idx)
+        if model.cfg.code_tokens:   # the object_code slots alone: is the object's shift predicted?
+            code = (pred == b['dyn_ids'].flatten(1)).view_as(b['dyn_ids'])[..., -model.cfg.code_tokens:]
+            code_acc += float(code.float().mean()) * len(idx)
         ce += float(res['ce']) * len(idx)
         reward += float(res.get('reward', torch.tensor(0.0))) * len(idx)
         count += len(idx)
     out = {'val_ce': ce / count, 'val_token_acc': acc / count}
+    if model.cfg.code_tokens:
+        out['val_code_acc'] = code_acc / count
     if model.reward is not None and 'rewards' in arrays:
         out['val_reward_mse'] = reward / count
     if model.cfg.parallel_decoding:   # cross-entropy / accuracy at the masked query slots
