@@ -13,10 +13,11 @@ from .model import checkpoint as ckpt
 
 
 def export(src: str | Path, dst: str | Path, half: bool = False, force: bool = False,
-           object_min_shift: float | None = None) -> Path:
+           object_min_shift: float | None = None, code_temperature: float | None = None) -> Path:
     """Copy checkpoint `src` to `dst` (prefixes). An existing `dst` is replaced only with `force`, never by
     its own source. object_min_shift: set the tokenizer's `model.object_min_shift` (a decode-time threshold of
-    model.object_motion, no weight changes) in the copy."""
+    model.object_motion, no weight changes) in the copy. code_temperature: set a world model's
+    `code_temperature` (the sampling temperature of its object_code slots) in the copy."""
     src_files, dst_files = ckpt.paths(src), ckpt.paths(dst)
     if any(Path(a).resolve() == Path(b).resolve() for a, b in zip(src_files, dst_files)):
         raise ckpt.CheckpointError(f'{dst} is the checkpoint being exported: choose another destination')
@@ -27,6 +28,8 @@ def export(src: str | Path, dst: str | Path, half: bool = False, force: bool = F
     config = meta['config']
     if object_min_shift is not None:
         config = set_object_min_shift(meta['kind'], config, object_min_shift, src)
+    if code_temperature is not None:
+        config = set_code_temperature(meta['kind'], config, code_temperature, src)
     keep = {k: v for k, v in tensors.items() if not k.startswith(('optim.', 'disc_optim.', 'disc.'))}
     if half:
         keep = {k: v.half() if v.is_floating_point() else v for k, v in keep.items()}
@@ -52,6 +55,21 @@ def set_object_min_shift(kind: str, config: dict, px: float, src: str | Path) ->
     return {**config, key: asdict(checked)}
 
 
+def set_code_temperature(kind: str, config: dict, t: float, src: str | Path) -> dict:
+    """A copy of a world model's config with its transformer's code_temperature = t, checked."""
+    from dataclasses import asdict
+
+    from .model.transformer import TransformerConfig
+
+    if kind != 'world_model' or not config.get('model', {}).get('code_tokens'):
+        raise ckpt.CheckpointError(f'--code-temperature: {src} is no world model with object_code tokens')
+    try:
+        checked = TransformerConfig(**{**config['model'], 'code_temperature': t})
+    except (TypeError, ValueError) as exc:
+        raise ckpt.CheckpointError(f'--code-temperature: {exc}') from exc
+    return {**config, 'model': asdict(checked)}
+
+
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     p = parser or argparse.ArgumentParser(prog='rodyn export', description=__doc__.split('\n')[0])
     p.add_argument('checkpoint', help='checkpoint prefix to export')
@@ -61,11 +79,14 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--object-min-shift', type=float, metavar='PX',
                    help="set model.object_min_shift in the copy (model.object_motion: shifts under PX pixels count "
                         "as none)")
+    p.add_argument('--code-temperature', type=float, metavar='T',
+                   help='set code_temperature in the copy (a world model with object_code tokens: the sampling '
+                        'temperature of the shift tokens, never above the rollout\'s; 0 draws the most likely)')
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    path = export(args.checkpoint, args.out, args.half, args.force, args.object_min_shift)
+    path = export(args.checkpoint, args.out, args.half, args.force, args.object_min_shift, args.code_temperature)
     print(f'{path}: {path.stat().st_size / 1e6:.1f} MB')
     return 0
 

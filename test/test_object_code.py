@@ -200,3 +200,54 @@ def test_a_coded_tokenizer_two_fine_tunes_away_trains_a_world_model_from_a_plain
     ctx.update(ee_pose=torch.zeros(2, 2, 7), gripper=torch.zeros(2, 2))
     res = wm.rollout(ctx, torch.zeros(2, 2, 8), n_samples=1, passes=2)
     assert int(res.tokens[..., -2:].min()) >= tc.dynamics_codebook and torch.isfinite(res.rgb.float()).all()
+
+
+def test_code_slots_are_drawn_at_the_models_code_temperature():
+    """code_temperature 0: the shift tokens are the most likely ones whatever the rollout's temperature (in one
+    parallel pass the first frame's logits do not depend on the seed, so every seed draws the same shift); at 1
+    they are sampled like the others. rodyn export sets it in a copy."""
+    torch.manual_seed(0)
+    tok = Tokenizer(TokenizerConfig(**CODED)).eval()
+    tc = tok.cfg
+    tr = WorldTransformer(TransformerConfig(
+        width=32, depth=2, heads=2, context_frames=2, context_tokens=tc.context_tokens,
+        context_vocab=tc.context_codebook, max_future_frames=4, parallel_decoding=True,
+        dynamics_tokens=tc.dynamics_tokens, dynamics_vocab=tc.dynamics_vocab, code_tokens=2,
+        code_vocab=tc.code_vocab)).eval()
+    wm = WorldModel(tok, tr).eval()
+    batch = sample_batch(k=0)
+    ctx = {k: batch[k] for k in ('rgb', 'depth', 'robot_mask', 'robot_mask_valid')}
+    ctx.update(ee_pose=torch.zeros(2, 2, 7), gripper=torch.zeros(2, 2))
+
+    def first_codes(seed):
+        return wm.rollout(ctx, torch.zeros(2, 1, 8), n_samples=4, passes=1, seed=seed).tokens[:, :, 0, -2:]
+
+    assert tr.cfg.code_temperature == 0.0
+    greedy = [first_codes(s) for s in range(3)]
+    assert all(torch.equal(greedy[0], g) for g in greedy)
+    tr.cfg.code_temperature = 1.0
+    sampled = [first_codes(s) for s in range(3)]
+    assert not all(torch.equal(sampled[0], g) for g in sampled)
+
+
+def test_export_sets_the_code_temperature_of_a_coded_world_model(tmp_path):
+    from tiny_models import write_tiny_checkpoints
+
+    from rodyn_ros.export import export
+    from rodyn_ros.model import checkpoint as ckpt
+
+    plain, _ = write_tiny_checkpoints(tmp_path)
+    with pytest.raises(ckpt.CheckpointError, match='no world model with object_code'):
+        export(plain, tmp_path / 'copy', code_temperature=0.5)
+    meta, tensors = ckpt.load(plain)
+    tok_cfg = TokenizerConfig(**{**meta['config']['tokenizer'], **{k: v for k, v in CODED.items()
+                                                                  if k not in TINY}})
+    model = {**meta['config']['model'], 'dynamics_tokens': tok_cfg.dynamics_tokens,
+             'dynamics_vocab': tok_cfg.dynamics_vocab, 'code_tokens': 2, 'code_vocab': tok_cfg.code_vocab}
+    from dataclasses import asdict
+    config = {**meta['config'], 'tokenizer': asdict(tok_cfg), 'model': model}
+    ckpt.save(tmp_path / 'coded', 'world_model', config, tensors, meta['extra'])
+    export(tmp_path / 'coded', tmp_path / 'warm', code_temperature=0.5)
+    assert ckpt.read_meta(tmp_path / 'warm')['config']['model']['code_temperature'] == 0.5
+    with pytest.raises(ckpt.CheckpointError, match='code_temperature'):
+        export(tmp_path / 'coded', tmp_path / 'bad', code_temperature=-1.0)

@@ -260,7 +260,7 @@ class RolloutSession:
             logits = tr.logits(h, j)
             if self.trace is not None:
                 self.trace.append(logits.float().cpu())
-            ids = self._sample(logits)
+            ids = self._sample(logits, self.code_temperature if j >= cfg.dynamics_tokens - cfg.code_tokens else None)
             ids_all[:, j] = ids
             if j < cfg.dynamics_tokens - 1:
                 h = self._feed(tr.embed_dynamics(ids[:, None], j), incremental=True)
@@ -287,7 +287,7 @@ class RolloutSession:
             else:
                 h = self._pass(query, 0)
             logits = tr.logits(h)                                            # (B, Nd, V)
-            sampled, conf = self._sample_with_confidence(logits.flatten(0, 1))
+            sampled, conf = self._sample_frame_with_confidence(logits.flatten(0, 1))
             sampled, conf = sampled.view(b, nd), conf.view(b, nd).masked_fill(known, float('inf'))
             still_masked = int(nd * math.cos(math.pi / 2 * (p + 1) / self.passes))   # 0 after the last pass
             reveal = nd - still_masked                                       # slots known after this pass
@@ -304,13 +304,33 @@ class RolloutSession:
             return self.decoder.passes(x, self.cache, commit)
         return self.model.transformer.hidden(x, self.cache, commit=commit)
 
-    def _sample_with_confidence(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    @property
+    def code_temperature(self) -> float:
+        """The temperature of object_code's slots: the model's `code_temperature`, never above the session's."""
+        return min(self.temperature, self.model.transformer.cfg.code_temperature)
+
+    def _sample_frame_with_confidence(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`_sample_with_confidence` of whole frames' logits (b * Nd, V), the code slots at code_temperature."""
+        cfg = self.model.transformer.cfg
+        if not cfg.code_tokens:
+            return self._sample_with_confidence(logits)
+        nd = cfg.dynamics_tokens
+        code = (torch.arange(nd, device=logits.device) >= nd - cfg.code_tokens).repeat(logits.shape[0] // nd)
+        ids = torch.zeros(logits.shape[0], dtype=torch.long, device=logits.device)
+        conf = torch.zeros(logits.shape[0], device=logits.device)
+        ids[~code], conf[~code] = self._sample_with_confidence(logits[~code])
+        ids[code], conf[code] = self._sample_with_confidence(logits[code], self.code_temperature)
+        return ids, conf
+
+    def _sample_with_confidence(self, logits: torch.Tensor, temperature: float | None = None
+                                ) -> tuple[torch.Tensor, torch.Tensor]:
         """Token ids (M,) from logits (M, V) as `_sample` draws them, and each one's sampling probability."""
-        if self.temperature <= 0:
+        temperature = self.temperature if temperature is None else temperature
+        if temperature <= 0:
             probs = torch.softmax(logits.float(), dim=-1)
             ids = probs.argmax(-1)
         else:
-            probs = sampling_probs(logits, self.temperature, self.top_k)
+            probs = sampling_probs(logits, temperature, self.top_k)
             ids = self._draw(probs)
         return ids, probs.gather(1, ids[:, None]).squeeze(1)
 
@@ -324,11 +344,12 @@ class RolloutSession:
             return self.decoder(x, self.cache)
         return self.model.transformer.step(x, self.cache)
 
-    def _sample(self, logits: torch.Tensor) -> torch.Tensor:
+    def _sample(self, logits: torch.Tensor, temperature: float | None = None) -> torch.Tensor:
         """Token ids (B,) from logits (B, V): argmax at temperature 0, else a draw from sampling_probs."""
-        if self.temperature <= 0:
+        temperature = self.temperature if temperature is None else temperature
+        if temperature <= 0:
             return logits.argmax(-1)
-        return self._draw(sampling_probs(logits, self.temperature, self.top_k))
+        return self._draw(sampling_probs(logits, temperature, self.top_k))
 
     def _draw(self, probs: torch.Tensor) -> torch.Tensor:
         """One id per row of probs (M, V), from the session's generator (subclasses change only this)."""

@@ -57,6 +57,10 @@ class TransformerConfig:
     # own kind, so a rollout never draws a codebook id where a shift goes, or the reverse.
     code_tokens: int = 0
     code_vocab: int = 0
+    # The sampling temperature of those slots (never above the rollout's; 0: the most likely shift). A still object
+    # moved by a sampled shift costs more than a moved one left in place: sampled at the rollout's temperature 1,
+    # still objects fell from 84 to 61 dB (docs/model.md "A coded shift").
+    code_temperature: float = 0.0
     action_dim: int = 8
     action_mean: list[float] = field(default_factory=lambda: [0.0] * 8)
     action_std: list[float] = field(default_factory=lambda: [1.0] * 8)
@@ -82,6 +86,7 @@ class TransformerConfig:
         L.check_int('dynamics_vocab', self.dynamics_vocab, 1, L.MAX_CODEBOOK)
         L.check_int('code_tokens', self.code_tokens, 0, self.dynamics_tokens - 1)
         L.check_int('code_vocab', self.code_vocab, 0, self.dynamics_vocab - 1)
+        L.check_float('code_temperature', self.code_temperature, 0.0, L.MAX_ABS_VALUE)
         if (self.code_tokens == 0) != (self.code_vocab == 0):
             raise ValueError(f'code_tokens {self.code_tokens} and code_vocab {self.code_vocab}: both or neither')
         L.check_int('action_dim', self.action_dim, 1, L.MAX_ACTION_DIM)
