@@ -250,22 +250,31 @@ object-motion: setup
 # --object-shift code, no retraining), then fine-tuned with model.object_code (two shift tokens per future frame),
 # its world model (the shipped default's transformer, widened to the new tokens, the same 300 steps as the others)
 # and one table beside the others on held-out layouts. Needs `make object-motion` first; every step resumes.
+OC_TOK := $(MO_TOK) --init $(OM)/tok_object/tokenizer --set model.motion=true --set model.motion_gate=true \
+  --set loss.warp=0.5 --set loss.flow_object=0.1 --set model.object_motion=true --set model.object_code=true \
+  --set loss.object_layer=1.0
 object-code: setup
 	test -f $(OM)/tok_object/tokenizer.safetensors && test -f $(OM)/control.safetensors || $(MAKE) object-motion
 	$(OM_EVT) $(OM_VAL) --checkpoint $(OM)/tok_object/tokenizer --object-shift code --out $(OM)/tok_eval/object_code_val.json
 	$(OM_EVT) $(OM_HELDOUT) --checkpoint $(OM)/tok_object/tokenizer --object-shift code --out $(OM)/tok_eval/object_code_heldout.json
-	$(R) train-tokenizer $(MO_TOK) --init $(OM)/tok_object/tokenizer --steps 200 --set model.motion=true \
-	  --set model.motion_gate=true --set loss.warp=0.5 --set loss.flow_object=0.1 --set model.object_motion=true \
-	  --set model.object_code=true --set loss.object_layer=1.0 --out $(OM)/tok_code
+	# code0: the object layer's own weights with object_code on (one step at lr 1e-9: the control's tokenizer
+	# budget); code: 200 more tokenizer steps with it
+	$(R) train-tokenizer $(OC_TOK) --steps 1 --set train.lr=1.0e-9 --set train.warmup_steps=0 --out $(OM)/tok_code0
+	$(R) train-tokenizer $(OC_TOK) --steps 200 --out $(OM)/tok_code
 	$(OM_EVT) $(OM_VAL) --checkpoint $(OM)/tok_code/tokenizer --out $(OM)/tok_eval/code_val.json
 	$(OM_EVT) $(OM_HELDOUT) --checkpoint $(OM)/tok_code/tokenizer --out $(OM)/tok_eval/code_heldout.json
-	$(R) train-ar $(MO_AR) --tokenizer $(OM)/tok_code/tokenizer --out $(OM)/ar_code
-	$(R) export $(OM)/ar_code/world_model $(OM)/code --half --force
-	$(R) evaluate --checkpoint $(OM)/code --ablation "same budget, no object layer=$(OM)/control" \
-	  --ablation "shipped default=models/default/world_model" --data $(DATA) $(MO_EVAL) --split val --out $(OM)/eval_code_val
-	$(R) evaluate --checkpoint $(OM)/code --ablation "same budget, no object layer=$(OM)/control" \
-	  --ablation "shipped default=models/default/world_model" --data out/data/heldout.zarr $(MO_EVAL) \
-	  --out $(OM)/eval_code_heldout
+	for t in code0 code; do \
+	  $(R) train-ar $(MO_AR) --tokenizer $(OM)/tok_$$t/tokenizer --out $(OM)/ar_$$t && \
+	  $(R) export $(OM)/ar_$$t/world_model $(OM)/$$t --half --force || exit 1; done
+	$(R) export $(OM)/ar_code0/world_model $(OM)/code0_t1 --half --force --code-temperature 1
+	# then the coded-shift world model and its control resumed to 900 transformer steps (copies of the run folders)
+	for t in code0 control; do test -d $(OM)/ar_$${t}_900 || cp -r $(OM)/ar_$$t $(OM)/ar_$${t}_900; \
+	  $(R) train-ar $(MO_AR) --steps 900 --tokenizer $(OM)/tok_$$t/tokenizer --out $(OM)/ar_$${t}_900 && \
+	  $(R) export $(OM)/ar_$${t}_900/world_model $(OM)/$${t}_900 --half --force || exit 1; done
+	for t in code0 code0_t1 code code0_900 control_900; do \
+	  $(R) evaluate --checkpoint $(OM)/$$t --data $(DATA) $(MO_EVAL) --split val --out $(OM)/eval_val_$$t && \
+	  $(R) evaluate --checkpoint $(OM)/$$t --data out/data/heldout.zarr $(MO_EVAL) --out $(OM)/eval_heldout_$$t \
+	  || exit 1; done
 
 # Off-demo actions for the reward head (docs/mbrl.md "Off-demo actions"): noisy scripted episodes of push and
 # drawer-open (rodyn sim --action-noise), the shipped default's transformer fine-tuned on them beside the demos
