@@ -48,18 +48,24 @@ def reconstruct(model, batch: dict[str, torch.Tensor], context_frames: int) -> d
     return res
 
 
-def code_shift_errors(shift: torch.Tensor, batch: dict[str, torch.Tensor], context_frames: int, resolution: int
-                      ) -> dict[str, list[float]]:
-    """object_code's coded shift (B, K, 2, grid units) against the object masks' centroid shift: the mean L1
-    error in pixels on frames where the object moved more than a pixel ('object_code_error_px'), and whether a
-    still object (under a quarter pixel) was coded as moved ('object_code_still_moved', 0 / 1 per frame)."""
+def mask_shifts(batch: dict[str, torch.Tensor], context_frames: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The object masks' centroid shift (pixels, (B * K, 2)) from the newest context frame to each future frame,
+    and whether the frame counts (`losses.centroid_shift`)."""
     from ..model.losses import centroid_shift
 
     om = (batch['object_mask'] * batch['object_mask_valid'][:, :, None, None]).float()
     t0 = context_frames
     fut = om[:, t0:].flatten(0, 1)[:, None]
     ref = om[:, t0 - 1:t0].expand(-1, om.shape[1] - t0, -1, -1).flatten(0, 1)[:, None]
-    target, ok = centroid_shift(fut, ref)
+    return centroid_shift(fut, ref)
+
+
+def code_shift_errors(shift: torch.Tensor, batch: dict[str, torch.Tensor], context_frames: int, resolution: int
+                      ) -> dict[str, list[float]]:
+    """object_code's coded shift (B, K, 2, grid units) against the object masks' centroid shift: the mean L1
+    error in pixels on frames where the object moved more than a pixel ('object_code_error_px'), and whether a
+    still object (under a quarter pixel) was coded as moved ('object_code_still_moved', 0 / 1 per frame)."""
+    target, ok = mask_shifts(batch, context_frames)
     coded = shift.flatten(0, 1).float().cpu() * (resolution / 2)
     moved, still = ok & (target.abs().amax(1) > 1), ok & (target.abs().amax(1) < 0.25)
     return {'object_code_error_px': (coded - target).abs().mean(1)[moved].tolist(),
@@ -115,14 +121,9 @@ def oracle_object_shift(model, batch: dict[str, torch.Tensor], context_frames: i
     """Within it, model.object_motion's shift is the object masks' centroid shift (losses.centroid_shift) in
     every future frame where that counts, the model's own elsewhere: the design's ceiling with a perfect shift
     read-out, the layer and everything else as trained."""
-    from ..model.losses import centroid_shift
-
     dec = model.dynamics_decoder
-    om = (batch['object_mask'] * batch['object_mask_valid'][:, :, None, None]).float()
-    t0, (h, w) = context_frames, om.shape[-2:]
-    fut = om[:, t0:].flatten(0, 1)[:, None]
-    ref = om[:, t0 - 1:t0].expand(-1, om.shape[1] - t0, -1, -1).flatten(0, 1)[:, None]
-    target, ok = centroid_shift(fut, ref)
+    h, w = batch['object_mask'].shape[-2:]
+    target, ok = mask_shifts(batch, context_frames)
     exact = target / target.new_tensor([w / 2, h / 2])
     own = dec.object_shift
 
