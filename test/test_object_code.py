@@ -151,16 +151,17 @@ def test_eval_tokenizer_scores_the_coded_shift_against_the_object_masks():
     assert got['object_code_error_px'] == [0.0] and got['object_code_still_moved'] == [1.0]
 
 
-def test_a_coded_tokenizer_two_fine_tunes_away_trains_a_world_model_from_a_plain_one(tmp_path):
+def test_a_coded_tokenizer_two_fine_tunes_away_trains_a_world_model_and_its_shift_predictor(tmp_path):
     """The whole path on the shipped sample: an object-layer tokenizer and a world model on it; a fine-tune
     that adds object_code, and another one after it (its lineage lists both earlier tokenizers); train-ar on the
     last one from the plain world model (the token tables widened), which reports the code slots' accuracy and
-    rolls out frames whose code ids decode."""
+    rolls out frames whose code ids decode; a shift predictor trained alone on that world model."""
     import json
+    import shutil
 
     from sample_paths import SAMPLE_DATASET
 
-    from rodyn_ros.config import load_config, to_dict
+    from rodyn_ros.config import ConfigError, load_config, to_dict
     from rodyn_ros.model import checkpoint as ckpt
     from rodyn_ros.model.checkpoint_kinds import load_world_model
     from rodyn_ros.train import ar
@@ -200,6 +201,33 @@ def test_a_coded_tokenizer_two_fine_tunes_away_trains_a_world_model_from_a_plain
     ctx.update(ee_pose=torch.zeros(2, 2, 7), gripper=torch.zeros(2, 2))
     res = wm.rollout(ctx, torch.zeros(2, 2, 8), n_samples=1, passes=2)
     assert int(res.tokens[..., -2:].min()) >= tc.dynamics_codebook and torch.isfinite(res.rgb.float()).all()
+
+    # the shift predictor (test_shift_predictor.py) trained alone on that world model: the transformer stays
+    shift = {**common, 'train.tokenizer': str(tmp_path / 'coded2' / 'tokenizer'), 'train.steps': 3,
+             'train.val_every': 3, 'train.lr': 1e-2, 'train.init': str(tmp_path / 'ar_coded' / 'world_model'),
+             'model.shift_predictor': True, 'train.shift_only': True}
+    with pytest.raises(ConfigError, match='shift_only'):
+        ar.train(load_config(ar.ARRunConfig, overrides={**shift, 'model.shift_predictor': False}),
+                 SAMPLE_DATASET, tmp_path / 'bad', progress=False)
+    with pytest.raises(ConfigError, match='no object_code'):
+        ar.train(load_config(ar.ARRunConfig, overrides={**shift, 'train.tokenizer': str(tmp_path / 'tok'),
+                                                        'train.init': str(tmp_path / 'ar' / 'world_model')}),
+                 SAMPLE_DATASET, tmp_path / 'bad2', progress=False)
+    (tmp_path / 'ar_shift').mkdir()
+    for f in (tmp_path / 'ar_coded').glob('tokens_*.npz'):   # the same tokenizer and windows: the cache is reused
+        shutil.copy(f, tmp_path / 'ar_shift' / f.name)
+    ar.train(load_config(ar.ARRunConfig, overrides=shift), SAMPLE_DATASET, tmp_path / 'ar_shift', progress=False)
+    val = [json.loads(x) for x in (tmp_path / 'ar_shift' / 'log.jsonl').read_text().splitlines()
+           if json.loads(x)['event'] == 'val'][-1]
+    assert 0.0 <= val['val_shift_code_acc'] <= 1.0 and val['val_shift_err_px'] >= 0.0
+    before = load_world_model(tmp_path / 'ar_coded' / 'world_model').transformer.state_dict()
+    after = load_world_model(tmp_path / 'ar_shift' / 'world_model')
+    own = after.transformer.state_dict()
+    assert all(torch.equal(before[k], own[k]) for k in before), 'shift_only changed the transformer'
+    assert any(k.startswith('shift_predictor.') for k in own) and 'shift_delta_std' in own
+    assert all(v > 0 for v in after.transformer.cfg.shift_delta_std)
+    res = after.rollout(ctx, torch.zeros(2, 2, 8), n_samples=1, passes=2)
+    assert int(res.tokens[..., -2:].min()) >= tc.dynamics_codebook
 
 
 def test_code_slots_are_drawn_at_the_models_code_temperature():

@@ -33,6 +33,8 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 
+from . import shift_predictor
+
 CacheMode = Literal['persistent', 'reprefill', 'none']
 CACHE_MODES = ('persistent', 'reprefill', 'none')
 
@@ -177,6 +179,14 @@ class RolloutSession:
         `repeat`: samples per row of ctx; they share the prefix, so it is prefilled once per row."""
         tok, tr = self.model.tokenizer, self.model.transformer
         enc, memory = tok.encode_context(tok.prepare(ctx))
+        if tr.shift_predictor is not None:   # once per context (kept on the memory), before the samples' copies
+            with torch.no_grad():
+                layer = torch.sigmoid(tok.object_layer(memory).float())
+            self.shift_layer = pooled_mask(layer, None, self.cfg.mask_size)[:, 0].repeat_interleave(repeat, 0)
+            self.shift_px = torch.zeros(self.flat_batch, 2, device=self.device)     # the object's shift so far
+            self.shift_prev = torch.zeros_like(self.shift_px)                        # its last step
+            state = torch.cat([ctx['ee_pose'][:, -1].float(), ctx['gripper'][:, -1].float()[:, None]], -1)
+            self.shift_state = state.repeat_interleave(repeat, 0)                   # EE state of frame t
         self.memory = memory.repeat_interleave(repeat, 0)
         masks = pooled_mask(ctx['robot_mask'], ctx['robot_mask_valid'], self.cfg.mask_size)
         acts = context_actions(ctx)
@@ -256,11 +266,16 @@ class RolloutSession:
             self.cache.reset()
             h = tr.step(torch.cat(self.seq, 1), self.cache)
         ids_all = torch.zeros(self.flat_batch, cfg.dynamics_tokens, dtype=torch.long, device=self.device)
+        first_code = cfg.dynamics_tokens - cfg.code_tokens
+        predicted = self._predict_codes(action) if tr.shift_predictor is not None else None
         for j in range(cfg.dynamics_tokens):
             logits = tr.logits(h, j)
             if self.trace is not None:
                 self.trace.append(logits.float().cpu())
-            ids = self._sample(logits, self.code_temperature if j >= cfg.dynamics_tokens - cfg.code_tokens else None)
+            if predicted is not None and j >= first_code:
+                ids = predicted[:, j - first_code]
+            else:
+                ids = self._sample(logits, self.code_temperature if j >= first_code else None)
             ids_all[:, j] = ids
             if j < cfg.dynamics_tokens - 1:
                 h = self._feed(tr.embed_dynamics(ids[:, None], j), incremental=True)
@@ -276,6 +291,9 @@ class RolloutSession:
         commit = s if self.pending is None else torch.cat([self.pending, s], dim=1)
         ids = torch.zeros(b, nd, dtype=torch.long, device=self.device)
         known = torch.zeros(b, nd, dtype=torch.bool, device=self.device)
+        if tr.shift_predictor is not None:   # the code slots are given: the passes fill the rest around them
+            ids[:, nd - cfg.code_tokens:] = self._predict_codes(action)
+            known[:, nd - cfg.code_tokens:] = True
         reward = None
         for p in range(self.passes):
             query = tr.embed_query(ids, ~known)
@@ -297,6 +315,20 @@ class RolloutSession:
             known |= newly
         self.pending = tr.embed_dynamics(ids, 0)
         return ids, reward
+
+    def _predict_codes(self, action: torch.Tensor) -> torch.Tensor:
+        """model.shift_predictor: the object's step out of the current frame (from where the object is now, the
+        mask m_t and the action), added to its shift so far -> the frame's code ids (B, 2)."""
+        tr, tcfg = self.model.transformer, self.model.tokenizer.cfg
+        res = tcfg.resolution
+        layer = shift_predictor.moved(self.shift_layer, self.shift_px, res)
+        vec = shift_predictor.step_vector(action, self.shift_state, self.shift_prev, tr.action_mean, tr.action_std,
+                                          tr.shift_delta_std)
+        step = tr.shift_predictor(layer, self.next_mask, vec) * shift_predictor.layer_present(layer, res)[:, None]
+        limit = max(abs(v) for v in tcfg.shift_values)
+        self.shift_px = (self.shift_px + step).clamp(-limit, limit)
+        self.shift_prev, self.shift_state = step, action.float()
+        return shift_predictor.px_to_codes(self.shift_px, tcfg.shift_values) + tcfg.dynamics_codebook
 
     def _pass(self, x: torch.Tensor, commit: int) -> torch.Tensor:
         """One parallel-decoding pass through the compiled fixed-shape pass when the session has one."""

@@ -22,10 +22,12 @@ def encode_windows(tok: Tokenizer, ds: ClipDataset, mask_size: int, batch: int, 
             ) -> dict[str, np.ndarray]:
     """Windows -> context / dynamic token ids, the actions a_t, the pooled masks m_t that go into [S_t] (observed
     for context frames, the tokenizer's reconstruction for future frames: what a rollout feeds back) and the
-    rewards where the windows have them."""
+    rewards where the windows have them; for the shift predictor the EE state of frame 0 and, with object_code,
+    the reference's object layer pooled like the masks."""
     t0 = ds.context_frames
     has_reward = 'reward' in ds.keys
-    out: dict[str, list[np.ndarray]] = {k: [] for k in ('ctx', 'dyn', 'actions', 'masks', 'rewards')}
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ('ctx', 'dyn', 'actions', 'masks', 'rewards', 'state0',
+                                                        'layers')}
     bar = tqdm(total=len(ds), desc=desc, unit='win', disable=not progress)
     for start in range(0, len(ds), batch):
         items = [ds[i] for i in range(start, min(start + batch, len(ds)))]
@@ -42,6 +44,12 @@ def encode_windows(tok: Tokenizer, ds: ClipDataset, mask_size: int, batch: int, 
         out['dyn'].append(dyn.ids.cpu().numpy().astype(np.int16))
         out['actions'].append(b['action'][:, :-1].cpu().numpy().astype(np.float32))   # a_t, t = 0..T-2
         out['masks'].append((masks.cpu().numpy() * 255).round().astype(np.uint8))
+        state0 = torch.cat([b['ee_pose'][:, 0].float(), b['gripper'][:, 0].float()[:, None]], -1)
+        out['state0'].append(state0.cpu().numpy().astype(np.float32))
+        if tok.cfg.object_code:
+            layer = torch.sigmoid(tok.object_layer(memory).float())[:, None]     # (B, 1, 1, H, W)
+            out['layers'].append((pooled_mask(layer[:, :, 0], None, mask_size)[:, 0].cpu().numpy() * 255)
+                                 .round().astype(np.uint8))
         if has_reward:
             out['rewards'].append(b['reward'][:, :-1].cpu().numpy().astype(np.float32))
         bar.update(len(items))
@@ -58,4 +66,8 @@ def batch_from(arrays: dict[str, np.ndarray], idx: np.ndarray, device) -> dict[s
          'masks': torch.from_numpy(arrays['masks'][idx].astype(np.float32) / 255.0)}
     if 'rewards' in arrays:
         b['rewards'] = torch.from_numpy(arrays['rewards'][idx])
+    if 'state0' in arrays:
+        b['state0'] = torch.from_numpy(arrays['state0'][idx])
+    if 'layers' in arrays:
+        b['layers'] = torch.from_numpy(arrays['layers'][idx].astype(np.float32) / 255.0)
     return to_device(b, device)

@@ -750,12 +750,12 @@ class Tokenizer(nn.Module):
         if memory.reference is None:
             raise ValueError('object_code matches the object against the reference frame; the memory has none')
         with torch.no_grad():
-            layer = torch.sigmoid(self._object_layer(memory).detach().float()).repeat_interleave(k, 0)
+            layer = torch.sigmoid(self.object_layer(memory).detach().float()).repeat_interleave(k, 0)
             px = match_object_shift(self._expand_reference(memory, k), reference_outputs(frames), layer,
                                     cfg.object_code_bins[-1], cfg.object_code_margin)
             return quantize_shift(px, cfg.shift_values)
 
-    def _object_layer(self, memory: ContextMemory) -> torch.Tensor:
+    def object_layer(self, memory: ContextMemory) -> torch.Tensor:
         """model.object_motion's layer logit of the memory's reference, computed once per context and kept on the
         memory (with its graph: in training, the encode and the decode of one forward share it)."""
         if memory.object_layer is None:
@@ -793,7 +793,7 @@ class Tokenizer(nn.Module):
         b, k = z_q.shape[:2]
         dec, layer = self.dynamics_decoder, None
         if dec.object_motion and memory.reference is not None:
-            layer = self._object_layer(memory).repeat_interleave(k, 0)
+            layer = self.object_layer(memory).repeat_interleave(k, 0)
         out, content = dec(self._streams(z_q), self._expand_memory(memory, k), self._expand_reference(memory, k),
                            return_content=True, outputs=outputs, object_layer_logit=layer,
                            object_shift=None if shift is None else shift.reshape(b * k, 2))

@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .layers import RMSNorm, SwiGLU
+from .shift_predictor import ShiftPredictor
 
 
 @dataclass
@@ -61,6 +62,12 @@ class TransformerConfig:
     # moved by a sampled shift costs more than a moved one left in place: sampled at the rollout's temperature 1,
     # still objects fell from 84 to 61 dB (docs/model.md "A coded shift").
     code_temperature: float = 0.0
+    # model.shift_predictor (needs the two code tokens): the code slots are predicted by `ShiftPredictor` from the
+    # object layer, the mask and the action (model/shift_predictor.py), not drawn from the logits
+    shift_predictor: bool = False
+    shift_width: int = 32              # its conv channels
+    shift_delta_std: list[float] = field(default_factory=lambda: [1.0] * 8)   # spread of a_t - state_t (set
+                                                                                #   from the training data)
     action_dim: int = 8
     action_mean: list[float] = field(default_factory=lambda: [0.0] * 8)
     action_std: list[float] = field(default_factory=lambda: [1.0] * 8)
@@ -90,6 +97,13 @@ class TransformerConfig:
         if (self.code_tokens == 0) != (self.code_vocab == 0):
             raise ValueError(f'code_tokens {self.code_tokens} and code_vocab {self.code_vocab}: both or neither')
         L.check_int('action_dim', self.action_dim, 1, L.MAX_ACTION_DIM)
+        L.check_int('shift_width', self.shift_width, 1, L.MAX_WIDTH)
+        if self.shift_predictor and not self.mask_guidance:
+            raise ValueError('shift_predictor reads the robot mask m_t that mask guidance feeds: it needs '
+                             'mask_guidance')
+        L.check_floats('shift_delta_std', self.shift_delta_std, 0.0, L.MAX_ABS_VALUE)
+        if len(self.shift_delta_std) != self.action_dim:
+            raise ValueError(f'shift_delta_std needs {self.action_dim} values')
         L.check_floats('action_mean', self.action_mean, -L.MAX_ABS_VALUE, L.MAX_ABS_VALUE)
         L.check_floats('action_std', self.action_std, 0.0, L.MAX_ABS_VALUE)
         if self.max_len > L.MAX_SEQUENCE:
@@ -244,6 +258,15 @@ class WorldTransformer(nn.Module):
         self.norm = RMSNorm(c)
         self.head = nn.Linear(c, cfg.dynamics_vocab, bias=False)
         self.reward = nn.Sequential(RMSNorm(c), nn.Linear(c, 1)) if cfg.reward_head else None
+        if cfg.shift_predictor and cfg.code_tokens != 2:   # checked here: a config's token counts come later
+            raise ValueError('shift_predictor predicts object_code\'s two shift tokens (x, y): it needs code_tokens 2, '
+                             f'got {cfg.code_tokens} (a tokenizer with object_code)')
+        self.shift_predictor = ShiftPredictor(cfg.action_dim, cfg.shift_width) if cfg.shift_predictor else None
+        if cfg.shift_predictor:
+            self.register_buffer('shift_delta_std', torch.tensor(cfg.shift_delta_std, dtype=torch.float32).clamp(
+                min=1e-6))
+        else:
+            self.shift_delta_std = None
         self.register_buffer('action_mean', torch.tensor(cfg.action_mean, dtype=torch.float32))
         self.register_buffer('action_std', torch.tensor(cfg.action_std, dtype=torch.float32).clamp(min=1e-6))
         if cfg.code_tokens:   # (Nd, V) True where a slot's logit may not go: the other kind of id (code_tokens)

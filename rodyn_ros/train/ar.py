@@ -24,13 +24,14 @@ from ..data.clip_dataset import ClipDataset
 from ..model import checkpoint as ckpt
 from ..model.checkpoint_kinds import WORLD_MODEL as KIND
 from ..model.checkpoint_kinds import load_tokenizer_with_meta, save_world_model, state_tensors, world_model_config
+from ..model.shift_predictor import codes_to_px, px_to_codes, shift_loss, teacher_forced_steps, transition_states
 from ..model.token_windows import WINDOW_KEYS, batch_from, encode_windows
 from ..model.tokenizer import Tokenizer, TokenizerConfig, count_parameters
 from ..model.transformer import TransformerConfig, WorldTransformer
 from ..runtime import autocast, setup_distributed
 from . import engine
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2   # 2: frame 0's EE state and the pooled object layer (the shift predictor's inputs)
 
 
 @dataclass
@@ -56,12 +57,14 @@ class ARTrainConfig:
     encode_batch: int = 32           # windows per tokenizer batch when building the token cache
     window_stride: int = 1           # frames between the starts of two cached training windows (1: every
                                      #   window; 2 halves the cache's encoding cost, e.g. for a CPU fine-tune)
+    shift_weight: float = 1.0        # weight of the shift predictor's loss (model.shift_predictor)
+    shift_only: bool = False         # train the shift predictor alone; the transformer stays as --init gave it
 
     def __post_init__(self) -> None:
         engine.check_train_section(self, ('context_frames', 'future_frames', 'batch_size', 'steps', 'val_every',
                                           'val_batches', 'ckpt_every', 'log_every', 'encode_batch',
                                           'window_stride'),
-                                   ('warmup_steps',), ('lr', 'grad_clip'), ('val_fraction',))
+                                   ('warmup_steps',), ('lr', 'grad_clip', 'shift_weight'), ('val_fraction',))
 
 
 @dataclass
@@ -144,12 +147,27 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
             action_std=[max(float(v), 1e-3) for v in a.get('std', [1.0] * 8)],
             reward_head=cfg.model.reward_head and 'rewards' in train_tok,
             reward_scale=max(float(train_tok['rewards'].std()), 1e-3) if 'rewards' in train_tok else 1.0))
+    if cfg.model.shift_predictor and not resume and (init_tensors is None or not any(
+            k.startswith('shift_predictor.') for k in init_tensors)):
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(
+            cfg.model, shift_delta_std=delta_spread(train_tok, cfg.model.action_dim)))
+    if cfg.model.shift_predictor and not tok.cfg.object_code:
+        raise ConfigError('model.shift_predictor predicts object_code\'s shift tokens: train.tokenizer has no '
+                          'object_code')
+    if cfg.model.shift_predictor and d.enabled:
+        raise ConfigError('model.shift_predictor trains on one process (its loss is outside the DDP forward): train '
+                          'the transformer with torchrun first, then the predictor with train.shift_only=true')
+    if tc.shift_only and not cfg.model.shift_predictor:
+        raise ConfigError('train.shift_only trains the shift predictor alone: set model.shift_predictor=true')
+    if tc.shift_only and init_tensors is None and not resume:
+        raise ConfigError('train.shift_only keeps the transformer as it is: it needs --init (a trained world model)')
     store_attrs = ClipDataset(data, 1, 0, 'all').store.attrs
     data_info = {'rate_hz': float(store_attrs['rate_hz']), 'resolution': list(store_attrs['resolution']),
                  'action_names': list(store_attrs['action_names']),
                  'action_definition': store_attrs['action_definition']}
     model = WorldTransformer(cfg.model).to(d.device)
-    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, betas=(0.9, 0.95))
+    trained = model.shift_predictor if tc.shift_only else model
+    opt = torch.optim.AdamW(trained.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, betas=(0.9, 0.95))
     step = 0
     if resume:
         ckpt.load_into(model, tensors, 'transformer.')
@@ -173,15 +191,25 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
     def step_fn(step: int, lr: float) -> tuple[dict[str, float], int]:
         b = batch_from(train_tok, rng.choice(shard, size=bs), d.device)
         model.train()
+        res: dict[str, torch.Tensor] = {}
         with autocast(d.device):
-            res = ddp(b['ctx_ids'], b['dyn_ids'], b['actions'], b['masks'], b.get('rewards'))
-            loss = res['ce'] + (tc.reward_weight * res['reward'] if 'reward' in res else 0.0)
-            if 'ce_parallel' in res:
-                loss = loss + cfg.model.parallel_weight * res['ce_parallel']
+            if not tc.shift_only:
+                res = ddp(b['ctx_ids'], b['dyn_ids'], b['actions'], b['masks'], b.get('rewards'))
+                loss = res['ce'] + (tc.reward_weight * res['reward'] if 'reward' in res else 0.0)
+                if 'ce_parallel' in res:
+                    loss = loss + cfg.model.parallel_weight * res['ce_parallel']
+            else:
+                loss = torch.zeros((), device=d.device)
+            if cfg.model.shift_predictor:
+                res['shift'] = shift_predictor_loss(model, tok.cfg, b, tc.context_frames)[0]
+                loss = loss + tc.shift_weight * res['shift']
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        logs = {'ce': float(res['ce'].detach()),
-                'grad_norm': float(torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip))}
+        logs = {'grad_norm': float(torch.nn.utils.clip_grad_norm_(trained.parameters(), tc.grad_clip))}
+        if 'ce' in res:
+            logs['ce'] = float(res['ce'].detach())
+        if 'shift' in res:
+            logs['shift'] = float(res['shift'].detach())
         opt.step()
         if 'reward' in res:
             logs['reward'] = float(res['reward'].detach())
@@ -201,9 +229,11 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
 
     step, results = engine.run_loop(
         'world model', cadence, step, step_fn, d=d, log=log, optimizers=[opt], save=save,
-        validate=(lambda step: validate(model, val_tok, tc, d.device)) if val_tok is not None else None,
+        validate=(lambda step: validate(model, val_tok, tc, d.device, tok.cfg)) if val_tok is not None else None,
         progress=progress, rate_unit='tokens_per_s',
-        postfix=lambda logs, rate: {'ce': f'{logs["ce"]:.3f}', 'tok_s': f'{rate:.0f}'})
+        postfix=lambda logs, rate: {**({'ce': f'{logs["ce"]:.3f}'} if 'ce' in logs else {}),
+                                    **({'shift': f'{logs["shift"]:.3f}'} if 'shift' in logs else {}),
+                                    'tok_s': f'{rate:.0f}'})
     return {'step': step, 'results': results, 'checkpoint': str(out / 'world_model')}
 
 
@@ -230,6 +260,8 @@ def init_from(cfg: ARRunConfig, init: str, tok_meta: dict[str, Any], tok_cfg: To
                           f'train.future_frames={tc.future_frames} must fit them')
     model = dataclasses.replace(saved, parallel_decoding=saved.parallel_decoding or cfg.model.parallel_decoding,
                                 parallel_weight=cfg.model.parallel_weight)
+    if cfg.model.shift_predictor and not saved.shift_predictor:   # a fine-tune may add the shift predictor
+        model = dataclasses.replace(model, shift_predictor=True, shift_width=cfg.model.shift_width)
     if tok_cfg is not None and (tok_cfg.dynamics_tokens, tok_cfg.dynamics_vocab) != (saved.dynamics_tokens,
                                                                                    saved.dynamics_vocab):
         if (saved.code_tokens or (saved.dynamics_tokens, saved.dynamics_vocab)
@@ -245,10 +277,11 @@ def init_from(cfg: ARRunConfig, init: str, tok_meta: dict[str, Any], tok_cfg: To
 
 
 def load_init(model: WorldTransformer, tensors: dict[str, torch.Tensor]) -> None:
-    """Load `init_from`'s weights; only the parameters a fine-tune adds (mask_embed) may be missing."""
+    """Load `init_from`'s weights; only the parameters a fine-tune adds (mask_embed, the shift predictor) may be
+    missing."""
     own = model.state_dict()
     missing = sorted(set(own) - set(tensors))
-    if set(missing) - {'mask_embed'}:
+    if {k for k in missing if k not in ('mask_embed', 'shift_delta_std') and not k.startswith('shift_predictor.')}:
         raise ckpt.CheckpointError(f'--init checkpoint lacks {missing[:5]}')
     tensors = {**tensors, **widen_token_layout(model, tensors)}
     ckpt.load_into(model, {**tensors, **{k: own[k] for k in missing}})
@@ -279,13 +312,16 @@ def widen_token_layout(model: WorldTransformer, tensors: dict[str, torch.Tensor]
 
 
 @torch.no_grad()
-def validate(model: WorldTransformer, arrays: dict[str, np.ndarray], tc: ARTrainConfig, device) -> dict[str, float]:
+def validate(model: WorldTransformer, arrays: dict[str, np.ndarray], tc: ARTrainConfig, device,
+             tok_cfg: TokenizerConfig | None = None) -> dict[str, float]:
     """Teacher-forced cross-entropy and next-token accuracy on held-out windows (with code tokens, also their
-    accuracy alone: 'val_code_acc')."""
+    accuracy alone: 'val_code_acc'; with the shift predictor its loss, its step's mean error in pixels and the
+    accuracy of the code tokens it gives: 'val_shift', 'val_shift_err_px', 'val_shift_code_acc')."""
     model.eval()
     n = arrays['ctx'].shape[0]
     idx_all = np.arange(n)[:: max(1, n // (tc.val_batches * tc.batch_size))][: tc.val_batches * tc.batch_size]
     ce, acc, count, reward, par_ce, par_acc, code_acc = 0.0, 0.0, 0, 0.0, 0.0, 0.0, 0.0
+    shift = {'val_shift': 0.0, 'val_shift_err_px': 0.0, 'val_shift_code_acc': 0.0}
     gen = torch.Generator().manual_seed(0)    # the same [M] slots at every validation
     for start in range(0, len(idx_all), tc.batch_size):
         idx = idx_all[start:start + tc.batch_size]
@@ -303,15 +339,44 @@ def validate(model: WorldTransformer, arrays: dict[str, np.ndarray], tc: ARTrain
             code_acc += float(code.float().mean()) * len(idx)
         ce += float(res['ce']) * len(idx)
         reward += float(res.get('reward', torch.tensor(0.0))) * len(idx)
+        if model.shift_predictor is not None and tok_cfg is not None:
+            loss, pred, target = shift_predictor_loss(model, tok_cfg, b, tc.context_frames)
+            codes = b['dyn_ids'][..., -2:] - tok_cfg.dynamics_codebook
+            given = px_to_codes(codes_to_px(codes, tok_cfg.shift_values) - target + pred, tok_cfg.shift_values)
+            shift['val_shift'] += float(loss) * len(idx)
+            shift['val_shift_err_px'] += float((pred - target).abs().mean()) * len(idx)
+            shift['val_shift_code_acc'] += float((given == codes).float().mean()) * len(idx)
         count += len(idx)
     out = {'val_ce': ce / count, 'val_token_acc': acc / count}
     if model.cfg.code_tokens:
         out['val_code_acc'] = code_acc / count
     if model.reward is not None and 'rewards' in arrays:
         out['val_reward_mse'] = reward / count
+    if model.shift_predictor is not None and tok_cfg is not None:
+        out.update({k: v / count for k, v in shift.items()})
     if model.cfg.parallel_decoding:   # cross-entropy / accuracy at the masked query slots
         out['val_ce_parallel'], out['val_token_acc_parallel'] = par_ce / count, par_acc / count
     return out
+
+
+def shift_predictor_loss(model: WorldTransformer, tok_cfg: TokenizerConfig, b: dict[str, torch.Tensor], t0: int
+                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The shift predictor's teacher-forced loss on a cache batch, its predicted and its target steps (B, K, 2) px."""
+    codes = b['dyn_ids'][..., -2:] - tok_cfg.dynamics_codebook
+    pred, target = teacher_forced_steps(
+        model.shift_predictor, b['layers'], b['masks'], b['actions'], b['state0'],
+        codes_to_px(codes, tok_cfg.shift_values), t0, tok_cfg.resolution, model.action_mean, model.action_std,
+        model.shift_delta_std)
+    return shift_loss(pred, target), pred, target
+
+
+def delta_spread(arrays: dict[str, np.ndarray], action_dim: int) -> list[float]:
+    """The spread (std) of a_t - state_t over the cached transitions: the shift predictor's unit of an action's
+    step (the EE moves a few millimetres per frame, far under the spread of where it is)."""
+    acts = torch.from_numpy(arrays['actions'][:4096]).float()
+    states = transition_states(acts, torch.from_numpy(arrays['state0'][:4096]).float())
+    std = (acts - states).flatten(0, 1).std(0)
+    return [max(float(v), 1e-4) for v in std[:action_dim]]
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:

@@ -1,0 +1,136 @@
+"""model.shift_predictor: object_code's shift tokens predicted from the object layer, the robot mask and the action
+(model/shift_predictor.py), trained teacher-forced on the token cache and used by every rollout in place of the
+transformer's code logits."""
+from __future__ import annotations
+
+import pytest
+import torch
+from test_object_code import CODED
+from test_tokenizer import sample_batch
+
+from rodyn_ros.model import shift_predictor as sp
+from rodyn_ros.model.tokenizer import Tokenizer, TokenizerConfig
+from rodyn_ros.model.transformer import TransformerConfig, WorldTransformer
+from rodyn_ros.model.world_model import WorldModel
+
+A = 8
+
+
+def pushes(n: int, gen: torch.Generator):
+    """Synthetic transitions on a 16x16 grid: an object square, a gripper blob beside it or far from it, and the EE
+    moving in x; the object moves 2 px per 1 cm of EE motion only when the gripper touches it from the side the
+    EE moves towards it."""
+    layer, mask = torch.zeros(n, 16, 16), torch.zeros(n, 16, 16)
+    action, state = torch.zeros(n, A), torch.zeros(n, A)
+    target = torch.zeros(n, 2)
+    for i in range(n):
+        r, c = (int(v) for v in torch.randint(3, 10, (2,), generator=gen))
+        layer[i, r:r + 3, c + 2:c + 5] = 1
+        touching = bool(torch.rand((), generator=gen) < 0.5)
+        if touching:
+            mask[i, r:r + 3, c:c + 2] = 1             # just left of the object
+        else:
+            mask[i, 0:2, 14:16] = 1                   # in a far corner
+        dx = float(torch.rand((), generator=gen) * 0.02)    # metres this frame, towards +x
+        state[i, 0] = 0.3
+        action[i, 0] = 0.3 + dx
+        target[i, 0] = 200 * dx if touching else 0.0
+    return layer, mask, action, state, target
+
+
+def test_the_predictor_learns_that_a_pushed_object_moves_with_the_gripper():
+    """A real, tiny training run: from 'never moves' (its initial output) to well under that baseline's error."""
+    gen = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    net = sp.ShiftPredictor(A, 8)
+    mean, std, dstd = torch.zeros(A), torch.ones(A), torch.full((A,), 0.01)
+    layer, mask, action, state, target = pushes(256, gen)
+    vec = sp.step_vector(action, state, torch.zeros(256, 2), mean, std, dstd)
+    assert net(layer, mask, vec).abs().max() == 0            # starts as "the object does not move"
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    for _ in range(150):
+        idx = torch.randint(0, 256, (32,), generator=gen)
+        loss = sp.shift_loss(net(layer[idx], mask[idx], vec[idx]), target[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    tl, tm, ta, ts, tt = pushes(128, gen)
+    with torch.no_grad():
+        err = (net(tl, tm, sp.step_vector(ta, ts, torch.zeros(128, 2), mean, std, dstd)) - tt).abs().mean()
+    baseline = tt.abs().mean()
+    assert err < 0.25 * baseline, (float(err), float(baseline))
+
+
+def test_teacher_forced_steps_are_the_encoders_steps_and_move_the_layer_to_where_the_object_is():
+    layer = torch.zeros(1, 16, 16)
+    layer[0, 4:8, 4:8] = 1
+    moved = sp.moved(layer, torch.tensor([[4.0, 8.0]]), resolution=64)       # 4 px = 1 cell of 16 at 64
+    assert torch.allclose(moved[0, 6:10, 5:9], torch.ones(4, 4)) and float(moved.sum()) == pytest.approx(16)
+    assert not sp.layer_present(torch.zeros(1, 16, 16), 64) and sp.layer_present(layer, 64)
+
+    seen = []
+
+    class Recorder(torch.nn.Module):
+        def forward(self, layer, mask, vector):
+            seen.append(layer.clone())
+            return torch.zeros(layer.shape[0], 2)
+
+    shifts = torch.tensor([[[1.0, 0.0], [3.0, 0.0], [3.0, 1.0]]])            # cumulative, from the reference
+    actions = torch.zeros(1, 4, A)                                          # T0 = 2, K = 3: 4 transitions
+    pred, target = sp.teacher_forced_steps(Recorder(), layer, torch.zeros(1, 4, 16, 16), actions, torch.zeros(1, A),
+                                           shifts, 2, 64, torch.zeros(A), torch.ones(A), torch.ones(A))
+    assert torch.equal(target, torch.tensor([[[1.0, 0.0], [2.0, 0.0], [0.0, 1.0]]]))
+    assert pred.shape == (1, 3, 2)
+    # frame k's step sees the layer where the encoder put the object after frame k - 1
+    assert torch.allclose(seen[0][1], sp.moved(layer, torch.tensor([[1.0, 0.0]]), 64)[0])
+    assert torch.allclose(seen[0][2], sp.moved(layer, torch.tensor([[3.0, 0.0]]), 64)[0])
+
+
+def coded_world_model(**kw) -> WorldModel:
+    torch.manual_seed(0)
+    tok = Tokenizer(TokenizerConfig(**CODED)).eval()
+    tc = tok.cfg
+    tr = WorldTransformer(TransformerConfig(
+        width=32, depth=2, heads=2, context_frames=2, context_tokens=tc.context_tokens,
+        context_vocab=tc.context_codebook, max_future_frames=4, parallel_decoding=True,
+        dynamics_tokens=tc.dynamics_tokens, dynamics_vocab=tc.dynamics_vocab, code_tokens=2,
+        code_vocab=tc.code_vocab, shift_predictor=True, **kw)).eval()
+    return WorldModel(tok, tr).eval()
+
+
+def context():
+    batch = sample_batch(k=0)
+    ctx = {k: batch[k] for k in ('rgb', 'depth', 'robot_mask', 'robot_mask_valid')}
+    ctx.update(ee_pose=torch.zeros(2, 2, 7), gripper=torch.zeros(2, 2))
+    return ctx
+
+
+def test_rollouts_take_the_code_tokens_from_the_predictor_and_start_again_at_a_slide():
+    wm = coded_world_model()
+    tc = wm.tokenizer.cfg
+    with torch.no_grad():
+        wm.transformer.shift_predictor.proposal.bias[0] = 1.0    # every step: +1 px in x
+    values = torch.tensor(tc.shift_values)
+    for passes in (None, 2):
+        session = wm.start(context(), n_samples=2, passes=passes, seed=1)
+        res = session.step(torch.zeros(2, 6, 8))                     # 4 frames, then a slide (max_future_frames)
+        codes = res.tokens[..., -2:] - tc.dynamics_codebook
+        assert torch.equal(values[codes[..., 0]], torch.tensor([1.0, 2.0, 3.0, 4.0, 1.0, 2.0]).expand(2, 2, 6)), passes
+        assert torch.equal(values[codes[..., 1]], torch.zeros(2, 2, 6))
+        assert session.slides == 1
+    # no object in the reference (the layer's logit far below 0): no step, whatever the predictor proposes
+    with torch.no_grad():
+        wm.tokenizer.dynamics_decoder.flow_object_layer[-1].bias.fill_(-20.0)
+    res = wm.rollout(context(), torch.zeros(2, 3, 8), passes=2)
+    assert torch.equal(values[res.tokens[..., -2:] - tc.dynamics_codebook], torch.zeros(2, 1, 3, 2))
+
+
+def test_the_predictor_needs_the_code_tokens_and_mask_guidance():
+    with pytest.raises(ValueError, match='code_tokens 2'):
+        WorldTransformer(TransformerConfig(width=32, depth=1, heads=2, shift_predictor=True))
+    with pytest.raises(ValueError, match='mask_guidance'):
+        TransformerConfig(shift_predictor=True, mask_guidance=False, dynamics_tokens=18, dynamics_vocab=93,
+                          code_tokens=2, code_vocab=29)
+    with pytest.raises(ValueError, match='shift_delta_std needs 8'):
+        TransformerConfig(shift_predictor=True, dynamics_tokens=18, dynamics_vocab=93, code_tokens=2, code_vocab=29,
+                          shift_delta_std=[1.0])
