@@ -8,7 +8,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat setup.py | sha1sum | cut -c1-12)
 DEMO_OUT ?= out/demo
 
-.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation many-task motion gate-target object-motion object-code reward-coverage reward-branches clean
+.PHONY: setup system-deps demo test lint bench samples default-checkpoint ablation many-task motion gate-target object-motion object-code shift-predictor reward-coverage reward-branches clean
 
 # Offscreen OpenGL for MuJoCo (rodyn sim): EGL on Mesa, OSMesa as the alternative backend.
 APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6
@@ -275,6 +275,28 @@ object-code: setup
 	  $(R) evaluate --checkpoint $(OM)/$$t --data $(DATA) $(MO_EVAL) --split val --out $(OM)/eval_val_$$t && \
 	  $(R) evaluate --checkpoint $(OM)/$$t --data out/data/heldout.zarr $(MO_EVAL) --out $(OM)/eval_heldout_$$t \
 	  || exit 1; done
+
+# The object's shift predicted from the scene's geometry (docs/model.md "A shift predictor"): the coded-shift world
+# model of `make object-code` (300 transformer steps, `ar_code0`) with model.shift_predictor trained alone on its
+# token cache (the transformer's weights unchanged), then both beside the shipped default on held-out layouts.
+# Needs `make object-code`'s first world model; every step resumes.
+SP := $(OM)/ar_shift
+SP_STEPS ?= 2000
+shift-predictor: setup
+	test -f $(OM)/ar_code0/world_model.safetensors || $(MAKE) object-code
+	test -f $(OM)/code0.safetensors || $(R) export $(OM)/ar_code0/world_model $(OM)/code0 --half --force
+	# the same tokenizer and windows as ar_code0: its token cache is reused
+	test -d $(SP) || { mkdir -p $(SP) && cp $(OM)/ar_code0/tokens_*.npz $(SP)/; }
+	$(R) train-ar --data out/data/train46.zarr --tokenizer $(OM)/tok_code0/tokenizer --init $(OM)/ar_code0/world_model \
+	  --out $(SP) --steps $(SP_STEPS) --batch-size 64 --set model.shift_predictor=true --set train.shift_only=true \
+	  --set train.lr=2.0e-3 --set train.warmup_steps=50 --set train.val_every=500 --set train.ckpt_every=250 \
+	  --set train.window_stride=2
+	$(R) export $(SP)/world_model $(OM)/shift --half --force
+	$(R) evaluate --checkpoint $(OM)/shift --ablation "coded shift, the transformer's=$(OM)/code0" \
+	  --ablation "shipped default=models/default/world_model" --data $(DATA) $(MO_EVAL) --split val --out $(OM)/eval_val_shift
+	$(R) evaluate --checkpoint $(OM)/shift --ablation "coded shift, the transformer's=$(OM)/code0" \
+	  --ablation "shipped default=models/default/world_model" --data out/data/heldout.zarr $(MO_EVAL) \
+	  --out $(OM)/eval_heldout_shift
 
 # Off-demo actions for the reward head (docs/mbrl.md "Off-demo actions"): noisy scripted episodes of push and
 # drawer-open (rodyn sim --action-noise), the shipped default's transformer fine-tuned on them beside the demos
