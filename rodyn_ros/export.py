@@ -63,6 +63,9 @@ def set_code_temperature(kind: str, config: dict, t: float, src: str | Path) -> 
 
     if kind != 'world_model' or not config.get('model', {}).get('code_tokens'):
         raise ckpt.CheckpointError(f'--code-temperature: {src} is no world model with object_code tokens')
+    if config['model'].get('shift_predictor'):
+        raise ckpt.CheckpointError(f'--code-temperature: {src} takes its object_code tokens from its shift predictor, '
+                                   'not from the logits a temperature would apply to')
     try:
         checked = TransformerConfig(**{**config['model'], 'code_temperature': t})
     except (TypeError, ValueError) as exc:

@@ -134,3 +134,12 @@ def test_the_predictor_needs_the_code_tokens_and_mask_guidance():
     with pytest.raises(ValueError, match='shift_delta_std needs 8'):
         TransformerConfig(shift_predictor=True, dynamics_tokens=18, dynamics_vocab=93, code_tokens=2, code_vocab=29,
                           shift_delta_std=[1.0])
+
+
+def test_export_refuses_a_code_temperature_the_predictor_would_ignore(tmp_path):
+    from rodyn_ros.export import set_code_temperature
+    from rodyn_ros.model import checkpoint as ckpt
+
+    model = {'code_tokens': 2, 'shift_predictor': True}
+    with pytest.raises(ckpt.CheckpointError, match='shift predictor'):
+        set_code_temperature('world_model', {'model': model}, 1.0, tmp_path / 'wm')
