@@ -71,13 +71,15 @@ def test_teacher_forced_steps_are_the_encoders_steps_and_move_the_layer_to_where
     seen = []
 
     class Recorder(torch.nn.Module):
+        target = 'step'
+
         def forward(self, layer, mask, vector):
             seen.append(layer.clone())
             return torch.zeros(layer.shape[0], 2)
 
     shifts = torch.tensor([[[1.0, 0.0], [3.0, 0.0], [3.0, 1.0]]])            # cumulative, from the reference
     actions = torch.zeros(1, 4, A)                                          # T0 = 2, K = 3: 4 transitions
-    pred, target = sp.teacher_forced_steps(Recorder(), layer, torch.zeros(1, 4, 16, 16), actions, torch.zeros(1, A),
+    pred, target = sp.training_predictions(Recorder(), layer, torch.zeros(1, 4, 16, 16), actions, torch.zeros(1, A),
                                            shifts, 2, 64, torch.zeros(A), torch.ones(A), torch.ones(A))
     assert torch.equal(target, torch.tensor([[[1.0, 0.0], [2.0, 0.0], [0.0, 1.0]]]))
     assert pred.shape == (1, 3, 2)
@@ -143,3 +145,28 @@ def test_export_refuses_a_code_temperature_the_predictor_would_ignore(tmp_path):
     model = {'code_tokens': 2, 'shift_predictor': True}
     with pytest.raises(ckpt.CheckpointError, match='shift predictor'):
         set_code_temperature('world_model', {'model': model}, 1.0, tmp_path / 'wm')
+
+
+def test_a_total_predictor_gives_each_frame_its_own_shift_from_the_reference():
+    """shift_target 'total': the shift itself, not a sum of steps; the net also sees the reference frame's mask."""
+    wm = coded_world_model(shift_target='total')
+    tc = wm.tokenizer.cfg
+    assert wm.transformer.shift_predictor.stem.in_channels == 5
+    with torch.no_grad():
+        wm.transformer.shift_predictor.proposal.bias[1] = -3.0    # every frame: 3 px up from the reference
+    values = torch.tensor(tc.shift_values)
+    res = wm.start(context(), n_samples=2, passes=2).step(torch.zeros(2, 6, 8))
+    codes = res.tokens[..., -2:] - tc.dynamics_codebook
+    assert torch.equal(values[codes[..., 1]], torch.full((2, 2, 6), -3.0))
+    assert torch.equal(values[codes[..., 0]], torch.zeros(2, 2, 6))
+    layer = torch.zeros(1, 16, 16)
+    layer[0, 4:8, 4:8] = 1
+    net = sp.ShiftPredictor(A, 8, 'total')
+    with pytest.raises(ValueError, match="reference frame's mask"):
+        net(layer, layer, torch.zeros(1, 3 * A))
+    pred, target = sp.training_predictions(net, layer, torch.zeros(1, 4, 16, 16), torch.zeros(1, 4, A),
+                                           torch.zeros(1, A), torch.tensor([[[1.0, 0.0], [3.0, 0.0], [3.0, 1.0]]]),
+                                           2, 64, torch.zeros(A), torch.ones(A), torch.ones(A))
+    assert torch.equal(target, torch.tensor([[[1.0, 0.0], [3.0, 0.0], [3.0, 1.0]]])) and pred.abs().max() == 0
+    with pytest.raises(ValueError, match='shift_target'):
+        TransformerConfig(shift_target='velocity')

@@ -187,6 +187,7 @@ class RolloutSession:
             self.shift_prev = torch.zeros_like(self.shift_px)                        # its last step
             state = torch.cat([ctx['ee_pose'][:, -1].float(), ctx['gripper'][:, -1].float()[:, None]], -1)
             self.shift_state = state.repeat_interleave(repeat, 0)                   # EE state of frame t
+            self.shift_ref_state = self.shift_state                                 # ... of the reference frame
         self.memory = memory.repeat_interleave(repeat, 0)
         masks = pooled_mask(ctx['robot_mask'], ctx['robot_mask_valid'], self.cfg.mask_size)
         acts = context_actions(ctx)
@@ -198,6 +199,7 @@ class RolloutSession:
                 parts.append(tr.transition(acts[:, t], masks[:, t]))
         prefix = torch.cat(parts, dim=1)
         self.next_mask = masks[:, t0 - 1].repeat_interleave(repeat, 0)   # m_t of the frame the next step leaves
+        self.reference_mask = self.next_mask                             # the reference frame's (shift_target total)
         self.pending = None                        # the last dynamic token of the previous frame, not fed yet
         self.seq: list[torch.Tensor] = []          # everything fed (for the reprefill / none modes)
         self.cache = tr.new_cache(self.flat_batch) if self.cache_mode != 'none' else None
@@ -317,17 +319,27 @@ class RolloutSession:
         return ids, reward
 
     def _predict_codes(self, action: torch.Tensor) -> torch.Tensor:
-        """model.shift_predictor: the object's step out of the current frame (from where the object is now, the
-        mask m_t and the action), added to its shift so far -> the frame's code ids (B, 2)."""
+        """model.shift_predictor: the object's shift in the frame this action leads to -> the frame's code ids (B, 2).
+        'step': its step out of the current frame (from where the object is now, the mask m_t and the action), added
+        to its shift so far; 'total': its shift from the reference, from the reference's layer and mask, m_t and the
+        EE's displacement since the reference."""
         tr, tcfg = self.model.transformer, self.model.tokenizer.cfg
         res = tcfg.resolution
-        layer = shift_predictor.moved(self.shift_layer, self.shift_px, res)
-        vec = shift_predictor.step_vector(action, self.shift_state, self.shift_prev, tr.action_mean, tr.action_std,
-                                          tr.shift_delta_std)
-        step = tr.shift_predictor(layer, self.next_mask, vec) * shift_predictor.layer_present(layer, res)[:, None]
         limit = max(abs(v) for v in tcfg.shift_values)
-        self.shift_px = (self.shift_px + step).clamp(-limit, limit)
-        self.shift_prev, self.shift_state = step, action.float()
+        if tr.shift_predictor.target == 'total':
+            layer = self.shift_layer
+            vec = shift_predictor.total_vector(action, self.shift_ref_state, tr.action_mean, tr.action_std,
+                                               tr.shift_delta_std)
+            total = tr.shift_predictor(layer, self.next_mask, vec, ref_mask=self.reference_mask)
+            self.shift_px = (total * shift_predictor.layer_present(layer, res)[:, None]).clamp(-limit, limit)
+        else:
+            layer = shift_predictor.moved(self.shift_layer, self.shift_px, res)
+            vec = shift_predictor.step_vector(action, self.shift_state, self.shift_prev, tr.action_mean,
+                                              tr.action_std, tr.shift_delta_std)
+            step = tr.shift_predictor(layer, self.next_mask, vec) * shift_predictor.layer_present(layer, res)[:, None]
+            self.shift_px = (self.shift_px + step).clamp(-limit, limit)
+            self.shift_prev = step
+        self.shift_state = action.float()
         return shift_predictor.px_to_codes(self.shift_px, tcfg.shift_values) + tcfg.dynamics_codebook
 
     def _pass(self, x: torch.Tensor, commit: int) -> torch.Tensor:

@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .layers import RMSNorm, SwiGLU
-from .shift_predictor import ShiftPredictor
+from .shift_predictor import SHIFT_TARGETS, ShiftPredictor
 
 
 @dataclass
@@ -66,6 +66,8 @@ class TransformerConfig:
     # object layer, the mask and the action (model/shift_predictor.py), not drawn from the logits
     shift_predictor: bool = False
     shift_width: int = 32              # its conv channels
+    shift_target: str = 'step'         # what it predicts: 'step' (the shift's change out of each frame, added up) or
+                                       #   'total' (the shift from the reference itself, every frame on its own)
     shift_delta_std: list[float] = field(default_factory=lambda: [1.0] * 8)   # spread of a_t - state_t (set
                                                                                 #   from the training data)
     action_dim: int = 8
@@ -98,6 +100,8 @@ class TransformerConfig:
             raise ValueError(f'code_tokens {self.code_tokens} and code_vocab {self.code_vocab}: both or neither')
         L.check_int('action_dim', self.action_dim, 1, L.MAX_ACTION_DIM)
         L.check_int('shift_width', self.shift_width, 1, L.MAX_WIDTH)
+        if self.shift_target not in SHIFT_TARGETS:
+            raise ValueError(f'shift_target {self.shift_target!r} is not one of {SHIFT_TARGETS}')
         if self.shift_predictor and not self.mask_guidance:
             raise ValueError('shift_predictor reads the robot mask m_t that mask guidance feeds: it needs '
                              'mask_guidance')
@@ -261,7 +265,8 @@ class WorldTransformer(nn.Module):
         if cfg.shift_predictor and cfg.code_tokens != 2:   # checked here: a config's token counts come later
             raise ValueError('shift_predictor predicts object_code\'s two shift tokens (x, y): it needs code_tokens 2, '
                              f'got {cfg.code_tokens} (a tokenizer with object_code)')
-        self.shift_predictor = ShiftPredictor(cfg.action_dim, cfg.shift_width) if cfg.shift_predictor else None
+        self.shift_predictor = (ShiftPredictor(cfg.action_dim, cfg.shift_width, cfg.shift_target)
+                                if cfg.shift_predictor else None)
         if cfg.shift_predictor:
             self.register_buffer('shift_delta_std', torch.tensor(cfg.shift_delta_std, dtype=torch.float32).clamp(
                 min=1e-6))

@@ -24,7 +24,14 @@ from ..data.clip_dataset import ClipDataset
 from ..model import checkpoint as ckpt
 from ..model.checkpoint_kinds import WORLD_MODEL as KIND
 from ..model.checkpoint_kinds import load_tokenizer_with_meta, save_world_model, state_tensors, world_model_config
-from ..model.shift_predictor import codes_to_px, px_to_codes, shift_loss, teacher_forced_steps, transition_states
+from ..model.shift_predictor import (
+    codes_to_px,
+    predicted_shift,
+    px_to_codes,
+    shift_loss,
+    training_predictions,
+    transition_states,
+)
 from ..model.token_windows import WINDOW_KEYS, batch_from, encode_windows
 from ..model.tokenizer import Tokenizer, TokenizerConfig, count_parameters
 from ..model.transformer import TransformerConfig, WorldTransformer
@@ -150,7 +157,8 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
     if cfg.model.shift_predictor and not resume and (init_tensors is None or not any(
             k.startswith('shift_predictor.') for k in init_tensors)):
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(
-            cfg.model, shift_delta_std=delta_spread(train_tok, cfg.model.action_dim)))
+            cfg.model, shift_delta_std=delta_spread(train_tok, cfg.model.action_dim, cfg.model.shift_target,
+                                                    tc.context_frames)))
     if cfg.model.shift_predictor and not tok.cfg.object_code:
         raise ConfigError('model.shift_predictor predicts object_code\'s shift tokens: train.tokenizer has no '
                           'object_code')
@@ -261,7 +269,8 @@ def init_from(cfg: ARRunConfig, init: str, tok_meta: dict[str, Any], tok_cfg: To
     model = dataclasses.replace(saved, parallel_decoding=saved.parallel_decoding or cfg.model.parallel_decoding,
                                 parallel_weight=cfg.model.parallel_weight)
     if cfg.model.shift_predictor and not saved.shift_predictor:   # a fine-tune may add the shift predictor
-        model = dataclasses.replace(model, shift_predictor=True, shift_width=cfg.model.shift_width)
+        model = dataclasses.replace(model, shift_predictor=True, shift_width=cfg.model.shift_width,
+                                    shift_target=cfg.model.shift_target)
     if tok_cfg is not None and (tok_cfg.dynamics_tokens, tok_cfg.dynamics_vocab) != (saved.dynamics_tokens,
                                                                                    saved.dynamics_vocab):
         if (saved.code_tokens or (saved.dynamics_tokens, saved.dynamics_vocab)
@@ -342,7 +351,8 @@ def validate(model: WorldTransformer, arrays: dict[str, np.ndarray], tc: ARTrain
         if model.shift_predictor is not None and tok_cfg is not None:
             loss, pred, target = shift_predictor_loss(model, tok_cfg, b, tc.context_frames)
             codes = b['dyn_ids'][..., -2:] - tok_cfg.dynamics_codebook
-            given = px_to_codes(codes_to_px(codes, tok_cfg.shift_values) - target + pred, tok_cfg.shift_values)
+            given = px_to_codes(predicted_shift(pred, target, codes_to_px(codes, tok_cfg.shift_values),
+                                                model.cfg.shift_target), tok_cfg.shift_values)
             shift['val_shift'] += float(loss) * len(idx)
             shift['val_shift_err_px'] += float((pred - target).abs().mean()) * len(idx)
             shift['val_shift_code_acc'] += float((given == codes).float().mean()) * len(idx)
@@ -363,19 +373,24 @@ def shift_predictor_loss(model: WorldTransformer, tok_cfg: TokenizerConfig, b: d
                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The shift predictor's teacher-forced loss on a cache batch, its predicted and its target steps (B, K, 2) px."""
     codes = b['dyn_ids'][..., -2:] - tok_cfg.dynamics_codebook
-    pred, target = teacher_forced_steps(
+    pred, target = training_predictions(
         model.shift_predictor, b['layers'], b['masks'], b['actions'], b['state0'],
         codes_to_px(codes, tok_cfg.shift_values), t0, tok_cfg.resolution, model.action_mean, model.action_std,
         model.shift_delta_std)
     return shift_loss(pred, target), pred, target
 
 
-def delta_spread(arrays: dict[str, np.ndarray], action_dim: int) -> list[float]:
-    """The spread (std) of a_t - state_t over the cached transitions: the shift predictor's unit of an action's
-    step (the EE moves a few millimetres per frame, far under the spread of where it is)."""
+def delta_spread(arrays: dict[str, np.ndarray], action_dim: int, target: str, t0: int) -> list[float]:
+    """The spread (std) over the cached transitions of the EE's step a_t - state_t ('step'), or of its displacement
+    since the reference frame a_t - state_{T0-1} over the future frames ('total'): the shift predictor's unit of
+    motion (the EE moves a few millimetres per frame, far under the spread of where it is)."""
     acts = torch.from_numpy(arrays['actions'][:4096]).float()
     states = transition_states(acts, torch.from_numpy(arrays['state0'][:4096]).float())
-    std = (acts - states).flatten(0, 1).std(0)
+    if target == 'total':
+        delta = acts[:, t0 - 1:] - states[:, t0 - 1:t0]
+    else:
+        delta = acts - states
+    std = delta.flatten(0, 1).std(0)
     return [max(float(v), 1e-4) for v in std[:action_dim]]
 
 
