@@ -278,25 +278,25 @@ object-code: setup
 
 # The object's shift predicted from the scene's geometry (docs/model.md "A shift predictor"): the coded-shift world
 # model of `make object-code` (300 transformer steps, `ar_code0`) with model.shift_predictor trained alone on its
-# token cache (the transformer's weights unchanged), then both beside the shipped default on held-out layouts.
-# Needs `make object-code`'s first world model; every step resumes.
-SP := $(OM)/ar_shift
+# token cache (the transformer's weights unchanged), predicting the shift's steps and, in a second run, the shift
+# itself (shift_target total); then each beside the transformer's own shift on held-out layouts. Needs
+# `make object-code`'s first world model; every step resumes.
 SP_STEPS ?= 2000
+SP_TRAIN := --data out/data/train46.zarr --tokenizer $(OM)/tok_code0/tokenizer --init $(OM)/ar_code0/world_model \
+  --steps $(SP_STEPS) --batch-size 64 --set model.shift_predictor=true --set train.shift_only=true \
+  --set train.lr=2.0e-3 --set train.warmup_steps=50 --set train.val_every=500 --set train.ckpt_every=250 \
+  --set train.window_stride=2
 shift-predictor: setup
 	test -f $(OM)/ar_code0/world_model.safetensors || $(MAKE) object-code
 	test -f $(OM)/code0.safetensors || $(R) export $(OM)/ar_code0/world_model $(OM)/code0 --half --force
 	# the same tokenizer and windows as ar_code0: its token cache is reused
-	test -d $(SP) || { mkdir -p $(SP) && cp $(OM)/ar_code0/tokens_*.npz $(SP)/; }
-	$(R) train-ar --data out/data/train46.zarr --tokenizer $(OM)/tok_code0/tokenizer --init $(OM)/ar_code0/world_model \
-	  --out $(SP) --steps $(SP_STEPS) --batch-size 64 --set model.shift_predictor=true --set train.shift_only=true \
-	  --set train.lr=2.0e-3 --set train.warmup_steps=50 --set train.val_every=500 --set train.ckpt_every=250 \
-	  --set train.window_stride=2
-	$(R) export $(SP)/world_model $(OM)/shift --half --force
-	$(R) evaluate --checkpoint $(OM)/shift --ablation "coded shift, the transformer's=$(OM)/code0" \
-	  --ablation "shipped default=models/default/world_model" --data $(DATA) $(MO_EVAL) --split val --out $(OM)/eval_val_shift
-	$(R) evaluate --checkpoint $(OM)/shift --ablation "coded shift, the transformer's=$(OM)/code0" \
-	  --ablation "shipped default=models/default/world_model" --data out/data/heldout.zarr $(MO_EVAL) \
-	  --out $(OM)/eval_heldout_shift
+	for t in step total; do d=$(OM)/ar_shift_$$t; test -d $$d || { mkdir -p $$d && cp $(OM)/ar_code0/tokens_*.npz $$d/; }; \
+	  $(R) train-ar $(SP_TRAIN) --set model.shift_target=$$t --out $$d && \
+	  $(R) export $$d/world_model $(OM)/shift_$$t --half --force || exit 1; done
+	for t in code0 shift_step shift_total; do \
+	  $(R) evaluate --checkpoint $(OM)/$$t --data $(DATA) $(MO_EVAL) --split val --out $(OM)/eval_val_$$t && \
+	  $(R) evaluate --checkpoint $(OM)/$$t --data out/data/heldout.zarr $(MO_EVAL) --out $(OM)/eval_heldout_$$t \
+	  || exit 1; done
 
 # Off-demo actions for the reward head (docs/mbrl.md "Off-demo actions"): noisy scripted episodes of push and
 # drawer-open (rodyn sim --action-noise), the shipped default's transformer fine-tuned on them beside the demos
