@@ -14,6 +14,19 @@ from rodyn_ros.train.ar import load_init
 CODED = {**TINY, 'reference': True, 'motion': True, 'motion_gate': True, 'object_motion': True, 'object_code': True}
 
 
+def coded_world_model(**kw) -> WorldModel:
+    """A tiny, untrained world model on an object_code tokenizer (kw: more TransformerConfig keys)."""
+    torch.manual_seed(0)
+    tok = Tokenizer(TokenizerConfig(**CODED)).eval()
+    tc = tok.cfg
+    tr = WorldTransformer(TransformerConfig(
+        width=32, depth=2, heads=2, context_frames=2, context_tokens=tc.context_tokens,
+        context_vocab=tc.context_codebook, max_future_frames=4, parallel_decoding=True,
+        dynamics_tokens=tc.dynamics_tokens, dynamics_vocab=tc.dynamics_vocab, code_tokens=2,
+        code_vocab=tc.code_vocab, **kw)).eval()
+    return WorldModel(tok, tr).eval()
+
+
 def scene(shift: tuple[float, float], size: int = 64, robot_over: bool = False):
     """A textured background, and a textured 10x12 object at rows 20-29, cols 24-35, moved by `shift` (x, y) in
     the future frame (sub-pixel by bilinear resampling), uncovering new texture; optionally the robot covering the
@@ -234,15 +247,8 @@ def test_code_slots_are_drawn_at_the_models_code_temperature():
     """code_temperature 0: the shift tokens are the most likely ones whatever the rollout's temperature (in one
     parallel pass the first frame's logits do not depend on the seed, so every seed draws the same shift); at 1
     they are sampled like the others. rodyn export sets it in a copy."""
-    torch.manual_seed(0)
-    tok = Tokenizer(TokenizerConfig(**CODED)).eval()
-    tc = tok.cfg
-    tr = WorldTransformer(TransformerConfig(
-        width=32, depth=2, heads=2, context_frames=2, context_tokens=tc.context_tokens,
-        context_vocab=tc.context_codebook, max_future_frames=4, parallel_decoding=True,
-        dynamics_tokens=tc.dynamics_tokens, dynamics_vocab=tc.dynamics_vocab, code_tokens=2,
-        code_vocab=tc.code_vocab)).eval()
-    wm = WorldModel(tok, tr).eval()
+    wm = coded_world_model()
+    tr = wm.transformer
     batch = sample_batch(k=0)
     ctx = {k: batch[k] for k in ('rgb', 'depth', 'robot_mask', 'robot_mask_valid')}
     ctx.update(ee_pose=torch.zeros(2, 2, 7), gripper=torch.zeros(2, 2))

@@ -5,13 +5,11 @@ from __future__ import annotations
 
 import pytest
 import torch
-from test_object_code import CODED
+from test_object_code import coded_world_model
 from test_tokenizer import sample_batch
 
 from rodyn_ros.model import shift_predictor as sp
-from rodyn_ros.model.tokenizer import Tokenizer, TokenizerConfig
 from rodyn_ros.model.transformer import TransformerConfig, WorldTransformer
-from rodyn_ros.model.world_model import WorldModel
 
 A = 8
 
@@ -88,18 +86,6 @@ def test_teacher_forced_steps_are_the_encoders_steps_and_move_the_layer_to_where
     assert torch.allclose(seen[0][2], sp.moved(layer, torch.tensor([[3.0, 0.0]]), 64)[0])
 
 
-def coded_world_model(**kw) -> WorldModel:
-    torch.manual_seed(0)
-    tok = Tokenizer(TokenizerConfig(**CODED)).eval()
-    tc = tok.cfg
-    tr = WorldTransformer(TransformerConfig(
-        width=32, depth=2, heads=2, context_frames=2, context_tokens=tc.context_tokens,
-        context_vocab=tc.context_codebook, max_future_frames=4, parallel_decoding=True,
-        dynamics_tokens=tc.dynamics_tokens, dynamics_vocab=tc.dynamics_vocab, code_tokens=2,
-        code_vocab=tc.code_vocab, shift_predictor=True, **kw)).eval()
-    return WorldModel(tok, tr).eval()
-
-
 def context():
     batch = sample_batch(k=0)
     ctx = {k: batch[k] for k in ('rgb', 'depth', 'robot_mask', 'robot_mask_valid')}
@@ -108,7 +94,7 @@ def context():
 
 
 def test_rollouts_take_the_code_tokens_from_the_predictor_and_start_again_at_a_slide():
-    wm = coded_world_model()
+    wm = coded_world_model(shift_predictor=True)
     tc = wm.tokenizer.cfg
     with torch.no_grad():
         wm.transformer.shift_predictor.proposal.bias[0] = 1.0    # every step: +1 px in x
@@ -149,7 +135,7 @@ def test_export_refuses_a_code_temperature_the_predictor_would_ignore(tmp_path):
 
 def test_a_total_predictor_gives_each_frame_its_own_shift_from_the_reference():
     """shift_target 'total': the shift itself, not a sum of steps; the net also sees the reference frame's mask."""
-    wm = coded_world_model(shift_target='total')
+    wm = coded_world_model(shift_predictor=True, shift_target='total')
     tc = wm.tokenizer.cfg
     assert wm.transformer.shift_predictor.stem.in_channels == 5
     with torch.no_grad():

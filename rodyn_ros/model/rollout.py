@@ -52,10 +52,14 @@ class RolloutResult:
     reward: torch.Tensor | None  # (B, N, H) predicted reward of each planned action
 
 
+def ee_state(ee_pose: torch.Tensor, gripper: torch.Tensor) -> torch.Tensor:
+    """(..., 7) EE poses and (...) gripper openings -> (..., 8) EE states, the layout of an action."""
+    return torch.cat([ee_pose.float(), gripper.float()[..., None]], dim=-1)
+
+
 def context_actions(context: dict[str, torch.Tensor]) -> torch.Tensor:
     """Actions of the transitions inside the context: a_t = [ee_pose[t+1], gripper[t+1]], t < T0 - 1."""
-    state = torch.cat([context['ee_pose'].float(), context['gripper'].float()[..., None]], dim=-1)
-    return state[:, 1:]
+    return ee_state(context['ee_pose'], context['gripper'])[:, 1:]
 
 
 def pooled_mask(mask: torch.Tensor, valid: torch.Tensor | None, size: int) -> torch.Tensor:
@@ -185,7 +189,7 @@ class RolloutSession:
             self.shift_layer = pooled_mask(layer, None, self.cfg.mask_size)[:, 0].repeat_interleave(repeat, 0)
             self.shift_px = torch.zeros(self.flat_batch, 2, device=self.device)     # the object's shift so far
             self.shift_prev = torch.zeros_like(self.shift_px)                        # its last step
-            state = torch.cat([ctx['ee_pose'][:, -1].float(), ctx['gripper'][:, -1].float()[:, None]], -1)
+            state = ee_state(ctx['ee_pose'][:, -1], ctx['gripper'][:, -1])
             self.shift_state = state.repeat_interleave(repeat, 0)                   # EE state of frame t
             self.shift_ref_state = self.shift_state                                 # ... of the reference frame
         self.memory = memory.repeat_interleave(repeat, 0)

@@ -11,7 +11,7 @@ from tqdm import tqdm
 
 from ..data.clip_dataset import ClipDataset
 from ..runtime import collate, to_device
-from .rollout import pooled_mask
+from .rollout import ee_state, pooled_mask
 from .tokenizer import Tokenizer
 
 WINDOW_KEYS = ['rgb', 'depth', 'robot_mask', 'robot_mask_valid', 'ee_pose', 'gripper', 'action']
@@ -44,8 +44,7 @@ def encode_windows(tok: Tokenizer, ds: ClipDataset, mask_size: int, batch: int, 
         out['dyn'].append(dyn.ids.cpu().numpy().astype(np.int16))
         out['actions'].append(b['action'][:, :-1].cpu().numpy().astype(np.float32))   # a_t, t = 0..T-2
         out['masks'].append((masks.cpu().numpy() * 255).round().astype(np.uint8))
-        state0 = torch.cat([b['ee_pose'][:, 0].float(), b['gripper'][:, 0].float()[:, None]], -1)
-        out['state0'].append(state0.cpu().numpy().astype(np.float32))
+        out['state0'].append(ee_state(b['ee_pose'][:, 0], b['gripper'][:, 0]).cpu().numpy().astype(np.float32))
         if tok.cfg.object_code:
             layer = torch.sigmoid(tok.object_layer(memory).float())[:, None]     # (B, 1, 1, H, W)
             out['layers'].append((pooled_mask(layer[:, :, 0], None, mask_size)[:, 0].cpu().numpy() * 255)
