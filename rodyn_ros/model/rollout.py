@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F
 
 from . import shift_predictor
+from .tokenizer import quantize_shift
 
 CacheMode = Literal['persistent', 'reprefill', 'none']
 CACHE_MODES = ('persistent', 'reprefill', 'none')
@@ -344,7 +345,7 @@ class RolloutSession:
             self.shift_px = (self.shift_px + step).clamp(-limit, limit)
             self.shift_prev = step
         self.shift_state = action.float()
-        return shift_predictor.px_to_codes(self.shift_px, tcfg.shift_values) + tcfg.dynamics_codebook
+        return quantize_shift(self.shift_px, tcfg.shift_values) + tcfg.dynamics_codebook
 
     def _pass(self, x: torch.Tensor, commit: int) -> torch.Tensor:
         """One parallel-decoding pass through the compiled fixed-shape pass when the session has one."""

@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .tokenizer import move_layer, quantize_shift
+from .tokenizer import move_layer
 
 DILATIONS = (1, 2, 4, 1)     # receptive field of 17 cells: contact, and where the gripper comes from
 MIN_LAYER_PX = 4.0           # a layer under this many pixels (at the frame's resolution) is no object: no step
@@ -106,11 +106,6 @@ def moved(layer: torch.Tensor, shift_px: torch.Tensor, resolution: int) -> torch
 def codes_to_px(codes: torch.Tensor, values: list[float]) -> torch.Tensor:
     """object_code indices (..., 2) -> the shift in pixels (..., 2)."""
     return codes.new_tensor(values, dtype=torch.float32)[codes]
-
-
-def px_to_codes(shift_px: torch.Tensor, values: list[float]) -> torch.Tensor:
-    """A shift in pixels (..., 2) -> the nearest object_code indices (..., 2)."""
-    return quantize_shift(shift_px.float(), values)
 
 
 def transition_states(actions: torch.Tensor, state0: torch.Tensor) -> torch.Tensor:

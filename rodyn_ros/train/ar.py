@@ -27,13 +27,12 @@ from ..model.checkpoint_kinds import load_tokenizer_with_meta, save_world_model,
 from ..model.shift_predictor import (
     codes_to_px,
     predicted_shift,
-    px_to_codes,
     shift_loss,
     training_predictions,
     transition_states,
 )
 from ..model.token_windows import WINDOW_KEYS, batch_from, encode_windows
-from ..model.tokenizer import Tokenizer, TokenizerConfig, count_parameters
+from ..model.tokenizer import Tokenizer, TokenizerConfig, count_parameters, quantize_shift
 from ..model.transformer import TransformerConfig, WorldTransformer
 from ..runtime import autocast, setup_distributed
 from . import engine
@@ -351,8 +350,8 @@ def validate(model: WorldTransformer, arrays: dict[str, np.ndarray], tc: ARTrain
         if model.shift_predictor is not None and tok_cfg is not None:
             loss, pred, target = shift_predictor_loss(model, tok_cfg, b, tc.context_frames)
             codes = b['dyn_ids'][..., -2:] - tok_cfg.dynamics_codebook
-            given = px_to_codes(predicted_shift(pred, target, codes_to_px(codes, tok_cfg.shift_values),
-                                                model.cfg.shift_target), tok_cfg.shift_values)
+            given = quantize_shift(predicted_shift(pred, target, codes_to_px(codes, tok_cfg.shift_values),
+                                                   model.cfg.shift_target), tok_cfg.shift_values)
             shift['val_shift'] += float(loss) * len(idx)
             shift['val_shift_err_px'] += float((pred - target).abs().mean()) * len(idx)
             shift['val_shift_code_acc'] += float((given == codes).float().mean()) * len(idx)
