@@ -13,11 +13,13 @@ from .model import checkpoint as ckpt
 
 
 def export(src: str | Path, dst: str | Path, half: bool = False, force: bool = False,
-           object_min_shift: float | None = None, code_temperature: float | None = None) -> Path:
+           object_min_shift: float | None = None, code_temperature: float | None = None,
+           shift_predictor: str | Path | None = None) -> Path:
     """Copy checkpoint `src` to `dst` (prefixes). An existing `dst` is replaced only with `force`, never by
     its own source. object_min_shift: set the tokenizer's `model.object_min_shift` (a decode-time threshold of
     model.object_motion, no weight changes) in the copy. code_temperature: set a world model's
-    `code_temperature` (the sampling temperature of its object_code slots) in the copy."""
+    `code_temperature` (the sampling temperature of its object_code slots) in the copy. shift_predictor: a world
+    model whose trained shift predictor the copy takes (`with_shift_predictor`)."""
     src_files, dst_files = ckpt.paths(src), ckpt.paths(dst)
     if any(Path(a).resolve() == Path(b).resolve() for a, b in zip(src_files, dst_files)):
         raise ckpt.CheckpointError(f'{dst} is the checkpoint being exported: choose another destination')
@@ -28,6 +30,8 @@ def export(src: str | Path, dst: str | Path, half: bool = False, force: bool = F
     config = meta['config']
     if object_min_shift is not None:
         config = set_object_min_shift(meta['kind'], config, object_min_shift, src)
+    if shift_predictor is not None:
+        config, tensors = with_shift_predictor(meta['kind'], config, tensors, shift_predictor, src)
     if code_temperature is not None:
         config = set_code_temperature(meta['kind'], config, code_temperature, src)
     keep = {k: v for k, v in tensors.items() if not k.startswith(('optim.', 'disc_optim.', 'disc.'))}
@@ -73,6 +77,46 @@ def set_code_temperature(kind: str, config: dict, t: float, src: str | Path) -> 
     return {**config, 'model': asdict(checked)}
 
 
+# What the shift predictor reads besides the tokenizer's object layer: the two world models must agree on them.
+PREDICTOR_INPUTS = ('action_dim', 'action_mean', 'action_std', 'mask_size', 'context_frames', 'code_tokens',
+                    'code_vocab')
+
+
+def with_shift_predictor(kind: str, config: dict, tensors: dict, donor: str | Path, src: str | Path
+                         ) -> tuple[dict, dict]:
+    """A world model's config and tensors with the shift predictor of world model `donor` in place of its own.
+
+    The predictor reads the tokenizer's object layer, the robot mask and the actions, never the transformer
+    (model/shift_predictor.py), so one trained on a tokenizer's token cache serves every transformer of that
+    tokenizer with the same action statistics: `train.shift_only` from either one gives the same weights."""
+    from dataclasses import asdict
+
+    from .model.transformer import TransformerConfig
+
+    if kind != 'world_model':
+        raise ckpt.CheckpointError(f'--shift-predictor: {src} is no world model')
+    dmeta, dtensors = ckpt.load(donor)
+    dmodel = dmeta['config'].get('model', {}) if dmeta['kind'] == 'world_model' else {}
+    if not dmodel.get('shift_predictor'):
+        raise ckpt.CheckpointError(f'--shift-predictor: {donor} is no world model with a shift predictor')
+    if dmeta['config'].get('tokenizer_sha256') != config.get('tokenizer_sha256'):
+        raise ckpt.CheckpointError(f'--shift-predictor: {donor} was trained on another tokenizer than {src}: its '
+                                   'predictor reads that tokenizer\'s object layer and codes')
+    model = config['model']
+    differ = [k for k in PREDICTOR_INPUTS if dmodel.get(k) != model.get(k)]
+    if differ:
+        raise ckpt.CheckpointError(f'--shift-predictor: {donor} and {src} differ in {", ".join(differ)}')
+    keys = ('shift_predictor', 'shift_width', 'shift_target', 'shift_delta_std')
+    try:
+        checked = TransformerConfig(**{**model, **{k: dmodel[k] for k in keys if k in dmodel}})
+    except (TypeError, ValueError) as exc:
+        raise ckpt.CheckpointError(f'--shift-predictor: {exc}') from exc
+    own = ('transformer.shift_predictor.', 'transformer.shift_delta_std')
+    out = {k: v for k, v in tensors.items() if not k.startswith(own)}
+    out.update({k: v for k, v in dtensors.items() if k.startswith(own)})
+    return {**config, 'model': asdict(checked)}, out
+
+
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     p = parser or argparse.ArgumentParser(prog='rodyn export', description=__doc__.split('\n')[0])
     p.add_argument('checkpoint', help='checkpoint prefix to export')
@@ -85,11 +129,15 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--code-temperature', type=float, metavar='T',
                    help='set code_temperature in the copy (a world model with object_code tokens: the sampling '
                         'temperature of the shift tokens, never above the rollout\'s; 0 draws the most likely)')
+    p.add_argument('--shift-predictor', metavar='WORLD_MODEL',
+                   help='take the trained shift predictor of this world model (same tokenizer and action '
+                        'statistics: the predictor never reads the transformer)')
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    path = export(args.checkpoint, args.out, args.half, args.force, args.object_min_shift, args.code_temperature)
+    path = export(args.checkpoint, args.out, args.half, args.force, args.object_min_shift, args.code_temperature,
+                  args.shift_predictor)
     print(f'{path}: {path.stat().st_size / 1e6:.1f} MB')
     return 0
 

@@ -3,6 +3,8 @@
 transformer's code logits."""
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 from test_object_code import coded_world_model
@@ -131,6 +133,48 @@ def test_export_refuses_a_code_temperature_the_predictor_would_ignore(tmp_path):
     model = {'code_tokens': 2, 'shift_predictor': True}
     with pytest.raises(ckpt.CheckpointError, match='shift predictor'):
         set_code_temperature('world_model', {'model': model}, 1.0, tmp_path / 'wm')
+
+
+def test_export_grafts_a_trained_predictor_onto_another_transformer_of_its_tokenizer(tmp_path):
+    """The predictor never reads the transformer: `rodyn export --shift-predictor` moves it between world models of one
+    tokenizer, bit for bit, and refuses one of another tokenizer or other action statistics."""
+    from rodyn_ros.export import export
+    from rodyn_ros.model import checkpoint as ckpt
+    from rodyn_ros.model.checkpoint_kinds import load_world_model, save_world_model, world_model_config
+
+    def save(wm, name, sha='tok'):
+        cfg = world_model_config({}, wm.transformer.cfg, {'config': {'model': {}}, 'sha256': sha},
+                                 {'rate_hz': 20.0, 'resolution': [64, 64], 'action_names': list('xyzabcdg'),
+                                  'action_definition': 'test'})
+        cfg['tokenizer'] = dataclasses.asdict(wm.tokenizer.cfg)
+        return save_world_model(tmp_path / name, wm.tokenizer, wm.transformer, cfg)
+
+    donor = coded_world_model(shift_predictor=True, shift_delta_std=[0.5] * A)
+    with torch.no_grad():
+        donor.transformer.shift_predictor.proposal.bias[0] = 1.0
+    plain = coded_world_model()
+    with torch.no_grad():   # another transformer: its weights must stay its own
+        for p in plain.transformer.parameters():
+            p.add_(0.01)
+    plain.tokenizer.load_state_dict(donor.tokenizer.state_dict())
+    save(donor, 'donor'), save(plain, 'plain')
+    export(tmp_path / 'plain', tmp_path / 'grafted', shift_predictor=tmp_path / 'donor')
+    got = load_world_model(tmp_path / 'grafted')
+    assert got.transformer.cfg.shift_predictor and got.transformer.cfg.shift_delta_std == [0.5] * A
+    own = ('shift_predictor.', 'shift_delta_std')
+    want = {**plain.transformer.state_dict(),
+            **{k: v for k, v in donor.transformer.state_dict().items() if k.startswith(own)}}
+    have = got.transformer.state_dict()
+    assert set(have) == set(want) and all(torch.equal(have[k], want[k]) for k in want)
+
+    save(coded_world_model(), 'other_tok', sha='another')
+    with pytest.raises(ckpt.CheckpointError, match='another tokenizer'):
+        export(tmp_path / 'other_tok', tmp_path / 'x', shift_predictor=tmp_path / 'donor')
+    save(coded_world_model(action_std=[2.0] * A), 'other_actions')
+    with pytest.raises(ckpt.CheckpointError, match='action_std'):
+        export(tmp_path / 'other_actions', tmp_path / 'x', shift_predictor=tmp_path / 'donor')
+    with pytest.raises(ckpt.CheckpointError, match='no world model with a shift predictor'):
+        export(tmp_path / 'plain', tmp_path / 'x', shift_predictor=tmp_path / 'plain')
 
 
 def test_a_total_predictor_gives_each_frame_its_own_shift_from_the_reference():

@@ -247,8 +247,8 @@ def train(cfg: ARRunConfig, data: str | Path, out: str | Path, progress: bool = 
 def init_from(cfg: ARRunConfig, init: str, tok_meta: dict[str, Any], tok_cfg: TokenizerConfig | None = None
               ) -> tuple[ARRunConfig, dict[str, torch.Tensor]]:
     """The run config of a run that starts from the world-model checkpoint `init`: its transformer's
-    architecture and data statistics (they must fit its weights), with the parallel-decoding keys of this
-    config (what a fine-tune from it may add). The checkpoint must be of the same tokenizer, or of the one
+    architecture and data statistics (they must fit its weights), with the parallel-decoding keys and the dropout
+    of this config (what a fine-tune from it may change). The checkpoint must be of the same tokenizer, or of the one
     train.tokenizer descends from by fine-tunes (`rodyn train-tokenizer --init`: its codes start as that one's).
     A tokenizer that adds object_code tokens to the checkpoint's frames (`tok_cfg`) widens the token layout:
     `load_init` then starts the new slots and ids fresh."""
@@ -265,8 +265,9 @@ def init_from(cfg: ARRunConfig, init: str, tok_meta: dict[str, Any], tok_cfg: To
         raise ConfigError(f'--init {init} has {saved.context_frames} context frames and max_future_frames '
                           f'{saved.max_future_frames}; train.context_frames={tc.context_frames} and '
                           f'train.future_frames={tc.future_frames} must fit them')
+    # dropout is a training knob, not architecture: a fine-tune takes this config's (model.dropout)
     model = dataclasses.replace(saved, parallel_decoding=saved.parallel_decoding or cfg.model.parallel_decoding,
-                                parallel_weight=cfg.model.parallel_weight)
+                                parallel_weight=cfg.model.parallel_weight, dropout=cfg.model.dropout)
     if cfg.model.shift_predictor and not saved.shift_predictor:   # a fine-tune may add the shift predictor
         model = dataclasses.replace(model, shift_predictor=True, shift_width=cfg.model.shift_width,
                                     shift_target=cfg.model.shift_target)
