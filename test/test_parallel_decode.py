@@ -197,8 +197,10 @@ def test_fine_tune_from_a_checkpoint_adds_the_query_stream_and_evaluates_both_wa
                                                'model.max_future_frames': 4, 'train.steps': 60})
     train(base, SAMPLE_DATASET, tmp_path / 'ar', progress=False)
     first_ce = json.loads((tmp_path / 'ar' / 'log.jsonl').read_text().splitlines()[1])['ce']
-    # The fine-tune's own model keys (width 64 here) are ignored: the architecture is the checkpoint's.
+    # The fine-tune's own model keys (width 64 here) are ignored: the architecture is the checkpoint's. Its
+    # dropout, a training knob, is the fine-tune's.
     fine = load_config(ARRunConfig, overrides={**common, 'model.width': 64, 'model.parallel_decoding': True,
+                                               'model.dropout': 0.1,
                                                'train.init': str(tmp_path / 'ar' / 'world_model'),
                                                'train.steps': 40})
     train(fine, SAMPLE_DATASET, tmp_path / 'par', progress=False)
@@ -209,6 +211,7 @@ def test_fine_tune_from_a_checkpoint_adds_the_query_stream_and_evaluates_both_wa
     assert any('val_ce_parallel' in r for r in log)
     wm = load_world_model(tmp_path / 'par' / 'world_model')
     assert wm.transformer.cfg.parallel_decoding and wm.transformer.cfg.width == 32
+    assert wm.transformer.cfg.dropout == 0.1
     code = main(['evaluate', '--checkpoint', str(tmp_path / 'par' / 'world_model'), '--passes', '2',
                  '--data', str(SAMPLE_DATASET), '--horizon', '4', '--samples', '1', '--max-windows', '1',
                  '--no-action-following', '--no-rewards', '--out', str(tmp_path / 'eval'), '--no-progress'])
