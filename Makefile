@@ -293,10 +293,24 @@ shift-predictor: setup
 	for t in step total; do d=$(OM)/ar_shift_$$t; test -d $$d || { mkdir -p $$d && cp $(OM)/ar_code0/tokens_*.npz $$d/; }; \
 	  $(R) train-ar $(SP_TRAIN) --set model.shift_target=$$t --out $$d && \
 	  $(R) export $$d/world_model $(OM)/shift_$$t --half --force || exit 1; done
-	for t in code0 shift_step shift_total; do \
+	# then the transformer under the 'step' predictor retrained to keep held-out depth, at ar_code0's budget (300
+	# steps): with attention dropout 0.1, and on twice the layouts (6 more episodes of each training task); the
+	# trained predictor is moved onto each (export --shift-predictor: it never reads the transformer)
+	$(R) sim --tasks family:train --episodes 6 --val-episodes 0 --seed 13 --out out/data/train46b.zarr
+	test -d $(OM)/ar_drop || { mkdir -p $(OM)/ar_drop && cp $(OM)/ar_code0/tokens_*.npz $(OM)/ar_drop/; }
+	$(R) train-ar $(MO_AR) --tokenizer $(OM)/tok_code0/tokenizer --set model.dropout=0.1 --out $(OM)/ar_drop
+	$(R) train-ar $(MO_AR) --data out/data/train46.zarr,out/data/train46b.zarr --tokenizer $(OM)/tok_code0/tokenizer \
+	  --out $(OM)/ar_more
+	for t in drop more; do $(R) export $(OM)/ar_$$t/world_model $(OM)/shift_$$t --half --force \
+	  --shift-predictor $(OM)/shift_step || exit 1; done
+	for t in code0 shift_step shift_total shift_drop shift_more; do \
 	  $(R) evaluate --checkpoint $(OM)/$$t --data $(DATA) $(MO_EVAL) --split val --out $(OM)/eval_val_$$t && \
 	  $(R) evaluate --checkpoint $(OM)/$$t --data out/data/heldout.zarr $(MO_EVAL) --out $(OM)/eval_heldout_$$t \
 	  || exit 1; done
+	$(R) sim --config config/sim_long.yaml --tasks family:heldout --episodes 0 --val-episodes 5 --seed 7 \
+	  --out out/data/long_heldout.zarr
+	$(R) evaluate --checkpoint $(OM)/shift_more --data out/data/long_heldout.zarr --horizon 64 --no-action-following \
+	  $(MO_EVAL) --out $(OM)/eval_long_heldout_shift_more
 
 # Off-demo actions for the reward head (docs/mbrl.md "Off-demo actions"): noisy scripted episodes of push and
 # drawer-open (rodyn sim --action-noise), the shipped default's transformer fine-tuned on them beside the demos

@@ -397,7 +397,7 @@ def delta_spread(arrays: dict[str, np.ndarray], action_dim: int, target: str, t0
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     p = parser or argparse.ArgumentParser(prog='rodyn train-ar', description=__doc__.split('\n')[0])
     p.add_argument('--config', help='YAML (model / train); default: config/world_model_cpu.yaml')
-    p.add_argument('--data', required=True, help='clip store (.zarr)')
+    p.add_argument('--data', required=True, help='clip store (.zarr), or several, comma-separated')
     p.add_argument('--tokenizer', help='tokenizer checkpoint prefix, or a world model\'s (its tokenizer half, e.g. '
                                         'models/default/world_model); overrides train.tokenizer')
     p.add_argument('--out', required=True, help='run folder; an existing run there is resumed')
