@@ -58,7 +58,8 @@ bench: setup
 	$(PY) bench/rollout.py --checkpoint models/default/world_model
 	$(PY) bench/node_soak.py --seconds 180
 
-# The recipe of models/default (CPU, about two hours on 2 cores; every step resumes where it stopped).
+# The recipe of models/default (CPU, every step resumes where it stopped: about two hours on 2 cores to the 46-task
+# model, then several hours more for the motion and object-layer recipes after it).
 R := $(VENV)/bin/rodyn
 DATA := out/data/sim.zarr
 default-checkpoint: setup
@@ -73,12 +74,17 @@ default-checkpoint: setup
 	$(R) train-ar --data $(DATA) --tokenizer out/runs/tok_rd/tokenizer --init out/runs/ar_full/world_model \
 	  --out out/runs/ar_par --steps 400 --set model.parallel_decoding=true --set train.lr=4.0e-4
 	# then the many-task fine-tune (46 tasks, object-weighted tokenizer loss) from those fp32 run folders: the
-	# shipped default since a7084d8 (2026-12-15) (docs/model.md "Many tasks")
+	# default from a7084d8 (2026-12-15) (docs/model.md "Many tasks")
 	$(MAKE) many-task MT=out/runs/many_task MT_TOK_INIT=out/runs/tok_rd/tokenizer MT_AR_INIT=out/runs/ar_par/world_model
 	$(R) export out/runs/many_task/ar/world_model models/default/world_model --half --force
-	# then the motion-path fine-tune of that model (docs/model.md "Objects that move"): the default since 2026-12-22
+	# then the motion-path fine-tune of that model (docs/model.md "Objects that move"): the default from 2026-12-22
 	$(MAKE) motion
 	$(R) export out/motion/ar_motion/world_model models/default/world_model --half --force
+	# then the object layer with its coded shift and the shift predictor, on that model's transformer retrained on
+	# twice the layouts for 600 steps (docs/model.md "A shift predictor"): the default since 2026-12-25
+	$(MAKE) shift-predictor
+	$(R) export $(OM)/ar_more_600/world_model models/default/world_model --half --force \
+	  --shift-predictor $(OM)/shift_step
 	$(R) export out/runs/mask/mask_net models/default/mask_net --force
 	$(R) evaluate --checkpoint models/default/world_model --data $(DATA) --split val --samples 4 \
 	  --max-windows 40 --passes 1 --out out/eval_default
@@ -301,16 +307,23 @@ shift-predictor: setup
 	$(R) train-ar $(MO_AR) --tokenizer $(OM)/tok_code0/tokenizer --set model.dropout=0.1 --out $(OM)/ar_drop
 	$(R) train-ar $(MO_AR) --data out/data/train46.zarr,out/data/train46b.zarr --tokenizer $(OM)/tok_code0/tokenizer \
 	  --out $(OM)/ar_more
-	for t in drop more; do $(R) export $(OM)/ar_$$t/world_model $(OM)/shift_$$t --half --force \
+	# and that run resumed to 600 steps (a copy of its folder; the schedule restarts at step 300)
+	test -d $(OM)/ar_more_600 || cp -r $(OM)/ar_more $(OM)/ar_more_600
+	$(R) train-ar $(MO_AR) --steps 600 --data out/data/train46.zarr,out/data/train46b.zarr \
+	  --tokenizer $(OM)/tok_code0/tokenizer --out $(OM)/ar_more_600
+	for t in drop more more_600; do $(R) export $(OM)/ar_$$t/world_model $(OM)/shift_$$t --half --force \
 	  --shift-predictor $(OM)/shift_step || exit 1; done
-	for t in code0 shift_step shift_total shift_drop shift_more; do \
+	for t in code0 shift_step shift_total shift_drop shift_more shift_more_600; do \
 	  $(R) evaluate --checkpoint $(OM)/$$t --data $(DATA) $(MO_EVAL) --split val --out $(OM)/eval_val_$$t && \
 	  $(R) evaluate --checkpoint $(OM)/$$t --data out/data/heldout.zarr $(MO_EVAL) --out $(OM)/eval_heldout_$$t \
 	  || exit 1; done
 	$(R) sim --config config/sim_long.yaml --tasks family:heldout --episodes 0 --val-episodes 5 --seed 7 \
 	  --out out/data/long_heldout.zarr
-	$(R) evaluate --checkpoint $(OM)/shift_more --data out/data/long_heldout.zarr --horizon 64 --no-action-following \
-	  $(MO_EVAL) --out $(OM)/eval_long_heldout_shift_more
+	for t in shift_more shift_more_600; do $(R) evaluate --checkpoint $(OM)/$$t --data out/data/long_heldout.zarr \
+	  --horizon 64 --no-action-following $(MO_EVAL) --out $(OM)/eval_long_heldout_$$t || exit 1; done
+	# the samples' noise: the same 40 held-out windows with another sampling seed
+	for t in shift_more_600; do $(R) evaluate --checkpoint $(OM)/$$t --data out/data/heldout.zarr $(MO_EVAL) --seed 1 \
+	  --out $(OM)/eval_heldout_$${t}_seed1 || exit 1; done
 
 # Off-demo actions for the reward head (docs/mbrl.md "Off-demo actions"): noisy scripted episodes of push and
 # drawer-open (rodyn sim --action-noise), the shipped default's transformer fine-tuned on them beside the demos
