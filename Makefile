@@ -286,7 +286,9 @@ object-code: setup
 # model of `make object-code` (300 transformer steps, `ar_code0`) with model.shift_predictor trained alone on its
 # token cache (the transformer's weights unchanged), predicting the shift's steps and, in a second run, the shift
 # itself (shift_target total); then each beside the transformer's own shift on held-out layouts. Needs
-# `make object-code`'s first world model; every step resumes.
+# `make object-code`'s first world model; every step resumes. The measured run started from the motion default
+# (`--init models/default/world_model` in MO_AR); the shipped default is now this recipe's output (ar_more_600),
+# so rerunning it outside `make default-checkpoint` fine-tunes that further.
 SP_STEPS ?= 2000
 SP_TRAIN := --data out/data/train46.zarr --tokenizer $(OM)/tok_code0/tokenizer --init $(OM)/ar_code0/world_model \
   --steps $(SP_STEPS) --batch-size 64 --set model.shift_predictor=true --set train.shift_only=true \
