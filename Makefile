@@ -313,9 +313,13 @@ shift-predictor: setup
 	test -d $(OM)/ar_more_600 || cp -r $(OM)/ar_more $(OM)/ar_more_600
 	$(R) train-ar $(MO_AR) --steps 600 --data out/data/train46.zarr,out/data/train46b.zarr \
 	  --tokenizer $(OM)/tok_code0/tokenizer --out $(OM)/ar_more_600
-	for t in drop more more_600; do $(R) export $(OM)/ar_$$t/world_model $(OM)/shift_$$t --half --force \
+	# and three times the layouts (6 more episodes per task again), 300 steps
+	$(R) sim --tasks family:train --episodes 6 --val-episodes 0 --seed 15 --out out/data/train46c.zarr
+	$(R) train-ar $(MO_AR) --data out/data/train46.zarr,out/data/train46b.zarr,out/data/train46c.zarr \
+	  --tokenizer $(OM)/tok_code0/tokenizer --out $(OM)/ar_more3
+	for t in drop more more_600 more3; do $(R) export $(OM)/ar_$$t/world_model $(OM)/shift_$$t --half --force \
 	  --shift-predictor $(OM)/shift_step || exit 1; done
-	for t in code0 shift_step shift_total shift_drop shift_more shift_more_600; do \
+	for t in code0 shift_step shift_total shift_drop shift_more shift_more_600 shift_more3; do \
 	  $(R) evaluate --checkpoint $(OM)/$$t --data $(DATA) $(MO_EVAL) --split val --out $(OM)/eval_val_$$t && \
 	  $(R) evaluate --checkpoint $(OM)/$$t --data out/data/heldout.zarr $(MO_EVAL) --out $(OM)/eval_heldout_$$t \
 	  || exit 1; done
