@@ -43,26 +43,30 @@ def export(src: str | Path, dst: str | Path, half: bool = False, force: bool = F
     return ckpt.save(dst, meta['kind'], config, keep, extra)
 
 
-def set_object_min_shift(kind: str, config: dict, px: float, src: str | Path) -> dict:
-    """A copy of a tokenizer's or world model's config with model.object_min_shift = px, checked."""
+def checked_section(cls: type, section: dict, changes: dict, flag: str) -> dict:
+    """`section` (a config dict of dataclass `cls`) with `changes`, built and validated by `cls`: an invalid
+    result is a CheckpointError naming the command-line `flag` that asked for it."""
     from dataclasses import asdict
 
+    try:
+        return asdict(cls(**{**section, **changes}))
+    except (TypeError, ValueError) as exc:
+        raise ckpt.CheckpointError(f'{flag}: {exc}') from exc
+
+
+def set_object_min_shift(kind: str, config: dict, px: float, src: str | Path) -> dict:
+    """A copy of a tokenizer's or world model's config with model.object_min_shift = px, checked."""
     from .model.tokenizer import TokenizerConfig
 
     key = {'tokenizer': 'model', 'world_model': 'tokenizer'}.get(kind)
     if key is None or not config.get(key, {}).get('object_motion'):
         raise ckpt.CheckpointError(f'--object-min-shift: {src} has no tokenizer with model.object_motion')
-    try:
-        checked = TokenizerConfig(**{**config[key], 'object_min_shift': px})
-    except (TypeError, ValueError) as exc:
-        raise ckpt.CheckpointError(f'--object-min-shift: {exc}') from exc
-    return {**config, key: asdict(checked)}
+    return {**config, key: checked_section(TokenizerConfig, config[key], {'object_min_shift': px},
+                                           '--object-min-shift')}
 
 
 def set_code_temperature(kind: str, config: dict, t: float, src: str | Path) -> dict:
     """A copy of a world model's config with its transformer's code_temperature = t, checked."""
-    from dataclasses import asdict
-
     from .model.transformer import TransformerConfig
 
     if kind != 'world_model' or not config.get('model', {}).get('code_tokens'):
@@ -70,11 +74,8 @@ def set_code_temperature(kind: str, config: dict, t: float, src: str | Path) -> 
     if config['model'].get('shift_predictor'):
         raise ckpt.CheckpointError(f'--code-temperature: {src} takes its object_code tokens from its shift predictor, '
                                    'not from the logits a temperature would apply to')
-    try:
-        checked = TransformerConfig(**{**config['model'], 'code_temperature': t})
-    except (TypeError, ValueError) as exc:
-        raise ckpt.CheckpointError(f'--code-temperature: {exc}') from exc
-    return {**config, 'model': asdict(checked)}
+    return {**config, 'model': checked_section(TransformerConfig, config['model'], {'code_temperature': t},
+                                               '--code-temperature')}
 
 
 # What the shift predictor reads besides the tokenizer's object layer: the two world models must agree on them.
@@ -89,8 +90,6 @@ def with_shift_predictor(kind: str, config: dict, tensors: dict, donor: str | Pa
     The predictor reads the tokenizer's object layer, the robot mask and the actions, never the transformer
     (model/shift_predictor.py), so one trained on a tokenizer's token cache serves every transformer of that
     tokenizer with the same action statistics: `train.shift_only` from either one gives the same weights."""
-    from dataclasses import asdict
-
     from .model.transformer import TransformerConfig
 
     if kind != 'world_model':
@@ -107,14 +106,12 @@ def with_shift_predictor(kind: str, config: dict, tensors: dict, donor: str | Pa
     if differ:
         raise ckpt.CheckpointError(f'--shift-predictor: {donor} and {src} differ in {", ".join(differ)}')
     keys = ('shift_predictor', 'shift_width', 'shift_target', 'shift_delta_std')
-    try:
-        checked = TransformerConfig(**{**model, **{k: dmodel[k] for k in keys if k in dmodel}})
-    except (TypeError, ValueError) as exc:
-        raise ckpt.CheckpointError(f'--shift-predictor: {exc}') from exc
+    checked = checked_section(TransformerConfig, model, {k: dmodel[k] for k in keys if k in dmodel},
+                              '--shift-predictor')
     own = ('transformer.shift_predictor.', 'transformer.shift_delta_std')
     out = {k: v for k, v in tensors.items() if not k.startswith(own)}
     out.update({k: v for k, v in dtensors.items() if k.startswith(own)})
-    return {**config, 'model': asdict(checked)}, out
+    return {**config, 'model': checked}, out
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:

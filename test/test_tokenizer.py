@@ -754,3 +754,6 @@ def test_eval_tokenizer_object_shift_oracle_and_min_shift(tmp_path, capsys):
     assert copy.cfg.object_min_shift == 1.5 and load_tokenizer(tmp_path / 'obj').cfg.object_min_shift == 0.0
     assert cli.main(['export', str(tmp_path / 'plain'), str(tmp_path / 'p2'), '--object-min-shift', '1']) == 2
     assert 'no tokenizer with model.object_motion' in capsys.readouterr().err
+    # an invalid value is refused by the config's own check, named by its flag, and nothing is written
+    assert cli.main(['export', str(tmp_path / 'obj'), str(tmp_path / 'bad'), '--object-min-shift', '-1']) == 2
+    assert '--object-min-shift: ' in capsys.readouterr().err and not list(tmp_path.glob('bad*'))
