@@ -10,6 +10,7 @@ world_model: null            # world-model checkpoint prefix for rodyn synthesiz
 imagined_samples: 4          # imagined episodes per demo (variant real_imagined uses all; imagined uses sample 0)
 synth_seed: 0                # rodyn synthesize --seed
 synth_batch: 16              # episode x sample rows imagined together
+synth_slide: anchored        # rodyn synthesize --slide: anchored (a fixed camera) or imagined
 temperature: 1.0             # token sampling temperature of the imagination
 top_k: 100                   # sample among the k most likely tokens (null: all)
 points: 512                  # points per cloud (rodyn export-dp3 --points; DP3 trains on 512)

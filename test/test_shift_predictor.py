@@ -115,6 +115,35 @@ def test_rollouts_take_the_code_tokens_from_the_predictor_and_start_again_at_a_s
     assert torch.equal(values[res.tokens[..., -2:] - tc.dynamics_codebook], torch.zeros(2, 1, 3, 2))
 
 
+def test_an_anchored_slide_keeps_the_arm_and_the_object_where_it_was_and_is_as_imagined():
+    """slide 'anchored' sets back to the observed frame only the scene away from the arm (in the observed frame and
+    the imagined one) and from the object (where it was observed and where it has moved to since)."""
+    from rodyn_ros.model.rollout import ANCHOR_MARGIN, dilate
+
+    wm = coded_world_model(shift_predictor=True)
+    with torch.no_grad():
+        wm.transformer.shift_predictor.proposal.bias[0] = 1.0    # every step: +1 px in x
+    session = wm.start(context(), n_samples=1, passes=2, seed=1)
+    session.step(torch.zeros(2, 3, 8))
+    torch.testing.assert_close(session.shift_px[:, 0], torch.full((2,), 3.0))
+    res = wm.tokenizer.cfg.resolution
+    square = torch.zeros(2, res, res)
+    square[:, 20:28, 20:28] = 1
+    session.anchor_layer = session.window_layer = square      # an object the size of a puck (untrained: none)
+    arm = torch.zeros(2, res, res)
+    arm[:, :4, :4] = 1
+    entry = {'depth': torch.ones(2, res, res), 'robot_mask': arm, 'robot_mask_valid': torch.ones(2, dtype=torch.bool)}
+    changed = session._changed(entry)
+    was = session.anchor_layer > 0.1
+    now = sp.moved(session.anchor_layer, session.shift_px, res) > 0.1
+    assert was.any() and not torch.equal(was, now)
+    for region in (was, now, arm > 0.5, session.anchor['robot']):
+        assert changed[dilate(region, ANCHOR_MARGIN)].all()
+    assert not changed[~dilate(was | now | (arm > 0.5) | session.anchor['robot'], ANCHOR_MARGIN)].any()
+    entry['robot_mask_valid'] = torch.zeros(2, dtype=torch.bool)    # no mask: where the arm is is not known
+    assert session._changed(entry) is None
+
+
 def test_the_predictor_needs_the_code_tokens_and_mask_guidance():
     with pytest.raises(ValueError, match='code_tokens 2'):
         WorldTransformer(TransformerConfig(width=32, depth=1, heads=2, shift_predictor=True))

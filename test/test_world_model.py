@@ -161,13 +161,22 @@ def test_stepping_one_action_at_a_time_equals_one_rollout(mask_guidance):
 
 
 @pytest.mark.parametrize('mask_guidance', [True, False])
-def test_session_slides_its_context_window_past_max_future_frames(mask_guidance):
+@pytest.mark.parametrize('slide', ['imagined', 'anchored'])
+def test_session_slides_its_context_window_past_max_future_frames(mask_guidance, slide, monkeypatch):
     """max_future_frames = 4: frames 5.. come from a new window whose context is the newest two imagined
-    frames; with argmax sampling they equal a fresh rollout started from those two frames."""
+    frames ('anchored': with their static scene set back to the newest observed frame, `anchor_static`; this
+    model has no object layer, so by the tolerances alone, widened here so that the anchor shows); with argmax
+    sampling they equal a fresh rollout started from those two frames."""
+    from rodyn_ros.model import rollout
+    from rodyn_ros.model.rollout import anchor_static
+
+    monkeypatch.setattr(rollout, 'ANCHOR_RGB', 0.5)
+    monkeypatch.setattr(rollout, 'ANCHOR_DEPTH', 0.5)
+
     wm = tiny_world_model(mask_guidance, reward_head=True)
     ctx, plan = sample_context()
     long_plan = torch.cat([plan, plan.flip(1), plan[:, :2]], 1)               # 10 actions
-    session = wm.start(ctx, n_samples=1, temperature=0)
+    session = wm.start(ctx, n_samples=1, temperature=0, slide=slide)
     r = session.step(long_plan)
     assert r.tokens.shape == (2, 1, 10, wm.transformer.cfg.dynamics_tokens) and r.rgb.shape[2] == 10
     assert session.slides == 2 and session.frames_done == 10
@@ -176,9 +185,56 @@ def test_session_slides_its_context_window_past_max_future_frames(mask_guidance)
     new_ctx = {'rgb': r.rgb[:, 0, 2:4], 'depth': r.depth[:, 0, 2:4],
                'robot_mask': (mask > 0.5).float(), 'robot_mask_valid': torch.ones(2, 2, dtype=torch.bool),
                'ee_pose': long_plan[:, 2:4, :7], 'gripper': long_plan[:, 2:4, 7]}
+    if slide == 'anchored':
+        anchor = {'rgb': ctx['rgb'][:, -1], 'depth': ctx['depth'][:, -1]}
+        frames = [anchor_static({'rgb': new_ctx['rgb'][:, t], 'depth': new_ctx['depth'][:, t]}, anchor, None)
+                  for t in range(2)]
+        for k in ('rgb', 'depth'):
+            new_ctx[k] = torch.stack([f[k] for f in frames], 1)
     fresh = wm.rollout(new_ctx, long_plan[:, 4:8], temperature=0)
     assert torch.equal(r.tokens[:, :, 4:8], fresh.tokens)
+    # the frames are drawn on the reference the slide made
+    assert (r.rgb[:, :, 4:8].int() - fresh.rgb.int()).abs().max() <= 1
+    if slide == 'anchored':   # and that is not the imagined one
+        other = wm.start(ctx, n_samples=1, temperature=0, slide='imagined').step(long_plan)
+        assert torch.equal(other.rgb[:, :, :4], r.rgb[:, :, :4]) and not torch.equal(other.rgb[:, :, 4:], r.rgb[:, :, 4:])
     torch.testing.assert_close(r.reward[:, :, 4:8], fresh.reward, atol=1e-5, rtol=1e-5)
+
+
+def test_anchor_static_sets_the_unchanged_scene_back_to_the_observed_frame():
+    """Outside `changed`, and wherever a pixel still looks observed, the anchor's values come back; what differs
+    by more than the tolerances inside `changed` stays imagined; a pixel without observed depth keeps its
+    imagined depth."""
+    from rodyn_ros.model.rollout import ANCHOR_DEPTH, ANCHOR_RGB, anchor_static, dilate
+
+    gen = torch.Generator().manual_seed(0)
+    anchor = {'rgb': torch.randint(60, 190, (2, 8, 8, 3), generator=gen, dtype=torch.uint8),
+              'depth': 0.5 + torch.rand(2, 8, 8, generator=gen)}
+    anchor['depth'][0, 0, 0] = float('nan')
+    frame = {'rgb': anchor['rgb'] + 4, 'depth': anchor['depth'] * 1.01, 'robot_mask': torch.zeros(2, 8, 8)}
+    frame['depth'][0, 0, 0] = 0.7
+    frame['rgb'][:, 2:4, 2:4] = 250                         # the arm, moved in: far beyond the tolerances
+    frame['depth'][:, 2:4, 2:4] = 0.2
+    frame['rgb'][:, 6, 6] = anchor['rgb'][:, 6, 6] + 100    # a ghost outside every changed region
+    changed = torch.zeros(2, 8, 8, dtype=torch.bool)
+    changed[:, 1:5, 1:5] = True
+    out = anchor_static(frame, anchor, changed)
+    assert out['rgb'].dtype == torch.uint8 and 'robot_mask' in out
+    static = ~changed
+    assert torch.equal(out['rgb'][static], anchor['rgb'][static])                 # the ghost is gone too
+    known = torch.isfinite(anchor['depth'])
+    torch.testing.assert_close(out['depth'][static & known], anchor['depth'][static & known])
+    assert float(out['depth'][0, 0, 0]) == pytest.approx(0.7)                     # no observed depth there
+    assert torch.equal(out['rgb'][:, 2:4, 2:4], frame['rgb'][:, 2:4, 2:4])        # the arm stays
+    assert torch.equal(out['depth'][:, 2:4, 2:4], frame['depth'][:, 2:4, 2:4])
+    drift = changed.clone()
+    drift[:, 2:4, 2:4] = False                             # in changed, but within half the tolerances: snapped
+    assert 4 / 255 < ANCHOR_RGB / 2 and 0.01 < ANCHOR_DEPTH / 2
+    assert torch.equal(out['rgb'][drift], anchor['rgb'][drift])
+    # without a changed region only the tolerances decide: the ghost stays
+    assert torch.equal(anchor_static(frame, anchor, None)['rgb'][:, 6, 6], frame['rgb'][:, 6, 6])
+    grown = dilate(changed[:1], 1)
+    assert grown[0, 0:6, 0:6].all() and not grown[0, 6:, :].any()
 
 
 def test_cache_modes_agree_on_the_bundled_default_checkpoint():
@@ -378,7 +434,7 @@ def test_evaluate_past_max_future_frames_slides_and_draws_the_horizon_curve(trai
                  '--no-action-following', '--no-rewards'])
     assert code == 0
     res = json.loads((tmp_path / 'results.json').read_text())
-    assert set(res['results']) == {'RoDyn', 'copy-last-frame'}
+    assert set(res['results']) == {'RoDyn', 'copy-last-frame'} and res['slide'] == 'anchored'
     hc = res['horizon_curve']
     assert hc['buckets'] == [[1, 8], [9, 10]] and set(hc['rows']) == {'RoDyn', 'copy-last-frame'}
     assert set(hc['rows']['RoDyn']) == {'8', '10'} and np.isfinite(hc['rows']['RoDyn']['10']['psnr'])

@@ -21,7 +21,7 @@ from gymnasium.vector.utils import batch_space
 
 from ..data.actions import ACTION_DIM
 from ..data.clip_dataset import ClipDataset, DataSpec
-from ..model.rollout import CONTEXT_KEYS
+from ..model.rollout import CONTEXT_KEYS, SLIDES
 from ..model.world_model import WorldModel
 
 log = logging.getLogger(__name__)
@@ -74,7 +74,8 @@ class WorldModelVectorEnv(VectorEnv):
     Rewards are the model's reward head (0.0 and `reward_available = False` without one); `terminated` is
     always False (the model has no success head). Actions outside the action box are clipped to it.
     decode_passes: imagine each frame in this many parallel passes (a model trained with parallel_decoding,
-    docs/model.md; ~3x faster with 1 pass); None decodes token by token.
+    docs/model.md; ~3x faster with 1 pass); None decodes token by token. slide: what an episode's session
+    re-encodes past max_future_frames (`RolloutSession`): 'anchored' (a fixed camera) or 'imagined'.
     """
 
     metadata = {'autoreset_mode': AutoresetMode.SAME_STEP, 'render_modes': ['rgb_array']}
@@ -84,7 +85,9 @@ class WorldModelVectorEnv(VectorEnv):
                  autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP, action_std_bound: float = 3.0,
                  max_depth_m: float = 10.0, val_fraction: float = 0.1, split_seed: int = 0,
                  device: str | torch.device | None = None, render_mode: str | None = None,
-                 decode_passes: int | None = None):
+                 decode_passes: int | None = None, slide: str = 'anchored'):
+        if slide not in SLIDES:
+            raise ValueError(f'slide must be one of {SLIDES}, got {slide!r}')
         if isinstance(model, (str, Path)):
             from ..model.checkpoint_kinds import load_world_model
             model = load_world_model(model, device or 'cpu')
@@ -98,6 +101,7 @@ class WorldModelVectorEnv(VectorEnv):
             raise ValueError(f'decode_passes={decode_passes} needs a model trained with parallel_decoding and '
                              f'1 <= decode_passes <= {tcfg.dynamics_tokens} (None: token by token)')
         self.decode_passes = decode_passes
+        self.slide = slide
         self.model = model.eval()
         self.num_envs, self.horizon = num_envs, horizon
         self.temperature, self.top_k = temperature, top_k
@@ -243,7 +247,7 @@ class WorldModelVectorEnv(VectorEnv):
             self._kill(env)
         seed = int(self.np_random.integers(0, 2 ** 63 - 1))
         session = self.model.start(ctx, n_samples=1, temperature=self.temperature, top_k=self.top_k, seed=seed,
-                                   passes=self.decode_passes)
+                                   passes=self.decode_passes, slide=self.slide)
         cohort = _Cohort(session, envs)
         self._cohorts.append(cohort)
         state = torch.cat([ctx['ee_pose'][:, -1].float(), ctx['gripper'][:, -1, None].float()], -1).numpy()

@@ -37,6 +37,7 @@ import torch
 from ..cli_types import nonneg_float, nonneg_int, positive_int
 from ..data.clip_dataset import ClipDataset
 from ..model.checkpoint import CheckpointError
+from ..model.rollout import SLIDES
 from ..viz import frame_tile, grid, save_png
 from . import metrics
 from .reconstruction import keys_for
@@ -150,12 +151,14 @@ def frames_of(clip: dict[str, Any], sl: slice) -> dict[str, Any]:
     return {k: v[sl] if torch.is_tensor(v) and v.dim() > 0 else v for k, v in clip.items()}
 
 
-def imagine(model, ctx: dict[str, torch.Tensor], plan: torch.Tensor, future_masks=None, **kwargs):
+def imagine(model, ctx: dict[str, torch.Tensor], plan: torch.Tensor, future_masks=None, slide: str = 'anchored',
+            **kwargs):
     """model.rollout within max_future_frames; past it, a session stepped through the whole plan (it slides
-    its context window over its own imagined frames). future_masks: known masks for mask guidance."""
+    its context window over its own imagined frames, as `slide` says). future_masks: known masks for mask
+    guidance."""
     if plan.shape[1] <= model.transformer.cfg.max_future_frames:
         return model.rollout(ctx, plan, future_masks=future_masks, **kwargs)
-    return model.start(ctx, **kwargs).step(plan, future_masks)
+    return model.start(ctx, slide=slide, **kwargs).step(plan, future_masks)
 
 
 def depth_uncertainty(depth: torch.Tensor, real: torch.Tensor, rng: np.random.Generator, per_window: int = 2000
@@ -188,7 +191,8 @@ class EvaluationInputError(ValueError):
 def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horizon: int = 8, samples: int = 4,
              temperature: float = 1.0, top_k: int | None = None, seed: int = 0, max_windows: int | None = None,
              stride: int | None = None, lpips_fn=None, progress: bool = True, action_following: bool = True,
-             i3d=None, i3d_size: int = 224, future_masks: str = 'predicted') -> dict[str, Any]:
+             i3d=None, i3d_size: int = 224, future_masks: str = 'predicted', slide: str = 'anchored'
+             ) -> dict[str, Any]:
     """Scores of every model (name -> WorldModel) and of the baselines on the windows of `split`, overall and
     per task (where the episodes name one), plus the action-following check.
 
@@ -196,11 +200,15 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
     clip's recorded future masks ('rendered': on sim data the exact masks stand in for masks rendered from the
     arm's model at the plan's joint positions), or 'both' (a second row per model, named '<model>, rendered
     masks'). Action following of a rendered row: the recorded plan with the recorded masks, the held pose with
-    the newest context mask repeated (a held arm's rendering); the mirrored plan has no known mask (no IK)."""
+    the newest context mask repeated (a held arm's rendering); the mirrored plan has no known mask (no IK).
+    slide: how a session past max_future_frames re-encodes its context (`RolloutSession`: 'anchored' or
+    'imagined')."""
     from tqdm import tqdm
 
     if future_masks not in FUTURE_MASKS:
         raise EvaluationInputError(f'future_masks must be one of {FUTURE_MASKS}, got {future_masks!r}')
+    if slide not in SLIDES:
+        raise EvaluationInputError(f'slide must be one of {SLIDES}, got {slide!r}')
     modes = {'predicted': [False], 'rendered': [True], 'both': [False, True]}[future_masks]
 
     first = next(iter(models.values()))
@@ -251,7 +259,7 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
             if rendered and not model.transformer.cfg.mask_guidance:
                 raise EvaluationInputError(f'--future-masks {future_masks}: {base} has no mask guidance')
             t = time.perf_counter()
-            r = imagine(model, ctx, plan, known, n_samples=samples, temperature=temperature, top_k=top_k,
+            r = imagine(model, ctx, plan, known, slide, n_samples=samples, temperature=temperature, top_k=top_k,
                         seed=seed + n)
             latency[name].append(time.perf_counter() - t)
             per, preds = [], []
@@ -273,7 +281,7 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
                     if rendered and kind == 'mirrored':
                         continue      # no known mask for a plan nobody executed
                     rr = r if kind == 'recorded' else imagine(
-                        model, ctx, plans[kind], held, n_samples=samples,
+                        model, ctx, plans[kind], held, slide, n_samples=samples,
                         temperature=temperature, top_k=top_k, seed=seed + n)
                     iou = metrics.mask_iou(rr.mask[0].flatten(0, 1).cpu(),
                                            real['robot_mask'].repeat(samples, 1, 1)).mean()
@@ -325,7 +333,7 @@ def evaluate(models: dict[str, Any], data: str | Path, split: str = 'val', horiz
         name: {str(hi): aggregate(per_bucket[hi])['mean'] for hi in per_bucket} for name, per_bucket in curve.items()}
     } if curve else None
     return {'windows': len(idx), 'context_frames': t0, 'horizon': horizon, 'samples': samples,
-            'future_masks': future_masks,
+            'future_masks': future_masks, 'slide': slide,
             'temperature': temperature, 'top_k': top_k, 'results': table, 'tasks': tasks,
             'action_following': following, 'horizon_curve': horizon_curve, 'depth_uncertainty': unc,
             'rollout_seconds': {k: {'mean': float(np.mean(v)), 'p95': float(np.percentile(v, 95))}
@@ -510,6 +518,10 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--future-masks', choices=FUTURE_MASKS, default='predicted',
                    help="mask guidance of the imagined frames: the model's predicted masks, the clips' recorded "
                    "future masks ('rendered': what a joint-space plan and the arm's model give), or both rows")
+    p.add_argument('--slide', choices=SLIDES, default='anchored',
+                   help="past max_future_frames (--horizon beyond it): what a slide re-encodes as the next context: "
+                   "the imagined frames with their static scene set back to the newest observed frame ('anchored', "
+                   "a fixed camera), or as imagined ('imagined', a camera that moves)")
     p.add_argument('--no-action-following', action='store_true',
                    help='skip the hold / mirrored-plan rollouts (3x fewer rollouts)')
     p.add_argument('--no-rewards', action='store_true',
@@ -555,7 +567,7 @@ def run(args: argparse.Namespace) -> int:
         report = evaluate(models, args.data, args.split, args.horizon, args.samples, args.temperature, args.top_k,
                           args.seed, args.max_windows, lpips_fn=lpips_fn, progress=not args.no_progress,
                           action_following=not args.no_action_following, i3d=i3d,
-                          future_masks=args.future_masks)
+                          future_masks=args.future_masks, slide=args.slide)
     except EvaluationInputError as exc:
         if created and not any(out.iterdir()):
             out.rmdir()                      # refused: leave no empty folder behind

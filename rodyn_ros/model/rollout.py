@@ -23,6 +23,10 @@ and marked valid, and as EE state the actions that produced them) are re-encoded
 cache is cleared and refilled with the new prefix, and stepping continues. Kept: the imagined frames, the
 actions, the generator's stream. Recomputed: context tokens, the context memory (and the reference frame the
 dynamics decoder blends with), the KV cache. Forgotten: everything older than the newest T0 frames.
+`slide='anchored'` (the default: a fixed camera) first sets the static scene of those frames back to the
+newest observed frame (`anchor_static`): what the decoder redrew of it would otherwise become the next
+reference, a little further off at every slide. `slide='imagined'` re-encodes them as they are (a camera
+that moves with the robot).
 """
 from __future__ import annotations
 
@@ -36,6 +40,10 @@ import torch.nn.functional as F
 from . import shift_predictor
 from .tokenizer import quantize_shift
 
+# What a slide re-encodes: the newest imagined frames as they are, or with their static scene set back to the
+# newest observed frame ('anchored': a fixed camera; `anchor_static`).
+Slide = Literal['anchored', 'imagined']
+SLIDES = ('anchored', 'imagined')
 CacheMode = Literal['persistent', 'reprefill', 'none']
 CACHE_MODES = ('persistent', 'reprefill', 'none')
 
@@ -75,6 +83,51 @@ def pooled_mask(mask: torch.Tensor, valid: torch.Tensor | None, size: int) -> to
 CONTEXT_KEYS = ('rgb', 'depth', 'robot_mask', 'robot_mask_valid', 'ee_pose', 'gripper')
 
 
+# A slide's static-scene anchor (`anchor_static`).
+ANCHOR_RGB = 24.0 / 255     # largest colour channel difference under which a pixel still looks observed
+ANCHOR_DEPTH = 0.04         # ... and depth difference, relative to the observed depth
+ANCHOR_MARGIN = 2           # pixels around the arm and the object that always stay imagined
+
+
+def dilate(region: torch.Tensor, px: int) -> torch.Tensor:
+    """(N, h, w) bool region grown by px pixels (a square)."""
+    if px <= 0:
+        return region
+    return F.max_pool2d(region.float()[:, None], 2 * px + 1, stride=1, padding=px)[:, 0] > 0
+
+
+def anchor_static(frame: dict[str, torch.Tensor], anchor: dict[str, torch.Tensor], changed: torch.Tensor | None,
+                  rgb_tol: float | None = None, depth_tol: float | None = None) -> dict[str, torch.Tensor]:
+    """An imagined context frame (rgb (N, h, w, 3) uint8, depth (N, h, w) metres, NaN invalid) with its static
+    scene set back to the observed `anchor` frame (same keys).
+
+    Static: outside `changed` ((N, h, w) bool: where the arm or an object is or was; None: unknown), or a pixel
+    that still looks like the anchor (within the tolerances; half of them snaps fully, a linear ramp to none at
+    the tolerance, so no seam; None: ANCHOR_RGB, ANCHOR_DEPTH). A pixel without observed depth keeps its imagined
+    depth.
+
+    Why: past max_future_frames a slide re-encodes imagined frames as the next context, and what the decoder
+    redrew of the scene (a blurred halo round the arm, a ghost of an arm that moved on) becomes the next
+    reference, so it grows at every slide. With a fixed camera the scene neither the arm nor an object changed
+    is the observed one."""
+    rgb_tol = ANCHOR_RGB if rgb_tol is None else rgb_tol
+    depth_tol = ANCHOR_DEPTH if depth_tol is None else depth_tol
+    rgb, ref_rgb = frame['rgb'].float() / 255, anchor['rgb'].float() / 255
+    d_rgb = (rgb - ref_rgb).abs().amax(-1) / rgb_tol
+    depth, ref_depth = frame['depth'], anchor['depth']
+    known = torch.isfinite(ref_depth) & (ref_depth > 0) & torch.isfinite(depth)
+    d_depth = torch.where(known, (depth - ref_depth).abs() / ref_depth.clamp_min(1e-6) / depth_tol,
+                          torch.zeros_like(depth))
+    w = (2 - 2 * torch.maximum(d_rgb, d_depth)).clamp(0, 1)
+    if changed is not None:
+        w = torch.where(changed, w, torch.ones_like(w))
+    out = dict(frame)
+    out['rgb'] = (w[..., None] * ref_rgb + (1 - w[..., None]) * rgb).mul(255).round().clamp(0, 255).to(
+        frame['rgb'].dtype)
+    out['depth'] = torch.where(known, w * ref_depth + (1 - w) * depth, depth)
+    return out
+
+
 def sampling_probs(logits: torch.Tensor, temperature: float, top_k: int | None) -> torch.Tensor:
     """The distribution a session samples a token from: softmax(logits / temperature) over the top_k."""
     logits = logits.float() / temperature
@@ -91,8 +144,10 @@ class RolloutSession:
     def __init__(self, model: torch.nn.Module, context: dict[str, torch.Tensor], n_samples: int = 1,
                  temperature: float = 1.0, top_k: int | None = None, seed: int | None = 0,
                  cache_mode: CacheMode = 'persistent', compiled: bool | None = None, passes: int | None = None,
-                 outputs: Outputs = 'frames'):
+                 outputs: Outputs = 'frames', slide: Slide = 'anchored'):
         cfg = model.transformer.cfg
+        if slide not in SLIDES:
+            raise ValueError(f'slide {slide!r} is not one of {SLIDES}')
         if outputs not in OUTPUTS:
             raise ValueError(f'outputs {outputs!r} is not one of {OUTPUTS}')
         if passes is not None:
@@ -134,12 +189,17 @@ class RolloutSession:
         self.window_frames = 0     # imagined frames since the current context window began
         self.slides = 0            # context windows re-encoded so far
         self.trace: list[torch.Tensor] | None = None   # set to [] to record the logits of every sampled token
+        self.slide_mode = slide
         ctx = {k: context[k].to(self.device) for k in CONTEXT_KEYS}
         # The newest T0 frames, one entry per frame with every CONTEXT_KEYS array per flat row: what a slide
         # re-encodes (imagined frames without mask guidance are kept as token ids until then).
         flat = {k: v.repeat_interleave(n_samples, 0) for k, v in ctx.items()}
         self._recent = [{k: flat[k][:, t].float() if k in ('ee_pose', 'gripper', 'robot_mask') else flat[k][:, t]
                          for k in CONTEXT_KEYS} for t in range(t0)]
+        # slide 'anchored': the newest observed frame, what a slide's imagined context is anchored to
+        self.anchor = {'rgb': flat['rgb'][:, -1], 'depth': flat['depth'][:, -1].float(),
+                       'robot': (flat['robot_mask'][:, -1] > 0.5) & flat['robot_mask_valid'][:, -1, None, None]}
+        self.anchor_layer = None   # the observed frame's object layer (full resolution), set by _begin_window
         self._begin_window(ctx, repeat=n_samples)
 
     # -- public --------------------------------------------------------------------------------------------
@@ -188,6 +248,9 @@ class RolloutSession:
             with torch.no_grad():
                 layer = torch.sigmoid(tok.object_layer(memory).float())
             self.shift_layer = pooled_mask(layer, None, self.cfg.mask_size)[:, 0].repeat_interleave(repeat, 0)
+            self.window_layer = layer[:, 0].repeat_interleave(repeat, 0)     # full resolution (a slide's anchor)
+            if self.anchor_layer is None:
+                self.anchor_layer = self.window_layer
             self.shift_px = torch.zeros(self.flat_batch, 2, device=self.device)     # the object's shift so far
             self.shift_prev = torch.zeros_like(self.shift_px)                        # its last step
             state = ee_state(ctx['ee_pose'][:, -1], ctx['gripper'][:, -1])
@@ -224,10 +287,26 @@ class RolloutSession:
         for e in entries:
             if 'rgb' not in e:   # decoded lazily (no mask guidance): decode now
                 e.update(self._as_context(self._decode(e.pop('ids'), e.pop('memory')), e['action']))
+        if self.slide_mode == 'anchored':
+            entries = [{**e, **anchor_static(e, self.anchor, self._changed(e))} for e in entries]
         ctx = {k: torch.stack([e[k] for e in entries], dim=1) for k in CONTEXT_KEYS}
         self._recent = entries
         self._begin_window(ctx, repeat=1)
         self.slides += 1
+
+    def _changed(self, entry: dict[str, torch.Tensor]) -> torch.Tensor | None:
+        """Where an imagined context frame may differ from the observed anchor: the arm (there now, or in the
+        anchor) and the object (where it was, where it is now), grown by ANCHOR_MARGIN; None where that is not
+        known (no robot mask, or no object layer: a moved object could be anywhere)."""
+        if self.anchor_layer is None or not bool(entry['robot_mask_valid'].all()):
+            return None
+        h, w = entry['depth'].shape[-2:]
+        now = shift_predictor.moved(self.window_layer, self.shift_px, self.model.tokenizer.cfg.resolution)
+        objects = torch.stack([self.anchor_layer, now]).float()
+        if objects.shape[-2:] != (h, w):
+            objects = F.interpolate(objects, size=(h, w), mode='bilinear', align_corners=False)
+        region = (entry['robot_mask'] > 0.5) | self.anchor['robot'] | (objects > 0.1).any(0)
+        return dilate(region, ANCHOR_MARGIN)
 
     def _frame_done(self, frame: dict[str, torch.Tensor] | None, action: torch.Tensor,
                     ids: torch.Tensor | None = None, known_mask: torch.Tensor | None = None) -> None:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .rollout import CacheMode, Outputs, RolloutResult, RolloutSession, context_actions, pooled_mask
+from .rollout import CacheMode, Outputs, RolloutResult, RolloutSession, Slide, context_actions, pooled_mask
 from .tokenizer import Tokenizer
 from .transformer import WorldTransformer
 
@@ -32,13 +32,16 @@ class WorldModel(nn.Module):
 
     def start(self, context: dict[str, torch.Tensor], n_samples: int = 1, temperature: float = 1.0,
               top_k: int | None = None, seed: int | None = 0, cache_mode: CacheMode = 'persistent',
-              passes: int | None = None, outputs: Outputs = 'frames') -> RolloutSession:
+              passes: int | None = None, outputs: Outputs = 'frames', slide: Slide = 'anchored') -> RolloutSession:
         """Begin a stepwise rollout from T0 observed frames (B contexts x n_samples imagined futures each);
         `RolloutSession.step` then imagines one frame per action. passes=P decodes each frame in P parallel
         passes (models trained with parallel_decoding); None token by token. outputs='scores' decodes only the
-        robot mask of each imagined frame (rewards and masks; no rgb / depth). See `rodyn_ros.model.rollout`."""
+        robot mask of each imagined frame (rewards and masks; no rgb / depth). slide: what a slide past
+        max_future_frames re-encodes: 'anchored' (the imagined frames with their static scene set back to the newest
+        observed frame: a fixed camera) or 'imagined' (as imagined: a camera that moves). See
+        `rodyn_ros.model.rollout`."""
         return RolloutSession(self, context, n_samples, temperature, top_k, seed, cache_mode, passes=passes,
-                              outputs=outputs)
+                              outputs=outputs, slide=slide)
 
     def _check_horizon(self, horizon: int) -> None:
         """One call imagines 1..max_future_frames frames (a `start` session slides past that)."""

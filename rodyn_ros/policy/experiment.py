@@ -53,6 +53,7 @@ class ImitationConfig:
     imagined_samples: int = 4
     synth_seed: int = 0
     synth_batch: int = 16
+    synth_slide: str = 'anchored'
     temperature: float = 1.0
     top_k: int | None = 100
     points: int = 512
@@ -161,7 +162,7 @@ def prepare_data(cfg: ImitationConfig, root: Path, task: str, progress: bool) ->
     info['demo_summary'] = summary['per_task']
     if not _stage(f'{task}: imagine {cfg.imagined_samples} sample(s) per demo (rodyn synthesize)', False):
         synth_cfg = SynthConfig(samples=cfg.imagined_samples, seed=cfg.synth_seed, batch=cfg.synth_batch,
-                                temperature=cfg.temperature, top_k=cfg.top_k)
+                                temperature=cfg.temperature, top_k=cfg.top_k, slide=cfg.synth_slide)
         s = synthesize(demos, cfg.world_model, imagined, synth_cfg, progress=progress)
         info['synth'] = {k: s[k] for k in ('new_frames', 'seconds') if k in s}
     ws = Workspace.parse(cfg.workspace) if cfg.workspace is not None else Workspace()

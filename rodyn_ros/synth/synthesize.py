@@ -37,7 +37,7 @@ from ..config import ConfigError, load_config, to_dict
 from ..data.clip_dataset import episode_origin, open_stores
 from ..data.clip_store import REQUIRED_KEYS, ClipStore, ClipStoreError
 from ..model.checkpoint import CheckpointError, read_meta
-from ..model.rollout import CONTEXT_KEYS, RolloutSession
+from ..model.rollout import CONTEXT_KEYS, SLIDES, RolloutSession
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +63,9 @@ class SynthConfig:
     compiled: bool = False             # compiled fixed-shape decode step (rodyn_ros.model.fast_decode)
     decode_passes: int | None = None   # P: each frame in P parallel passes (parallel_decoding checkpoints);
                                        # null: token by token
+    slide: str = 'anchored'            # past max_future_frames the session slides its context: anchored (its
+                                       # static scene set back to the real context frame: a fixed camera) or
+                                       # imagined (as imagined: a camera that moves)
 
     def __post_init__(self) -> None:
         if self.samples < 1:
@@ -71,6 +74,8 @@ class SynthConfig:
             raise ConfigError(f'batch must be >= 1, got {self.batch}')
         if self.decode_passes is not None and self.decode_passes < 1:
             raise ConfigError(f'decode_passes must be >= 1 or null, got {self.decode_passes}')
+        if self.slide not in SLIDES:
+            raise ConfigError(f'slide must be one of {SLIDES}, got {self.slide!r}')
         if self.top_k is not None and self.top_k < 1:
             raise ConfigError(f'top_k must be >= 1 or null, got {self.top_k}')
         if self.split not in ('train', 'val', 'all'):
@@ -87,12 +92,16 @@ class Job:
     source_uid: str
     length: int
 
-    def key(self, seed: int, sha256: str, passes: int | None = None) -> str:
-        return imagined_uid(self.source_uid, self.sample, seed, sha256, passes)
+    def key(self, cfg: SynthConfig, sha256: str) -> str:
+        return imagined_uid(self.source_uid, self.sample, cfg.seed, sha256, cfg.decode_passes, cfg.slide)
 
 
-def imagined_uid(source_uid: str, sample: int, seed: int, sha256: str, passes: int | None = None) -> str:
-    return f'imagined:{source_uid}:seed{seed}:sample{sample}:{sha256[:16]}' + (f':passes{passes}' if passes else '')
+def imagined_uid(source_uid: str, sample: int, seed: int, sha256: str, passes: int | None = None,
+                 slide: str = 'imagined') -> str:
+    """An imagined episode's uid: what made it. Episodes imagined before slides could be anchored have no
+    slide part (their slides re-encoded the frames as imagined)."""
+    return (f'imagined:{source_uid}:seed{seed}:sample{sample}:{sha256[:16]}' + (f':passes{passes}' if passes else '')
+            + (':anchored' if slide == 'anchored' else ''))
 
 
 def row_seed(seed: int, source_uid: str, sample: int) -> int:
@@ -108,11 +117,11 @@ class RowSeededSession(RolloutSession):
 
     def __init__(self, model: torch.nn.Module, context: dict[str, torch.Tensor], row_seeds: list[int],
                  temperature: float = 1.0, top_k: int | None = None, compiled: bool = False,
-                 passes: int | None = None):
+                 passes: int | None = None, slide: str = 'anchored'):
         if len(row_seeds) != context['rgb'].shape[0]:
             raise ValueError(f'{len(row_seeds)} row seeds for {context["rgb"].shape[0]} contexts')
         super().__init__(model, context, n_samples=1, temperature=temperature, top_k=top_k, seed=None,
-                         compiled=compiled, passes=passes)
+                         compiled=compiled, passes=passes, slide=slide)
         self.row_rngs = [np.random.default_rng(s) for s in row_seeds]
 
     def _draw(self, probs: torch.Tensor) -> torch.Tensor:
@@ -327,14 +336,14 @@ def synthesize(data: str | Path, checkpoint: str | Path | None, out: str | Path,
                                      chunk_frames=int(src.attrs.get('chunk_frames', 16)),
                                      attrs={'converter': 'rodyn synthesize', 'imagined': True})
     have = {e.get('uid') for e in store.episodes}
-    todo = [j for j in jobs if j.key(cfg.seed, sha, cfg.decode_passes) not in have]
+    todo = [j for j in jobs if j.key(cfg, sha) not in have]
     masks = _ContextMasks(cfg.context_masks, cfg.mask_net, dev)
     total = sum(j.length - t0 for j in todo)
     bar = tqdm(total=total, desc='imagined frames', unit='frame', disable=not progress)
     t_start = time.perf_counter()
     frames = written = 0
     chunk = model.transformer.cfg.max_future_frames
-    keys = {id(j): j.key(cfg.seed, sha, cfg.decode_passes) for j in todo}
+    keys = {id(j): j.key(cfg, sha) for j in todo}
     try:
         for b0 in range(0, len(todo), cfg.batch):
             with store.writing():   # re-read: another run into the same --out may have committed meanwhile
@@ -359,7 +368,7 @@ def synthesize(data: str | Path, checkpoint: str | Path | None, out: str | Path,
                                                        horizon - (j.length - t0), axis=0)])
                              for j in batch]).astype(np.float32)
             session = RowSeededSession(model, context, [row_seed(cfg.seed, j.source_uid, j.sample) for j in batch],
-                                       cfg.temperature, cfg.top_k, cfg.compiled, cfg.decode_passes)
+                                       cfg.temperature, cfg.top_k, cfg.compiled, cfg.decode_passes, cfg.slide)
             parts: list[Any] = []
             for k0 in range(0, horizon, chunk):
                 res = session.step(torch.from_numpy(acts[:, k0:k0 + chunk]))
@@ -397,7 +406,7 @@ def _episode_info(src: Any, job: Job, cfg: SynthConfig, ckpt_path: Path, sha: st
     info_src = src.episodes[job.episode]
     source_store = info_src.get('store', str(src.path))
     info = {
-        'uid': job.key(cfg.seed, sha, cfg.decode_passes),
+        'uid': job.key(cfg, sha),
         'source': f'rodyn synthesize: episode {job.episode} of {source_store}, sample {job.sample}',
         'source_kind': 'imagined',
         'imagined': True,
@@ -411,6 +420,7 @@ def _episode_info(src: Any, job: Job, cfg: SynthConfig, ckpt_path: Path, sha: st
             'row_seed': row_seed(cfg.seed, job.source_uid, job.sample),
             'temperature': cfg.temperature, 'top_k': cfg.top_k,
             'decode_passes': cfg.decode_passes,   # null: token by token
+            'slide': cfg.slide,
             'real_context_frames': t0,
             'note': f'frames 0..{t0 - 1} are the source episode\'s real context frames; frames {t0}.. are '
                     'imagined from its recorded actions',
@@ -450,6 +460,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--compiled', action='store_true', help='compiled decode step (fast_decode)')
     p.add_argument('--decode-passes', type=int, help='decode each frame in this many parallel passes (checkpoints '
                                                      'trained with parallel_decoding; default: token by token)')
+    p.add_argument('--slide', choices=list(SLIDES),
+                   help='past max_future_frames: what a slide re-encodes (default anchored: the static scene set back '
+                        'to the real context frame, a fixed camera; imagined: as imagined, a camera that moves)')
     p.add_argument('--device', default='cpu', help='cpu, cuda, cuda:1, or auto')
     p.add_argument('--threads', type=int, default=0, help='torch CPU threads (0: torch default)')
     p.add_argument('--no-progress', action='store_true')
@@ -460,7 +473,7 @@ def config_from_args(args: argparse.Namespace) -> SynthConfig:
     overrides = {k: v for k, v in (('samples', args.samples), ('split', args.split), ('batch', args.batch),
                                    ('seed', args.seed), ('temperature', args.temperature), ('top_k', args.top_k),
                                    ('context_masks', args.context_masks), ('mask_net', args.mask_net),
-                                   ('decode_passes', args.decode_passes),
+                                   ('decode_passes', args.decode_passes), ('slide', args.slide),
                                    ('episodes', parse_episodes(args.episodes))) if v is not None}
     if args.compiled:
         overrides['compiled'] = True
