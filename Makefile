@@ -169,9 +169,9 @@ motion: setup
 	$(R) evaluate --checkpoint $(MO)/motion --ablation "blend (control)=$(MO)/blend" \
 	  --ablation "shipped default=models/default/world_model" --data out/data/heldout.zarr $(MO_EVAL) \
 	  --out $(MO)/eval_heldout
-	$(R) evaluate --checkpoint $(MO)/motion --data out/data/long.zarr --horizon 64 --no-action-following \
+	$(R) evaluate --checkpoint $(MO)/motion --data out/data/long.zarr --horizon 64 --no-action-following --slide imagined \
 	  $(MO_EVAL) --out $(MO)/eval_long
-	$(R) evaluate --checkpoint $(MO)/motion --data out/data/long_heldout.zarr --horizon 64 --no-action-following \
+	$(R) evaluate --checkpoint $(MO)/motion --data out/data/long_heldout.zarr --horizon 64 --no-action-following --slide imagined \
 	  $(MO_EVAL) --out $(MO)/eval_long_heldout
 	$(R) eval-clouds --checkpoint $(MO)/motion --data $(DATA) --split val --out $(MO)/clouds
 
@@ -326,7 +326,11 @@ shift-predictor: setup
 	$(R) sim --config config/sim_long.yaml --tasks family:heldout --episodes 0 --val-episodes 5 --seed 7 \
 	  --out out/data/long_heldout.zarr
 	for t in shift_more shift_more_600; do $(R) evaluate --checkpoint $(OM)/$$t --data out/data/long_heldout.zarr \
-	  --horizon 64 --no-action-following $(MO_EVAL) --out $(OM)/eval_long_heldout_$$t || exit 1; done
+	  --horizon 64 --no-action-following --slide imagined $(MO_EVAL) --out $(OM)/eval_long_heldout_$$t || exit 1; done
+	# anchored slides (docs/model.md "Anchored slides"), with the predicted and with the rendered (recorded) masks
+	for m in predicted rendered; do $(R) evaluate --checkpoint $(OM)/shift_more_600 --data out/data/long_heldout.zarr \
+	  --horizon 64 --no-action-following --slide anchored --future-masks $$m $(MO_EVAL) \
+	  --out $(OM)/eval_long_heldout_anchored_$$m || exit 1; done
 	# the samples' noise: the same 40 held-out windows with another sampling seed
 	for t in shift_more_600; do $(R) evaluate --checkpoint $(OM)/$$t --data out/data/heldout.zarr $(MO_EVAL) --seed 1 \
 	  --out $(OM)/eval_heldout_$${t}_seed1 || exit 1; done

@@ -8,8 +8,8 @@ and the imagined episode go through the DP3 export (workspace crop, farthest-poi
 is scored: the share of the real object points (the store's object mask, back-projected and cropped like the
 export) and of the real robot points with an imagined cloud point within `near_m` (2 cm), per task. The real
 (sampled) cloud's own coverage of those points is reported beside it: the ceiling a perfect model reaches
-after the export's sampling. Everything lives under --out and a rerun resumes (synthesize and the exports
-skip what is there).
+after the export's sampling. Everything lives under --out and a rerun with the same settings resumes (synthesize
+and the exports skip what is there; `settings.json` records them, and a rerun with others is refused).
 """
 from __future__ import annotations
 
@@ -26,6 +26,7 @@ import zarr
 
 from ..cli_types import positive_int
 from ..config import ConfigError
+from ..model.rollout import SLIDES
 
 NEAR_M = 0.02
 
@@ -98,17 +99,35 @@ def cloud_fidelity(real_dp3: str | Path, imagined_dp3: str | Path, real_store: s
 
 def evaluate_clouds(checkpoint: str | Path | None, data: str | Path, out: str | Path, split: str = 'val',
                     samples: int = 1, max_frames: int = 400, points: int = 512, seed: int = 0,
-                    decode_passes: int | None = None, progress: bool = True) -> dict[str, Any]:
-    """Synthesize the split's episodes whole, export both to DP3 clouds, score them (module docstring)."""
+                    decode_passes: int | None = None, progress: bool = True, slide: str = 'anchored'
+                    ) -> dict[str, Any]:
+    """Synthesize the split's episodes whole, export both to DP3 clouds, score them (module docstring).
+    slide: what the synthesis re-encodes at a slide (SynthConfig.slide)."""
     from ..data.point_cloud import Workspace
     from ..synth.dp3_export import export_dp3
     from ..synth.synthesize import SynthConfig, synthesize
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    # A rerun resumes what is under --out, so it must be the same run: another setting would add its episodes to
+    # the imagined store while the exports made before are kept.
+    settings = {'checkpoint': str(checkpoint) if checkpoint else None, 'data': str(data), 'split': split,
+                'samples': samples, 'points': points, 'seed': seed, 'decode_passes': decode_passes, 'slide': slide}
+    recorded = out / 'settings.json'
+    if recorded.is_file():
+        before = json.loads(recorded.read_text())
+        differ = sorted(k for k in settings if before.get(k) != settings[k])
+        if differ:
+            raise ValueError(f'{out} holds an eval-clouds run with other settings ({", ".join(differ)}): '
+                             'choose another --out, or remove it')
+    elif (out / 'imagined.zarr').exists():
+        raise ValueError(f'{out} holds an imagined store of an unknown run: choose another --out, or remove it')
+    else:
+        recorded.write_text(json.dumps(settings, indent=2))
     imagined = out / 'imagined.zarr'
     synth = synthesize(data, checkpoint, imagined, SynthConfig(samples=samples, seed=seed, split=split,
-                                                              decode_passes=decode_passes), progress=progress)
+                                                              decode_passes=decode_passes, slide=slide),
+                       progress=progress)
     dp3 = {'real': out / 'dp3_real.zarr', 'imagined': out / 'dp3_imagined.zarr'}
     for key, src, origin, sp in (('real', data, 'real', split), ('imagined', imagined, 'imagined', 'all')):
         if not dp3[key].exists():
@@ -116,7 +135,7 @@ def evaluate_clouds(checkpoint: str | Path | None, data: str | Path, out: str | 
     report = cloud_fidelity(dp3['real'], dp3['imagined'], data, max_frames, seed=seed)
     report.update({'checkpoint': str(checkpoint) if checkpoint else 'models/default/world_model (bundled)',
                    'checkpoint_sha256': synth['checkpoint_sha256'], 'data': str(data), 'split': split,
-                   'samples': samples, 'episodes': synth['episodes']})
+                   'samples': samples, 'episodes': synth['episodes'], 'slide': slide})
     (out / 'results.json').write_text(json.dumps(report, indent=2))
     (out / 'table.md').write_text(markdown(report) + '\n')
     return report
@@ -149,6 +168,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--max-frames', type=positive_int, default=400, help='frames scored at most (evenly drawn)')
     p.add_argument('--points', type=positive_int, default=512, help='points per cloud (the DP3 export)')
     p.add_argument('--passes', type=positive_int, help='decode each frame in P parallel passes')
+    p.add_argument('--slide', choices=list(SLIDES), default='anchored',
+                   help='what the synthesis re-encodes at a slide (rodyn synthesize --slide)')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--out', required=True, help='folder: imagined store, DP3 exports, results.json, table.md')
     p.add_argument('--no-progress', action='store_true')
@@ -158,7 +179,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
 def run(args: argparse.Namespace) -> int:
     try:
         report = evaluate_clouds(args.checkpoint, args.data, args.out, args.split, args.samples, args.max_frames,
-                                 args.points, args.seed, args.passes, progress=not args.no_progress)
+                                 args.points, args.seed, args.passes, progress=not args.no_progress,
+                                 slide=args.slide)
     except ValueError as exc:
         raise ConfigError(str(exc)) from exc
     if not report['frames']:
