@@ -197,7 +197,8 @@ def test_session_slides_its_context_window_past_max_future_frames(mask_guidance,
     assert (r.rgb[:, :, 4:8].int() - fresh.rgb.int()).abs().max() <= 1
     if slide == 'anchored':   # and that is not the imagined one
         other = wm.start(ctx, n_samples=1, temperature=0, slide='imagined').step(long_plan)
-        assert torch.equal(other.rgb[:, :, :4], r.rgb[:, :, :4]) and not torch.equal(other.rgb[:, :, 4:], r.rgb[:, :, 4:])
+        assert torch.equal(other.rgb[:, :, :4], r.rgb[:, :, :4])
+        assert not torch.equal(other.rgb[:, :, 4:], r.rgb[:, :, 4:])
     torch.testing.assert_close(r.reward[:, :, 4:8], fresh.reward, atol=1e-5, rtol=1e-5)
 
 
