@@ -140,8 +140,12 @@ def test_an_anchored_slide_keeps_the_arm_and_the_object_where_it_was_and_is_as_i
     for region in (was, now, arm > 0.5, session.anchor['robot']):
         assert changed[dilate(region, ANCHOR_MARGIN)].all()
     assert not changed[~dilate(was | now | (arm > 0.5) | session.anchor['robot'], ANCHOR_MARGIN)].any()
-    entry['robot_mask_valid'] = torch.zeros(2, dtype=torch.bool)    # no mask: where the arm is is not known
-    assert session._changed(entry) is None
+    # a row without a robot mask (here or in the observed frame): where the arm is is not known, nothing is static
+    entry['robot_mask_valid'] = torch.tensor([False, True])
+    assert session._changed(entry)[0].all() and torch.equal(session._changed(entry)[1], changed[1])
+    entry['robot_mask_valid'] = torch.ones(2, dtype=torch.bool)
+    session.anchor['robot_valid'] = torch.tensor([True, False])
+    assert session._changed(entry)[1].all() and torch.equal(session._changed(entry)[0], changed[0])
 
 
 def test_the_predictor_needs_the_code_tokens_and_mask_guidance():

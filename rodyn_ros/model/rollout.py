@@ -198,7 +198,7 @@ class RolloutSession:
                          for k in CONTEXT_KEYS} for t in range(t0)]
         # slide 'anchored': the newest observed frame, what a slide's imagined context is anchored to
         self.anchor = {'rgb': flat['rgb'][:, -1], 'depth': flat['depth'][:, -1].float(),
-                       'robot': (flat['robot_mask'][:, -1] > 0.5) & flat['robot_mask_valid'][:, -1, None, None]}
+                       'robot': flat['robot_mask'][:, -1] > 0.5, 'robot_valid': flat['robot_mask_valid'][:, -1]}
         self.anchor_layer = None   # the observed frame's object layer (full resolution), set by _begin_window
         self._begin_window(ctx, repeat=n_samples)
 
@@ -296,9 +296,10 @@ class RolloutSession:
 
     def _changed(self, entry: dict[str, torch.Tensor]) -> torch.Tensor | None:
         """Where an imagined context frame may differ from the observed anchor: the arm (there now, or in the
-        anchor) and the object (where it was, where it is now), grown by ANCHOR_MARGIN; None where that is not
-        known (no robot mask, or no object layer: a moved object could be anywhere)."""
-        if self.anchor_layer is None or not bool(entry['robot_mask_valid'].all()):
+        anchor) and the object (where it was, where it is now), grown by ANCHOR_MARGIN. Not known: None without
+        an object layer (a moved object could be anywhere); the whole frame of a row where either frame has no
+        robot mask."""
+        if self.anchor_layer is None:
             return None
         h, w = entry['depth'].shape[-2:]
         now = shift_predictor.moved(self.window_layer, self.shift_px, self.model.tokenizer.cfg.resolution)
@@ -306,7 +307,8 @@ class RolloutSession:
         if objects.shape[-2:] != (h, w):
             objects = F.interpolate(objects, size=(h, w), mode='bilinear', align_corners=False)
         region = (entry['robot_mask'] > 0.5) | self.anchor['robot'] | (objects > 0.1).any(0)
-        return dilate(region, ANCHOR_MARGIN)
+        unknown = ~(entry['robot_mask_valid'].bool() & self.anchor['robot_valid'].bool())
+        return dilate(region, ANCHOR_MARGIN) | unknown[:, None, None]
 
     def _frame_done(self, frame: dict[str, torch.Tensor] | None, action: torch.Tensor,
                     ids: torch.Tensor | None = None, known_mask: torch.Tensor | None = None) -> None:
