@@ -331,6 +331,9 @@ shift-predictor: setup
 	for m in predicted rendered; do $(R) evaluate --checkpoint $(OM)/shift_more_600 --data out/data/long_heldout.zarr \
 	  --horizon 64 --no-action-following --slide anchored --future-masks $$m $(MO_EVAL) \
 	  --out $(OM)/eval_long_heldout_anchored_$$m || exit 1; done
+	# where the policy looks: whole validation episodes imagined with each slide, as DP3 clouds
+	for s in anchored imagined; do $(R) eval-clouds --checkpoint $(OM)/shift_more_600 --data $(DATA) --split val \
+	  --slide $$s --out $(OM)/clouds_default_$$s || exit 1; done
 	# the samples' noise: the same 40 held-out windows with another sampling seed
 	for t in shift_more_600; do $(R) evaluate --checkpoint $(OM)/$$t --data out/data/heldout.zarr $(MO_EVAL) --seed 1 \
 	  --out $(OM)/eval_heldout_$${t}_seed1 || exit 1; done
