@@ -331,6 +331,16 @@ shift-predictor: setup
 	for m in predicted rendered; do $(R) evaluate --checkpoint $(OM)/shift_more_600 --data out/data/long_heldout.zarr \
 	  --horizon 64 --no-action-following --slide anchored --future-masks $$m $(MO_EVAL) \
 	  --out $(OM)/eval_long_heldout_anchored_$$m || exit 1; done
+	# the 'step' predictor trained again on three times the layouts (ar_more3's token cache), moved onto ar_more_600
+	d=$(OM)/ar_shift_step3; test -d $$d || { mkdir -p $$d && cp $(OM)/ar_more3/tokens_*.npz $$d/; }; \
+	  $(R) train-ar $(SP_TRAIN) --data out/data/train46.zarr,out/data/train46b.zarr,out/data/train46c.zarr \
+	  --set model.shift_target=step --out $$d
+	$(R) export $(OM)/ar_more_600/world_model $(OM)/shift_more_600_sp3 --half --force \
+	  --shift-predictor $(OM)/ar_shift_step3/world_model
+	$(R) evaluate --checkpoint $(OM)/shift_more_600_sp3 --data $(DATA) $(MO_EVAL) --split val \
+	  --out $(OM)/eval_val_shift_more_600_sp3
+	$(R) evaluate --checkpoint $(OM)/shift_more_600_sp3 --data out/data/heldout.zarr $(MO_EVAL) \
+	  --out $(OM)/eval_heldout_shift_more_600_sp3
 	# where the policy looks: whole validation episodes imagined with each slide, as DP3 clouds
 	for s in anchored imagined; do $(R) eval-clouds --checkpoint $(OM)/shift_more_600 --data $(DATA) --split val \
 	  --slide $$s --out $(OM)/clouds_default_$$s || exit 1; done
