@@ -10,7 +10,8 @@ world_model: null            # world-model checkpoint prefix for rodyn synthesiz
 imagined_samples: 4          # imagined episodes per demo (variant real_imagined uses all; imagined uses sample 0)
 synth_seed: 0                # rodyn synthesize --seed
 synth_batch: 16              # episode x sample rows imagined together
-synth_slide: anchored        # rodyn synthesize --slide: anchored (a fixed camera) or imagined
+synth_slide: imagined        # rodyn synthesize --slide: imagined, or anchored (no better policies here:
+                             # docs/imitation_experiment.md "Anchored slides")
 temperature: 1.0             # token sampling temperature of the imagination
 top_k: 100                   # sample among the k most likely tokens (null: all)
 points: 512                  # points per cloud (rodyn export-dp3 --points; DP3 trains on 512)

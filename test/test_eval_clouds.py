@@ -39,8 +39,8 @@ def test_eval_clouds_scores_whole_imagined_episodes_per_task_and_resumes(tmp_pat
     assert {p.name: p.stat().st_mtime_ns for p in (out / 'dp3_real.zarr', out / 'dp3_imagined.zarr')} == before
     again = json.loads((out / 'results.json').read_text())
     assert np.isclose(again['object_points_kept'] or 0, res['object_points_kept'] or 0)
-    assert res['slide'] == 'anchored' and json.loads((out / 'settings.json').read_text())['slide'] == 'anchored'
+    assert res['slide'] == 'imagined' and json.loads((out / 'settings.json').read_text())['slide'] == 'imagined'
     # a rerun with other settings would mix its episodes into the store the exports were made from: refused
-    assert main([*args, '--slide', 'imagined']) == 2
+    assert main([*args, '--slide', 'anchored']) == 2
     assert 'other settings (slide)' in capsys.readouterr().err
     assert ClipStore(out / 'imagined.zarr').n_episodes == res['episodes']

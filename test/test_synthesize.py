@@ -132,18 +132,18 @@ def test_parallel_decoding_rows_are_batch_independent_and_recorded(tiny, tmp_pat
     synthesize(SAMPLE_DATASET, par, tmp_path / 'b1.zarr', SynthConfig(batch=1, **cfg), progress=False)
     b3, b1 = ClipStore(tmp_path / 'b3.zarr'), ClipStore(tmp_path / 'b1.zarr')
     by_key = {e['uid']: i for i, e in enumerate(b3.episodes)}
-    assert len(by_key) == 4 and all(u.endswith(':passes1:anchored') for u in by_key)
+    assert len(by_key) == 4 and all(u.endswith(':passes1') for u in by_key)
     for i, info in enumerate(b1.episodes):
-        assert info['provenance']['decode_passes'] == 1 and info['provenance']['slide'] == 'anchored'
+        assert info['provenance']['decode_passes'] == 1 and info['provenance']['slide'] == 'imagined'
         assert_same_rows(b1.episode(i), b3.episode(by_key[info['uid']]))
     summary = synthesize(SAMPLE_DATASET, par, tmp_path / 'b3.zarr', SynthConfig(samples=1, episodes=[0]),
                          progress=False)
     assert summary['new_episodes'] == 1 and ClipStore(tmp_path / 'b3.zarr').n_episodes == 5
-    # the slide is part of the uid too; 'imagined' slides keep the uids of the stores made before anchoring
-    summary = synthesize(SAMPLE_DATASET, par, tmp_path / 'b3.zarr', SynthConfig(**cfg, slide='imagined'),
+    # an anchored slide is part of the uid too ('imagined' keeps the uids of the stores made before anchoring)
+    summary = synthesize(SAMPLE_DATASET, par, tmp_path / 'b3.zarr', SynthConfig(**cfg, slide='anchored'),
                          progress=False)
     assert summary['new_episodes'] == 4
-    assert sum(e['uid'].endswith(':passes1') for e in ClipStore(tmp_path / 'b3.zarr').episodes) == 4
+    assert sum(e['uid'].endswith(':passes1:anchored') for e in ClipStore(tmp_path / 'b3.zarr').episodes) == 4
     with pytest.raises(ConfigError, match='slide'):
         SynthConfig(slide='observed')
     with pytest.raises(ConfigError, match='parallel_decoding'):

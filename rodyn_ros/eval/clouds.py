@@ -99,7 +99,7 @@ def cloud_fidelity(real_dp3: str | Path, imagined_dp3: str | Path, real_store: s
 
 def evaluate_clouds(checkpoint: str | Path | None, data: str | Path, out: str | Path, split: str = 'val',
                     samples: int = 1, max_frames: int = 400, points: int = 512, seed: int = 0,
-                    decode_passes: int | None = None, progress: bool = True, slide: str = 'anchored'
+                    decode_passes: int | None = None, progress: bool = True, slide: str = 'imagined'
                     ) -> dict[str, Any]:
     """Synthesize the split's episodes whole, export both to DP3 clouds, score them (module docstring).
     slide: what the synthesis re-encodes at a slide (SynthConfig.slide)."""
@@ -168,8 +168,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--max-frames', type=positive_int, default=400, help='frames scored at most (evenly drawn)')
     p.add_argument('--points', type=positive_int, default=512, help='points per cloud (the DP3 export)')
     p.add_argument('--passes', type=positive_int, help='decode each frame in P parallel passes')
-    p.add_argument('--slide', choices=list(SLIDES), default='anchored',
-                   help='what the synthesis re-encodes at a slide (rodyn synthesize --slide)')
+    p.add_argument('--slide', choices=list(SLIDES), default='imagined',
+                   help='what the synthesis re-encodes at a slide (rodyn synthesize --slide; default as it: imagined)')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--out', required=True, help='folder: imagined store, DP3 exports, results.json, table.md')
     p.add_argument('--no-progress', action='store_true')

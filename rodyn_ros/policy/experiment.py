@@ -53,7 +53,7 @@ class ImitationConfig:
     imagined_samples: int = 4
     synth_seed: int = 0
     synth_batch: int = 16
-    synth_slide: str = 'anchored'
+    synth_slide: str = 'imagined'
     temperature: float = 1.0
     top_k: int | None = 100
     points: int = 512

@@ -63,9 +63,10 @@ class SynthConfig:
     compiled: bool = False             # compiled fixed-shape decode step (rodyn_ros.model.fast_decode)
     decode_passes: int | None = None   # P: each frame in P parallel passes (parallel_decoding checkpoints);
                                        # null: token by token
-    slide: str = 'anchored'            # past max_future_frames the session slides its context: anchored (its
-                                       # static scene set back to the real context frame: a fixed camera) or
-                                       # imagined (as imagined: a camera that moves)
+    slide: str = 'imagined'            # past max_future_frames the session slides its context: imagined (the
+                                       # frames as imagined) or anchored (their static scene set back to the
+                                       # real context frame). imagined: the imitation experiment trained no
+                                       # better policies on anchored episodes (docs/imitation_experiment.md)
 
     def __post_init__(self) -> None:
         if self.samples < 1:
@@ -117,7 +118,7 @@ class RowSeededSession(RolloutSession):
 
     def __init__(self, model: torch.nn.Module, context: dict[str, torch.Tensor], row_seeds: list[int],
                  temperature: float = 1.0, top_k: int | None = None, compiled: bool = False,
-                 passes: int | None = None, slide: str = 'anchored'):
+                 passes: int | None = None, slide: str = 'imagined'):
         if len(row_seeds) != context['rgb'].shape[0]:
             raise ValueError(f'{len(row_seeds)} row seeds for {context["rgb"].shape[0]} contexts')
         super().__init__(model, context, n_samples=1, temperature=temperature, top_k=top_k, seed=None,
@@ -461,8 +462,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--decode-passes', type=int, help='decode each frame in this many parallel passes (checkpoints '
                                                      'trained with parallel_decoding; default: token by token)')
     p.add_argument('--slide', choices=list(SLIDES),
-                   help='past max_future_frames: what a slide re-encodes (default anchored: the static scene set back '
-                        'to the real context frame, a fixed camera; imagined: as imagined, a camera that moves)')
+                   help='past max_future_frames: what a slide re-encodes (default imagined: the frames as imagined; '
+                        'anchored: their static scene set back to the real context frame, a fixed camera)')
     p.add_argument('--device', default='cpu', help='cpu, cuda, cuda:1, or auto')
     p.add_argument('--threads', type=int, default=0, help='torch CPU threads (0: torch default)')
     p.add_argument('--no-progress', action='store_true')
