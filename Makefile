@@ -341,6 +341,13 @@ shift-predictor: setup
 	  --out $(OM)/eval_val_shift_more_600_sp3
 	$(R) evaluate --checkpoint $(OM)/shift_more_600_sp3 --data out/data/heldout.zarr $(MO_EVAL) \
 	  --out $(OM)/eval_heldout_shift_more_600_sp3
+	# three times the layouts, resumed to 600 steps (a copy of ar_more3's folder), with the 'step' predictor
+	test -d $(OM)/ar_more3_600 || cp -r $(OM)/ar_more3 $(OM)/ar_more3_600
+	$(R) train-ar $(MO_AR) --steps 600 --data out/data/train46.zarr,out/data/train46b.zarr,out/data/train46c.zarr \
+	  --tokenizer $(OM)/tok_code0/tokenizer --out $(OM)/ar_more3_600
+	$(R) export $(OM)/ar_more3_600/world_model $(OM)/shift_more3_600 --half --force --shift-predictor $(OM)/shift_step
+	$(R) evaluate --checkpoint $(OM)/shift_more3_600 --data out/data/heldout.zarr $(MO_EVAL) \
+	  --out $(OM)/eval_heldout_shift_more3_600
 	# where the policy looks: whole validation episodes imagined with each slide, as DP3 clouds
 	for s in anchored imagined; do $(R) eval-clouds --checkpoint $(OM)/shift_more_600 --data $(DATA) --split val \
 	  --slide $$s --out $(OM)/clouds_default_$$s || exit 1; done
