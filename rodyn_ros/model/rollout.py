@@ -288,25 +288,34 @@ class RolloutSession:
             if 'rgb' not in e:   # decoded lazily (no mask guidance): decode now
                 e.update(self._as_context(self._decode(e.pop('ids'), e.pop('memory')), e['action']))
         if self.slide_mode == 'anchored':
-            entries = [{**e, **anchor_static(e, self.anchor, self._changed(e))} for e in entries]
+            objects = self._object_region(entries[0]['depth'].shape[-2:])   # the same for every entry
+            entries = [{**e, **anchor_static(e, self.anchor, self._changed(e, objects))} for e in entries]
         ctx = {k: torch.stack([e[k] for e in entries], dim=1) for k in CONTEXT_KEYS}
         self._recent = entries
         self._begin_window(ctx, repeat=1)
         self.slides += 1
 
-    def _changed(self, entry: dict[str, torch.Tensor]) -> torch.Tensor | None:
-        """Where an imagined context frame may differ from the observed anchor: the arm (there now, or in the
-        anchor) and the object (where it was, where it is now), grown by ANCHOR_MARGIN. Not known: None without
-        an object layer (a moved object could be anywhere); the whole frame of a row where either frame has no
-        robot mask."""
+    def _object_region(self, size: tuple[int, int]) -> torch.Tensor | None:
+        """(N, h, w) bool: the object where it was observed and where it is now (the layer moved by the shift so
+        far); None without an object layer."""
         if self.anchor_layer is None:
             return None
-        h, w = entry['depth'].shape[-2:]
         now = shift_predictor.moved(self.window_layer, self.shift_px, self.model.tokenizer.cfg.resolution)
         objects = torch.stack([self.anchor_layer, now]).float()
-        if objects.shape[-2:] != (h, w):
-            objects = F.interpolate(objects, size=(h, w), mode='bilinear', align_corners=False)
-        region = (entry['robot_mask'] > 0.5) | self.anchor['robot'] | (objects > 0.1).any(0)
+        if objects.shape[-2:] != tuple(size):
+            objects = F.interpolate(objects, size=tuple(size), mode='bilinear', align_corners=False)
+        return (objects > 0.1).any(0)
+
+    def _changed(self, entry: dict[str, torch.Tensor], objects: torch.Tensor | None = None) -> torch.Tensor | None:
+        """Where an imagined context frame may differ from the observed anchor: the arm (there now, or in the
+        anchor) and the object (`objects`, `_object_region`'s; computed here when not given), grown by
+        ANCHOR_MARGIN. Not known: None without an object layer (a moved object could be anywhere); the whole
+        frame of a row where either frame has no robot mask."""
+        if objects is None:
+            objects = self._object_region(entry['depth'].shape[-2:])
+        if objects is None:
+            return None
+        region = (entry['robot_mask'] > 0.5) | self.anchor['robot'] | objects
         unknown = ~(entry['robot_mask_valid'].bool() & self.anchor['robot_valid'].bool())
         return dilate(region, ANCHOR_MARGIN) | unknown[:, None, None]
 
