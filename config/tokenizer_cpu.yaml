@@ -38,6 +38,10 @@ model:
                                    #   the frame) a coded shift takes per axis, with either sign or 0
   object_code_margin: 0.2          # object_code: a shift is coded only where its matching error is at most
                                    #   (1 - margin) times the unmoved object's (else 0: the object stays)
+  scene_plate: false               # with reference and the mask: where the newest context frame shows the arm and a
+                                   #   future frame's decoded mask does not, blend the scene behind the arm (the
+                                   #   context frames without the arm, holes filled from their neighbours), not the
+                                   #   arm; decode-time only (`rodyn export --scene-plate on` sets it on a trained model)
 loss:
   rgb_l1: 1.0
   depth_l1: 1.0                    # L1 on valid depth, normalized by the dataset's depth mean / std

@@ -14,12 +14,14 @@ from .model import checkpoint as ckpt
 
 def export(src: str | Path, dst: str | Path, half: bool = False, force: bool = False,
            object_min_shift: float | None = None, code_temperature: float | None = None,
-           shift_predictor: str | Path | None = None) -> Path:
+           shift_predictor: str | Path | None = None, scene_plate: bool | None = None) -> Path:
     """Copy checkpoint `src` to `dst` (prefixes). An existing `dst` is replaced only with `force`, never by
     its own source. object_min_shift: set the tokenizer's `model.object_min_shift` (a decode-time threshold of
     model.object_motion, no weight changes) in the copy. code_temperature: set a world model's
     `code_temperature` (the sampling temperature of its object_code slots) in the copy. shift_predictor: a world
-    model whose trained shift predictor the copy takes (`with_shift_predictor`)."""
+    model whose trained shift predictor the copy takes (`with_shift_predictor`). scene_plate: turn the tokenizer's
+    `model.scene_plate` (a decode-time swap of the arm out of the blend's reference, no weight changes) on or
+    off in the copy."""
     src_files, dst_files = ckpt.paths(src), ckpt.paths(dst)
     if any(Path(a).resolve() == Path(b).resolve() for a, b in zip(src_files, dst_files)):
         raise ckpt.CheckpointError(f'{dst} is the checkpoint being exported: choose another destination')
@@ -34,6 +36,8 @@ def export(src: str | Path, dst: str | Path, half: bool = False, force: bool = F
         config, tensors = with_shift_predictor(meta['kind'], config, tensors, shift_predictor, src)
     if code_temperature is not None:
         config = set_code_temperature(meta['kind'], config, code_temperature, src)
+    if scene_plate is not None:
+        config = set_scene_plate(meta['kind'], config, scene_plate)
     keep = {k: v for k, v in tensors.items() if not k.startswith(('optim.', 'disc_optim.', 'disc.'))}
     if half:
         keep = {k: v.half() if v.is_floating_point() else v for k, v in keep.items()}
@@ -63,6 +67,17 @@ def set_object_min_shift(kind: str, config: dict, px: float, src: str | Path) ->
         raise ckpt.CheckpointError(f'--object-min-shift: {src} has no tokenizer with model.object_motion')
     return {**config, key: checked_section(TokenizerConfig, config[key], {'object_min_shift': px},
                                            '--object-min-shift')}
+
+
+def set_scene_plate(kind: str, config: dict, on: bool) -> dict:
+    """A copy of a tokenizer's or world model's config with model.scene_plate = on, checked (it needs a blending
+    tokenizer with the mask modality)."""
+    from .model.tokenizer import TokenizerConfig
+
+    key = {'tokenizer': 'model', 'world_model': 'tokenizer'}.get(kind)
+    if key is None:
+        raise ckpt.CheckpointError(f'--scene-plate: a {kind} checkpoint has no tokenizer')
+    return {**config, key: checked_section(TokenizerConfig, config[key], {'scene_plate': on}, '--scene-plate')}
 
 
 def set_code_temperature(kind: str, config: dict, t: float, src: str | Path) -> dict:
@@ -129,12 +144,15 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--shift-predictor', metavar='WORLD_MODEL',
                    help='take the trained shift predictor of this world model (same tokenizer and action '
                         'statistics: the predictor never reads the transformer)')
+    p.add_argument('--scene-plate', choices=('on', 'off'),
+                   help="set model.scene_plate in the copy: 'on' blends the scene behind the arm, not the arm, "
+                        "where the arm has moved away from its place in the newest context frame")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     path = export(args.checkpoint, args.out, args.half, args.force, args.object_min_shift, args.code_temperature,
-                  args.shift_predictor)
+                  args.shift_predictor, None if args.scene_plate is None else args.scene_plate == 'on')
     print(f'{path}: {path.stat().st_size / 1e6:.1f} MB')
     return 0
 

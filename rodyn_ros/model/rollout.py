@@ -214,8 +214,9 @@ class RolloutSession:
 
         future_masks: the robot's masks of the k imagined frames where they are known (rendered from the arm's
         model at the plan's joint positions): (B, k, h, w) or (B, N, k, h, w) in [0, 1]. Mask guidance then
-        feeds these, not the model's own predicted masks, to the next transitions (and to a slide's context);
-        the decoded `mask` output stays the model's."""
+        feeds these, not the model's own predicted masks, to the next transitions (and to a slide's context),
+        and a tokenizer with scene_plate places the scene behind the arm by them, in colour and depth; the
+        decoded `mask` output stays the model's."""
         acts = self._flat_actions(actions)
         k_total = acts.shape[1]
         given = self._flat_masks(future_masks, k_total) if future_masks is not None else None
@@ -229,7 +230,8 @@ class RolloutSession:
             tokens.append(ids)
             rewards.append(reward)
             if self.cfg.mask_guidance:   # the next transition needs this frame's predicted mask
-                frame = self._decode(ids[:, None], self.memory, self.heads)
+                known = None if given is None else given[:, k:k + 1]   # (and a known one places the scene plate)
+                frame = self._decode(ids[:, None], self.memory, self.heads, known)
                 decoded.append(frame)
                 self._frame_done(frame, acts[:, k], ids, None if given is None else given[:, k])
             else:
@@ -497,9 +499,9 @@ class RolloutSession:
                                  generator=gen).squeeze(-1).to(probs.device)
 
     # -- frames ------------------------------------------------------------------------------------------
-    def _decode(self, ids: torch.Tensor, memory, outputs=None) -> dict[str, torch.Tensor]:
+    def _decode(self, ids: torch.Tensor, memory, outputs=None, known_masks=None) -> dict[str, torch.Tensor]:
         tok = self.model.tokenizer
-        return tok.to_physical(tok.decode_ids(ids, memory, outputs=outputs))
+        return tok.to_physical(tok.decode_ids(ids, memory, outputs=outputs, known_masks=known_masks))
 
     def _decode_many(self, pending: list[tuple[torch.Tensor, object]], outputs=None) -> list[dict[str, torch.Tensor]]:
         """Frames of one context window decode together (one batched decoder call per window)."""

@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from .layers import Block, CrossAttention, FewOutConv2d, RMSNorm
+from .scene_plate import SWAPPED, context_arm, free_weight, scene_plate
 from .vq import VectorQuantizer
 
 MODALITIES = ('rgb', 'depth', 'mask')
@@ -98,6 +99,11 @@ class TokenizerConfig:
     # a shift is coded only where its matching error is at most (1 - margin) times the unmoved object's: a still
     # object copied exactly is worth more than one moved a little by mistake
     object_code_margin: float = 0.2
+    # With reference and a mask modality: where the reference frame shows the arm and the frame being drawn does
+    # not (its own decoded mask), the blend's reference is the scene behind the arm (`scene_plate`) instead, so a
+    # gate that copies the reference there draws the table, not a ghost of the arm. Decode-time only (no
+    # weights): `rodyn export --scene-plate` turns it on for a trained model (docs/model.md "The place the arm left").
+    scene_plate: bool = False
     depth_mean: float = 1.0        # metres; set from the dataset statistics when training starts
     depth_std: float = 0.5
 
@@ -127,6 +133,9 @@ class TokenizerConfig:
         L.check_float('object_min_shift', self.object_min_shift, 0.0, float(self.resolution))
         if self.motion and not self.reference:
             raise ValueError('motion: true moves the reference frame and needs reference: true')
+        if self.scene_plate and not (self.reference and 'mask' in self.modalities):
+            raise ValueError('scene_plate: true swaps the arm out of the blend\'s reference and needs reference: true '
+                             'and the mask modality')
         if self.object_motion and not self.motion:
             raise ValueError('object_motion: true moves an object layer of the reference and needs motion: true')
         if self.object_code and not self.object_motion:
@@ -425,7 +434,8 @@ class Decoder(nn.Module):
     def forward(self, z_q: torch.Tensor, memory: torch.Tensor | None = None,
                 reference: dict[str, torch.Tensor] | None = None, return_content: bool = False,
                 outputs: Collection[str] | None = None, object_layer_logit: torch.Tensor | None = None,
-                object_shift: torch.Tensor | None = None):
+                object_shift: torch.Tensor | None = None, scene: dict[str, torch.Tensor] | None = None,
+                scene_arm: torch.Tensor | None = None, known_arm: torch.Tensor | None = None):
         """reference: per modality (B, OUT_CHANNELS, H, W) in decoder-output space (see `reference_outputs`),
         required when this decoder blends (a dynamics decoder with cfg.reference). With return_content, also
         the new content before the blend (for the training loss that keeps that path learning) and, with
@@ -434,7 +444,11 @@ class Decoder(nn.Module):
         trunk, and so every output it gives, is the same as with all of them. object_layer_logit: the
         reference's object layer when the caller has it (`object_layer_logit`; computed here otherwise).
         object_shift: the object's coded motion (B, 2) in grid_sample units, required with cfg.object_code (and
-        then used instead of the trunk's read-out)."""
+        then used instead of the trunk's read-out). scene, scene_arm: the scene behind the arm and the reference's
+        arm (`ContextMemory.scene`): the reference's arm pixels that this frame's decoded mask calls free are
+        blended from the scene instead (cfg.scene_plate): colour only (`scene_plate.SWAPPED`), or every modality
+        where the frame's arm is known (known_arm (B, 1, H, W) in [0, 1], a mask rendered from the arm's model,
+        used instead of the decoded one)."""
         cfg = self.cfg
         if self.blend and reference is None:
             raise ValueError('this dynamics decoder blends with the newest context frame and needs its reference')
@@ -457,6 +471,9 @@ class Decoder(nn.Module):
             chunks = {m: x for m in cfg.modalities}
         heads = [m for m in chunks if outputs is None or m in outputs]
         full_reference = reference
+        swap = scene is not None and self.blend
+        if swap:   # the mask first: its decoded frame says where the arm is no longer
+            heads = ['mask'] + [m for m in heads if m != 'mask']
         if reference is not None and outputs is not None:
             reference = {m: reference[m] for m in heads}   # only those are blended (and moved)
         out, content = {}, {}
@@ -491,21 +508,36 @@ class Decoder(nn.Module):
                              for m in reference}
             else:
                 reference = warped
+        left = None
         for m in heads:
-            xm = chunks[m]
-            img = self._unpatchify(self.heads[m](xm), OUT_CHANNELS[m])
-            img = img + self.refine[m](img) if self.refine is not None else img
-            content[m] = img
-            if self.blend:
-                ref = reference[m].to(img.dtype)
-                logit = self._unpatchify(self.gate_heads[m](xm), 1)
-                logit = logit + self.gate_refine[m](torch.cat([logit, img, ref], dim=1))
-                if uncover is not None:
-                    logit = logit + uncover.to(logit.dtype)
-                g = torch.sigmoid(logit)
-                img = g * ref + (1 - g) * img
+            ref = reference[m] if self.blend else None
+            if left is not None and m in scene and (m in SWAPPED or known_arm is not None):
+                # where the arm left: the scene behind it, not the arm
+                ref = ref + left.to(ref.dtype) * (scene[m].to(ref.dtype) - ref)
+            img, body = self._head(m, chunks[m], ref, uncover)
+            content[m] = body
+            if swap and m == 'mask':
+                arm = known_arm.float() if known_arm is not None else torch.sigmoid(img.float())
+                left = scene_arm * free_weight(arm)
+                if outputs is not None and 'mask' not in outputs:
+                    continue
             out[m] = img
         return (out, content) if return_content else out
+
+    def _head(self, m: str, xm: torch.Tensor, ref: torch.Tensor | None, uncover: torch.Tensor | None
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One modality's frame from its trunk features: (the output, the new content before the blend)."""
+        img = self._unpatchify(self.heads[m](xm), OUT_CHANNELS[m])
+        img = img + self.refine[m](img) if self.refine is not None else img
+        if not self.blend:
+            return img, img
+        ref = ref.to(img.dtype)
+        logit = self._unpatchify(self.gate_heads[m](xm), 1)
+        logit = logit + self.gate_refine[m](torch.cat([logit, img, ref], dim=1))
+        if uncover is not None:
+            logit = logit + uncover.to(logit.dtype)
+        g = torch.sigmoid(logit)
+        return g * ref + (1 - g) * img, img
 
 
 def reference_outputs(inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -634,6 +666,10 @@ class ContextMemory:
     # model.object_motion's layer logit (B, 1, H, W) of the reference, computed by the first decode that needs it
     # and kept: a rollout decodes every imagined frame of a context against the same reference
     object_layer: torch.Tensor | None = None
+    # scene_plate: the scene behind the arm per modality in decoder-output space, and the reference frame's arm
+    # (B, 1, H, W) in [0, 1] (where the plate may stand in for the reference; `scene_plate`)
+    scene: dict[str, torch.Tensor] | None = None
+    scene_arm: torch.Tensor | None = None
 
     @property
     def batch(self) -> int:
@@ -643,14 +679,16 @@ class ContextMemory:
         """Each batch entry n times in a row (samples of one context), like Tensor.repeat_interleave."""
         if dim != 0:
             raise ValueError('a context memory repeats along the batch only')
-        ref = None if self.reference is None else {m: v.repeat_interleave(n, 0) for m, v in self.reference.items()}
-        layer = None if self.object_layer is None else self.object_layer.repeat_interleave(n, 0)
-        return ContextMemory(self.features.repeat_interleave(n, 0), ref, layer)
+        rep = lambda v: None if v is None else v.repeat_interleave(n, 0)  # noqa: E731
+        reps = lambda d: None if d is None else {m: rep(v) for m, v in d.items()}  # noqa: E731
+        return ContextMemory(rep(self.features), reps(self.reference), rep(self.object_layer), reps(self.scene),
+                             rep(self.scene_arm))
 
     def select(self, index: torch.Tensor | slice) -> ContextMemory:
-        ref = None if self.reference is None else {m: v[index] for m, v in self.reference.items()}
-        layer = None if self.object_layer is None else self.object_layer[index]
-        return ContextMemory(self.features[index], ref, layer)
+        sel = lambda v: None if v is None else v[index]  # noqa: E731
+        sels = lambda d: None if d is None else {m: sel(v) for m, v in d.items()}  # noqa: E731
+        return ContextMemory(sel(self.features), sels(self.reference), sel(self.object_layer), sels(self.scene),
+                             sel(self.scene_arm))
 
 
 @dataclass
@@ -711,7 +749,13 @@ class Tokenizer(nn.Module):
         q = self.context_vq(z_e)
         features = feats.view(b, t, self.cfg.streams, *feats.shape[1:]).transpose(1, 2).flatten(2, 3)
         ref = reference_outputs({m: v[:, -1] for m, v in inputs.items()}) if self.cfg.reference else None
-        return self._encoded(q, b, t), ContextMemory(features, ref)
+        memory = ContextMemory(features, ref)
+        if self.cfg.scene_plate:
+            arm = context_arm(inputs['mask'])
+            plate, _ = scene_plate({m: inputs[m] for m in inputs if m != 'mask'}, arm)
+            memory.scene = reference_outputs(plate)
+            memory.scene_arm = arm[:, -1, None].to(features.dtype)
+        return self._encoded(q, b, t), memory
 
     def _expand_memory(self, memory: ContextMemory, k: int) -> torch.Tensor:
         """Features (B, S, L, C) -> (B * k * S, L, C), the batch order of the K future frames' streams."""
@@ -724,6 +768,12 @@ class Tokenizer(nn.Module):
         if memory.reference is None:
             return None
         return {m: v.repeat_interleave(k, 0) for m, v in memory.reference.items()}
+
+    @staticmethod
+    def _expand_scene(memory: ContextMemory, k: int) -> tuple[dict[str, torch.Tensor] | None, torch.Tensor | None]:
+        if memory.scene is None:
+            return None, None
+        return {m: v.repeat_interleave(k, 0) for m, v in memory.scene.items()}, memory.scene_arm.repeat_interleave(k, 0)
 
     def decode_context(self, z_q: torch.Tensor) -> dict[str, torch.Tensor]:
         b, t = z_q.shape[:2]
@@ -780,22 +830,28 @@ class Tokenizer(nn.Module):
             raise ValueError(f'object_code ids must lie in [{self.cfg.dynamics_codebook}, {self.cfg.dynamics_vocab})')
         return z_q, self.code_shift(codes)
 
-    def decode_ids(self, ids: torch.Tensor, memory: ContextMemory, outputs: Collection[str] | None = None
-                   ) -> dict[str, torch.Tensor]:
-        """Future frames from their token ids (B, K, dynamics_tokens), as a world model predicts them."""
+    def decode_ids(self, ids: torch.Tensor, memory: ContextMemory, outputs: Collection[str] | None = None,
+                   known_masks: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Future frames from their token ids (B, K, dynamics_tokens), as a world model predicts them.
+        known_masks: the frames' robot masks (B, K, H, W) in [0, 1] where they are known (cfg.scene_plate)."""
         z_q, shift = self.split_ids(ids)
-        return self.decode_dynamics(z_q, memory, outputs=outputs, shift=shift)
+        return self.decode_dynamics(z_q, memory, outputs=outputs, shift=shift, known_masks=known_masks)
 
     def decode_dynamics(self, z_q: torch.Tensor, memory: ContextMemory, return_content: bool = False,
-                        outputs: Collection[str] | None = None, shift: torch.Tensor | None = None):
+                        outputs: Collection[str] | None = None, shift: torch.Tensor | None = None,
+                        known_masks: torch.Tensor | None = None):
         """Future frames (B, K, ...) per modality (`outputs`: only those); with return_content also the
         pre-blend content. shift: object_code's coded shift (B, K, 2) (`Encoded.shift`), required with it."""
         b, k = z_q.shape[:2]
         dec, layer = self.dynamics_decoder, None
         if dec.object_motion and memory.reference is not None:
             layer = self.object_layer(memory).repeat_interleave(k, 0)
+        scene, scene_arm = self._expand_scene(memory, k)
         out, content = dec(self._streams(z_q), self._expand_memory(memory, k), self._expand_reference(memory, k),
-                           return_content=True, outputs=outputs, object_layer_logit=layer,
+                           return_content=True, outputs=outputs, object_layer_logit=layer, scene=scene,
+                           scene_arm=scene_arm,
+                           known_arm=None if known_masks is None else known_masks.reshape(b * k, 1,
+                                                                                          *known_masks.shape[2:]),
                            object_shift=None if shift is None else shift.reshape(b * k, 2))
         per_frame = lambda d: {m: v.view(b, k, *v.shape[1:]) for m, v in d.items()}  # noqa: E731
         out = per_frame(out)

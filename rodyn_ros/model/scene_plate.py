@@ -1,0 +1,73 @@
+"""The static scene behind the arm, for the dynamics decoder's blend (`TokenizerConfig.scene_plate`).
+
+A future frame is `g * ref + (1 - g) * new`, with the newest context frame as `ref`. Where the arm was in that
+frame and has moved away, `ref` holds the arm: a gate that copies it there draws a crisp ghost arm at its
+context position (docs/model.md "The place the arm left"). The scene plate is what that place shows without
+the arm: the context frames' own pixels where the arm was not (the newest such frame first), and, where the
+arm covered a pixel in every context frame, the plate filled in from its neighbours (a diffusion fill: the
+table or the wall beside the arm, not the object it may hide). The decoder swaps the plate into its reference
+wherever the reference frame shows the arm and the frame it draws does not. Pure tensor functions.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+ARM_THRESHOLD = 0.5   # a context pixel with a mask above this (where the mask is present) is arm
+FREE_BELOW = 1.0      # a drawn frame's arm probability p counts as free by max(0, 1 - p / FREE_BELOW)
+# The modalities whose reference is swapped where the arm's place comes from the decoded mask; where it is
+# known (a mask rendered from the arm's model) every modality is. Colour only: swapping depth too cost held-out
+# AbsRel (0.0429 -> 0.0461 on 12 windows of the shipped default; docs/model.md "The place the arm left"). Where
+# the decoded mask calls a pixel free that is still arm, the table's depth behind a near arm is a larger relative
+# error than the ghost's, and the depth gate copies the arm's old depth less than the colour gate its colour.
+SWAPPED = ('rgb',)
+
+
+def free_weight(p: torch.Tensor) -> torch.Tensor:
+    """How free of the arm a drawn frame's pixel is, from its decoded arm probability p."""
+    return (1 - p / FREE_BELOW).clamp(0, 1)
+
+
+def fill_holes(values: torch.Tensor, known: torch.Tensor, max_iters: int | None = None) -> torch.Tensor:
+    """values (B, C, H, W), known (B, 1, H, W) bool -> values with every unknown pixel set to the mean of its
+    known 3x3 neighbours, grown one ring per iteration until nothing is unknown (at most max_iters, by default
+    the image's larger side). A batch row with no known pixel keeps its values."""
+    v, k = values.float(), known.float()
+    iters = max(values.shape[-2:]) if max_iters is None else max_iters
+    for _ in range(iters):
+        if bool((k > 0).all()):
+            break
+        num = F.avg_pool2d(v * k, 3, 1, 1)
+        den = F.avg_pool2d(k, 3, 1, 1)
+        new = (den > 0) & (k == 0)
+        v = torch.where(new, num / den.clamp_min(1e-6), v)
+        k = torch.maximum(k, new.float())
+    return v.to(values.dtype)
+
+
+def scene_plate(frames: dict[str, torch.Tensor], arm: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """Context frames per modality (B, T0, C, H, W) and their arm (B, T0, H, W) bool -> the plate per modality
+    (B, C, H, W) and whether each of its pixels was seen without the arm (B, 1, H, W) bool (False: filled in).
+    Modalities are taken together, so colour and depth of a plate pixel come from the same frame."""
+    names = list(frames)
+    newest = {m: frames[m][:, -1].clone() for m in names}
+    seen = ~arm[:, -1, None]
+    for t in range(arm.shape[1] - 2, -1, -1):     # older frames fill what the newer ones had covered
+        take = ~seen & ~arm[:, t, None]
+        for m in names:
+            newest[m] = torch.where(take, frames[m][:, t], newest[m])
+        seen = seen | take
+    stacked = torch.cat([newest[m] for m in names], dim=1)
+    filled = fill_holes(stacked, seen)
+    out, c = {}, 0
+    for m in names:
+        n = newest[m].shape[1]
+        out[m] = filled[:, c:c + n]
+        c += n
+    return out, seen
+
+
+def context_arm(mask_inputs: torch.Tensor) -> torch.Tensor:
+    """The mask modality's normalized inputs (B, T0, 2, H, W): mask + mask-present flag -> the arm (B, T0, H, W)
+    bool; a frame without a mask has no arm pixels (nothing is swapped there)."""
+    return (mask_inputs[:, :, 0] > ARM_THRESHOLD) & (mask_inputs[:, :, 1] > 0.5)
