@@ -12,6 +12,9 @@ synth_seed: 0                # rodyn synthesize --seed
 synth_batch: 16              # episode x sample rows imagined together
 synth_slide: imagined        # rodyn synthesize --slide: imagined, or anchored (no better policies here:
                              # docs/imitation_experiment.md "Anchored slides")
+synth_future_masks: predicted  # rodyn synthesize --future-masks: predicted (the model's own masks guide the
+                             #   imagination) or recorded (the demos' robot masks, what the arm's model renders
+                             #   at their joint positions; docs/imitation_experiment.md "Recorded arm masks")
 temperature: 1.0             # token sampling temperature of the imagination
 top_k: 100                   # sample among the k most likely tokens (null: all)
 points: 512                  # points per cloud (rodyn export-dp3 --points; DP3 trains on 512)

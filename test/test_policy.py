@@ -318,3 +318,12 @@ def test_an_experiment_folder_resumes_only_the_same_experiment(tmp_path):
         check_same_experiment(path, ImitationConfig(demos=15))
     with pytest.raises(ConfigError, match='seed_base'):
         ImitationConfig(demo_seed=3, eval=EvalSettings(seed_base=3))
+    # a folder made before a setting existed was made with its default: it resumes with the default only
+    old = to_dict(ImitationConfig(demos=2))
+    del old['synth_future_masks']
+    path.write_text(json.dumps(old))
+    check_same_experiment(path, ImitationConfig(demos=2))
+    with pytest.raises(ConfigError, match='synth_future_masks'):
+        check_same_experiment(path, ImitationConfig(demos=2, synth_future_masks='recorded'))
+    with pytest.raises(ConfigError, match='synth_future_masks'):
+        ImitationConfig(synth_future_masks='rendered')

@@ -244,3 +244,41 @@ def test_bad_requests_say_what_is_wrong(tiny, tmp_path):
     with pytest.raises(ConfigError, match='samples'):
         SynthConfig(samples=0)
     assert not Path(tmp_path / 'x.zarr').exists() or ClipStore(tmp_path / 'x.zarr').n_episodes == 0
+
+
+def test_recorded_future_masks_guide_the_imagination_and_are_recorded(tiny, tmp_path):
+    """future_masks 'recorded': the rows equal a session stepped with the source's masks as known future masks,
+    differ from the predicted-mask rows, and say so in their uid and provenance; a source frame without a mask
+    is refused by name."""
+    import torch
+
+    from rodyn_ros.config import ConfigError
+    from rodyn_ros.model.checkpoint_kinds import load_world_model
+    from rodyn_ros.model.rollout import CONTEXT_KEYS
+    from rodyn_ros.synth.synthesize import Job, RowSeededSession, _recorded_masks
+
+    out = tmp_path / 'rec.zarr'
+    synthesize(SAMPLE_DATASET, tiny, out, SynthConfig(episodes=[0], future_masks='recorded'), progress=False)
+    synthesize(SAMPLE_DATASET, tiny, out, SynthConfig(episodes=[0]), progress=False)
+    im = ClipStore(out)
+    assert im.n_episodes == 2
+    rec = next(i for i, e in enumerate(im.episodes) if e['uid'].endswith(':recorded-masks'))
+    prov = im.episodes[rec]['provenance']
+    assert prov['future_masks'] == 'recorded' and im.episodes[1 - rec]['provenance']['future_masks'] == 'predicted'
+    real, ep = ClipStore(SAMPLE_DATASET).episode(0), im.episode(rec)
+    wm = load_world_model(tiny)
+    session = RowSeededSession(wm, {k: torch.from_numpy(np.asarray(real[k][:T0]))[None] for k in CONTEXT_KEYS},
+                               [prov['row_seed']], prov['temperature'], prov['top_k'])
+    n, chunk = len(real['rgb']), wm.transformer.cfg.max_future_frames
+    acts = torch.from_numpy(real['action'][T0 - 1:n - 1][None])
+    masks = torch.from_numpy((real['robot_mask'][T0:n] > 0).astype(np.float32))[None]
+    parts = [session.step(acts[:, k:k + chunk], masks[:, k:k + chunk]) for k in range(0, n - T0, chunk)]
+    np.testing.assert_array_equal(ep['rgb'][T0:], torch.cat([p.rgb for p in parts], 2)[0, 0].numpy())
+    assert not np.array_equal(ep['rgb'][T0:], im.episode(1 - rec)['rgb'][T0:])
+    hole = {k: np.asarray(v) for k, v in real.items()}
+    hole['robot_mask_valid'] = hole['robot_mask_valid'].copy()
+    hole['robot_mask_valid'][T0 + 3] = False
+    with pytest.raises(ConfigError, match=rf'episode 0 has no robot mask in frame\(s\) \[{T0 + 3}\]'):
+        _recorded_masks({0: hole}, [Job(0, 0, 'u', n)], T0, n - T0)
+    with pytest.raises(ConfigError, match='future_masks'):
+        SynthConfig(future_masks='rendered')

@@ -54,6 +54,7 @@ class ImitationConfig:
     synth_seed: int = 0
     synth_batch: int = 16
     synth_slide: str = 'imagined'
+    synth_future_masks: str = 'predicted'
     temperature: float = 1.0
     top_k: int | None = 100
     points: int = 512
@@ -71,6 +72,10 @@ class ImitationConfig:
             raise ConfigError(f'variants must be a non-empty list of {list(VARIANTS)}, got {self.variants}')
         if not self.tasks or self.demos < 1 or self.imagined_samples < 1 or self.points < 1:
             raise ConfigError('need tasks, demos >= 1, imagined_samples >= 1 and points >= 1')
+        from ..synth.synthesize import FUTURE_MASK_MODES
+
+        if self.synth_future_masks not in FUTURE_MASK_MODES:
+            raise ConfigError(f'synth_future_masks must be one of {FUTURE_MASK_MODES}, got {self.synth_future_masks!r}')
         if self.workspace is not None:
             from ..data.point_cloud import Workspace
 
@@ -162,7 +167,8 @@ def prepare_data(cfg: ImitationConfig, root: Path, task: str, progress: bool) ->
     info['demo_summary'] = summary['per_task']
     if not _stage(f'{task}: imagine {cfg.imagined_samples} sample(s) per demo (rodyn synthesize)', False):
         synth_cfg = SynthConfig(samples=cfg.imagined_samples, seed=cfg.synth_seed, batch=cfg.synth_batch,
-                                temperature=cfg.temperature, top_k=cfg.top_k, slide=cfg.synth_slide)
+                                temperature=cfg.temperature, top_k=cfg.top_k, slide=cfg.synth_slide,
+                                future_masks=cfg.synth_future_masks)
         s = synthesize(demos, cfg.world_model, imagined, synth_cfg, progress=progress)
         info['synth'] = {k: s[k] for k in ('new_frames', 'seconds') if k in s}
     ws = Workspace.parse(cfg.workspace) if cfg.workspace is not None else Workspace()
@@ -243,6 +249,9 @@ def check_same_experiment(path: Path, cfg: ImitationConfig) -> None:
     if not path.is_file():
         return
     old, new = json.loads(path.read_text()), json.loads(json.dumps(to_dict(cfg)))
+    # a key added after the folder was made reads as its default there (the folder was made as the default makes it)
+    defaults = json.loads(json.dumps(to_dict(ImitationConfig())))
+    old = {**{k: defaults[k] for k in new if k not in old and k in defaults}, **old}
     diff = sorted(k for k in set(old) | set(new) if k not in FREE_KEYS and old.get(k) != new.get(k))
     if diff:
         raise ConfigError(f'{path.parent} holds an experiment with other settings ({", ".join(diff)}: '

@@ -17,7 +17,10 @@ order, or an interruption in between. Resumable: each finished episode is commit
 atomic append under its write lock), and a rerun skips the (source, sample, seed, checkpoint) rows already
 in the output. `decode_passes` P decodes each frame in P parallel passes (a checkpoint trained with
 parallel_decoding, docs/model.md): the rows' uids and provenance record it, so a rerun with another decoding
-makes new episodes instead of taking the old ones for its own.
+makes new episodes instead of taking the old ones for its own. `future_masks: recorded` guides the imagined
+frames by the source episode's robot masks (what the arm's model renders at its recorded joint positions; a
+tokenizer with scene_plate then also places the scene behind the arm by them, in colour and depth); the uids
+and provenance record it too.
 """
 from __future__ import annotations
 
@@ -44,6 +47,7 @@ log = logging.getLogger(__name__)
 # Source per-frame keys renamed in the imagined episode: they describe what happened in the real episode.
 RENAMED = {'reward': 'source_reward', 'success': 'source_success'}
 CONTEXT_MASK_MODES = ('auto', 'store', 'learned')
+FUTURE_MASK_MODES = ('predicted', 'recorded')
 
 
 @dataclass
@@ -67,6 +71,9 @@ class SynthConfig:
                                        # frames as imagined) or anchored (their static scene set back to the
                                        # real context frame). imagined: the imitation experiment trained no
                                        # better policies on anchored episodes (docs/imitation_experiment.md)
+    future_masks: str = 'predicted'    # mask guidance of the imagined frames: predicted (the model's own) or
+                                       # recorded (the source episode's robot masks, what the arm's model renders
+                                       # at its recorded joint positions: every imagined frame needs one)
 
     def __post_init__(self) -> None:
         if self.samples < 1:
@@ -81,6 +88,8 @@ class SynthConfig:
             raise ConfigError(f'top_k must be >= 1 or null, got {self.top_k}')
         if self.split not in ('train', 'val', 'all'):
             raise ConfigError(f"split must be 'train', 'val' or 'all', got {self.split!r}")
+        if self.future_masks not in FUTURE_MASK_MODES:
+            raise ConfigError(f'future_masks must be one of {FUTURE_MASK_MODES}, got {self.future_masks!r}')
         if self.context_masks not in CONTEXT_MASK_MODES:
             raise ConfigError(f'context_masks must be one of {CONTEXT_MASK_MODES}, got {self.context_masks!r}')
 
@@ -94,15 +103,18 @@ class Job:
     length: int
 
     def key(self, cfg: SynthConfig, sha256: str) -> str:
-        return imagined_uid(self.source_uid, self.sample, cfg.seed, sha256, cfg.decode_passes, cfg.slide)
+        return imagined_uid(self.source_uid, self.sample, cfg.seed, sha256, cfg.decode_passes, cfg.slide,
+                            cfg.future_masks)
 
 
 def imagined_uid(source_uid: str, sample: int, seed: int, sha256: str, passes: int | None = None,
-                 slide: str = 'imagined') -> str:
-    """An imagined episode's uid: what made it. Episodes imagined before slides could be anchored have no
-    slide part (their slides re-encoded the frames as imagined)."""
+                 slide: str = 'imagined', future_masks: str = 'predicted') -> str:
+    """An imagined episode's uid: what made it. Episodes imagined before slides could be anchored, or before
+    recorded future masks, have no slide / masks part (their slides re-encoded the frames as imagined, their
+    guidance was the predicted masks)."""
     return (f'imagined:{source_uid}:seed{seed}:sample{sample}:{sha256[:16]}' + (f':passes{passes}' if passes else '')
-            + (':anchored' if slide == 'anchored' else ''))
+            + (':anchored' if slide == 'anchored' else '')
+            + (':recorded-masks' if future_masks == 'recorded' else ''))
 
 
 def row_seed(seed: int, source_uid: str, sample: int) -> int:
@@ -331,6 +343,8 @@ def synthesize(data: str | Path, checkpoint: str | Path | None, out: str | Path,
     has_reward_head = model.transformer.reward is not None
     if cfg.decode_passes is not None and not model.transformer.cfg.parallel_decoding:
         raise ConfigError(f'decode_passes={cfg.decode_passes}: {ckpt_path} was not trained with parallel_decoding')
+    if cfg.future_masks == 'recorded' and not model.transformer.cfg.mask_guidance:
+        raise ConfigError(f'future_masks recorded: {ckpt_path} has no mask guidance to feed them to')
     store = ClipStore.open_or_create(out, resolution=src.resolution, rate_hz=float(src.attrs['rate_hz']),
                                      action_names=tuple(src.attrs['action_names']),
                                      action_definition=src.attrs['action_definition'],
@@ -368,11 +382,13 @@ def synthesize(data: str | Path, checkpoint: str | Path | None, out: str | Path,
                                              np.repeat(episodes[j.episode]['action'][j.length - 2:j.length - 1],
                                                        horizon - (j.length - t0), axis=0)])
                              for j in batch]).astype(np.float32)
+            known = _recorded_masks(episodes, batch, t0, horizon) if cfg.future_masks == 'recorded' else None
             session = RowSeededSession(model, context, [row_seed(cfg.seed, j.source_uid, j.sample) for j in batch],
                                        cfg.temperature, cfg.top_k, cfg.compiled, cfg.decode_passes, cfg.slide)
             parts: list[Any] = []
             for k0 in range(0, horizon, chunk):
-                res = session.step(torch.from_numpy(acts[:, k0:k0 + chunk]))
+                res = session.step(torch.from_numpy(acts[:, k0:k0 + chunk]),
+                                   None if known is None else torch.from_numpy(known[:, k0:k0 + chunk]))
                 parts.append(res)
                 k1 = min(horizon, k0 + chunk)
                 real = sum(max(0, min(j.length - t0, k1) - k0) for j in batch)
@@ -402,6 +418,23 @@ def synthesize(data: str | Path, checkpoint: str | Path | None, out: str | Path,
             'mask_net': masks.checkpoint if masks.used_net else None}
 
 
+def _recorded_masks(episodes: dict[int, dict[str, np.ndarray]], batch: list[Job], t0: int, horizon: int
+                    ) -> np.ndarray:
+    """future_masks 'recorded': the source episodes' robot masks of the imagined frames (B, horizon, h, w) float32,
+    a shorter episode padded with its last mask (its padding frames hold the last action and are dropped)."""
+    rows = []
+    for j in batch:
+        ep = episodes[j.episode]
+        valid = ep['robot_mask_valid'][t0:j.length].astype(bool)
+        if not valid.all():
+            missing = [int(i) + t0 for i in np.flatnonzero(~valid)]
+            raise ConfigError(f'future_masks recorded: source episode {j.episode} has no robot mask in frame(s) '
+                              f'{missing[:5]}{" ..." if len(missing) > 5 else ""}; use future_masks predicted')
+        m = (ep['robot_mask'][t0:j.length] > 0).astype(np.float32)
+        rows.append(np.concatenate([m, np.repeat(m[-1:], horizon - len(m), axis=0)]))
+    return np.stack(rows)
+
+
 def _episode_info(src: Any, job: Job, cfg: SynthConfig, ckpt_path: Path, sha: str, t0: int, ctx_masks: str,
                   slides: int, has_reward_head: bool, data: str) -> dict[str, Any]:
     info_src = src.episodes[job.episode]
@@ -422,6 +455,7 @@ def _episode_info(src: Any, job: Job, cfg: SynthConfig, ckpt_path: Path, sha: st
             'temperature': cfg.temperature, 'top_k': cfg.top_k,
             'decode_passes': cfg.decode_passes,   # null: token by token
             'slide': cfg.slide,
+            'future_masks': cfg.future_masks,
             'real_context_frames': t0,
             'note': f'frames 0..{t0 - 1} are the source episode\'s real context frames; frames {t0}.. are '
                     'imagined from its recorded actions',
@@ -464,6 +498,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument('--slide', choices=list(SLIDES),
                    help='past max_future_frames: what a slide re-encodes (default imagined: the frames as imagined; '
                         'anchored: their static scene set back to the real context frame, a fixed camera)')
+    p.add_argument('--future-masks', choices=list(FUTURE_MASK_MODES),
+                   help="mask guidance of the imagined frames (default predicted: the model's own; recorded: the "
+                        "source episode's robot masks, what the arm's model renders at its joint positions)")
     p.add_argument('--device', default='cpu', help='cpu, cuda, cuda:1, or auto')
     p.add_argument('--threads', type=int, default=0, help='torch CPU threads (0: torch default)')
     p.add_argument('--no-progress', action='store_true')
@@ -475,6 +512,7 @@ def config_from_args(args: argparse.Namespace) -> SynthConfig:
                                    ('seed', args.seed), ('temperature', args.temperature), ('top_k', args.top_k),
                                    ('context_masks', args.context_masks), ('mask_net', args.mask_net),
                                    ('decode_passes', args.decode_passes), ('slide', args.slide),
+                                   ('future_masks', args.future_masks),
                                    ('episodes', parse_episodes(args.episodes))) if v is not None}
     if args.compiled:
         overrides['compiled'] = True
