@@ -81,10 +81,12 @@ default-checkpoint: setup
 	$(MAKE) motion
 	$(R) export out/motion/ar_motion/world_model models/default/world_model --half --force
 	# then the object layer with its coded shift and the shift predictor, on that model's transformer retrained on
-	# twice the layouts for 600 steps (docs/model.md "A shift predictor"): the default since 2026-12-25
+	# three times the layouts for 600 steps, the predictor trained on them too (docs/model.md "A shift predictor"),
+	# with the scene behind the arm in its blend (a decode-time switch, no weights: docs/model.md "The place the
+	# arm left"): the default since 2026-12-25
 	$(MAKE) shift-predictor
-	$(R) export $(OM)/ar_more_600/world_model models/default/world_model --half --force \
-	  --shift-predictor $(OM)/shift_step
+	$(R) export $(OM)/ar_more3_600/world_model models/default/world_model --half --force \
+	  --shift-predictor $(OM)/ar_shift_step3/world_model --scene-plate on
 	$(R) export out/runs/mask/mask_net models/default/mask_net --force
 	$(R) evaluate --checkpoint models/default/world_model --data $(DATA) --split val --samples 4 \
 	  --max-windows 40 --passes 1 --out out/eval_default
@@ -354,6 +356,27 @@ shift-predictor: setup
 	# the samples' noise: the same 40 held-out windows with another sampling seed
 	for t in shift_more_600; do $(R) evaluate --checkpoint $(OM)/$$t --data out/data/heldout.zarr $(MO_EVAL) --seed 1 \
 	  --out $(OM)/eval_heldout_$${t}_seed1 || exit 1; done
+	# the scene behind the arm (docs/model.md "The place the arm left"): the 2x- and the 3x-layout transformer (with
+	# the 3x-layout predictor) with the scene plate, a decode-time switch; the second is the default's
+	$(R) export $(OM)/ar_more3_600/world_model $(OM)/shift_more3_600_sp3 --half --force \
+	  --shift-predictor $(OM)/ar_shift_step3/world_model
+	$(R) export $(OM)/shift_more_600 $(OM)/default_scene --force --scene-plate on
+	$(R) export $(OM)/shift_more3_600_sp3 $(OM)/more3_sp3_scene --force --scene-plate on
+	for t in shift_more3_600_sp3 default_scene more3_sp3_scene; do \
+	  $(R) evaluate --checkpoint $(OM)/$$t --data $(DATA) $(MO_EVAL) --split val --out $(OM)/eval_val_$$t && \
+	  $(R) evaluate --checkpoint $(OM)/$$t --data out/data/heldout.zarr $(MO_EVAL) --out $(OM)/eval_heldout_$$t \
+	  || exit 1; done
+	for t in shift_more3_600_sp3 more3_sp3_scene; do $(R) evaluate --checkpoint $(OM)/$$t --data out/data/heldout.zarr \
+	  $(MO_EVAL) --future-masks both --out $(OM)/eval_heldout_$${t}_masks_both || exit 1; done
+	$(R) evaluate --checkpoint $(OM)/more3_sp3_scene --data out/data/heldout.zarr $(MO_EVAL) --seed 1 \
+	  --out $(OM)/eval_heldout_more3_sp3_scene_seed1
+	for m in predicted rendered; do $(R) evaluate --checkpoint $(OM)/more3_sp3_scene --data out/data/long_heldout.zarr \
+	  --horizon 64 --no-action-following --slide anchored --future-masks $$m $(MO_EVAL) \
+	  --out $(OM)/eval_long_heldout_more3_sp3_scene_anchored_$$m || exit 1; done
+	$(R) evaluate --checkpoint $(OM)/shift_more3_600_sp3 --data out/data/long_heldout.zarr --horizon 64 \
+	  --no-action-following --slide anchored $(MO_EVAL) --out $(OM)/eval_long_heldout_shift_more3_600_sp3_anchored_predicted
+	$(R) eval-clouds --checkpoint $(OM)/more3_sp3_scene --data $(DATA) --split val --slide imagined \
+	  --out $(OM)/clouds_more3_sp3_scene_imagined
 
 # Off-demo actions for the reward head (docs/mbrl.md "Off-demo actions"): noisy scripted episodes of push and
 # drawer-open (rodyn sim --action-noise), the shipped default's transformer fine-tuned on them beside the demos
