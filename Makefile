@@ -90,6 +90,9 @@ default-checkpoint: setup
 	$(R) export out/runs/mask/mask_net models/default/mask_net --force
 	$(R) evaluate --checkpoint models/default/world_model --data $(DATA) --split val --samples 4 \
 	  --max-windows 40 --passes 1 --out out/eval_default
+	# where the policy looks: the validation episodes imagined whole, as DP3 clouds (docs/model.md)
+	$(R) eval-clouds --checkpoint models/default/world_model --data $(DATA) --split val --slide imagined \
+	  --out out/clouds_default
 
 # The paper's ablation rows on the default data at one reduced, identical budget per row (ABL_TOK_STEPS tokenizer
 # steps, ABL_AR_STEPS world-model steps; "+ mask-guided AR" is the full recipe here: the perceptual loss that
@@ -375,8 +378,6 @@ shift-predictor: setup
 	  --out $(OM)/eval_long_heldout_more3_sp3_scene_anchored_$$m || exit 1; done
 	$(R) evaluate --checkpoint $(OM)/shift_more3_600_sp3 --data out/data/long_heldout.zarr --horizon 64 \
 	  --no-action-following --slide anchored $(MO_EVAL) --out $(OM)/eval_long_heldout_shift_more3_600_sp3_anchored_predicted
-	$(R) eval-clouds --checkpoint $(OM)/more3_sp3_scene --data $(DATA) --split val --slide imagined \
-	  --out $(OM)/clouds_more3_sp3_scene_imagined
 
 # Off-demo actions for the reward head (docs/mbrl.md "Off-demo actions"): noisy scripted episodes of push and
 # drawer-open (rodyn sim --action-noise), the shipped default's transformer fine-tuned on them beside the demos
