@@ -429,8 +429,8 @@ def test_published_depth_is_nan_exactly_where_the_validity_logit_says_invalid(tm
     real_decode = tok.decode_dynamics
     seen = []
 
-    def decode(z_q, memory, outputs=None, shift=None):   # the real decoder, then validity logits of a known pattern
-        out = real_decode(z_q, memory, outputs=outputs, shift=shift)
+    def decode(z_q, memory, outputs=None, shift=None, known_masks=None):   # the real decoder, then validity
+        out = real_decode(z_q, memory, outputs=outputs, shift=shift, known_masks=known_masks)   # logits of a pattern
         d = out['depth'].clone()
         h, w = d.shape[-2:]
         yy, xx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing='ij')
