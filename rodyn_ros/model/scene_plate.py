@@ -14,18 +14,12 @@ import torch
 import torch.nn.functional as F
 
 ARM_THRESHOLD = 0.5   # a context pixel with a mask above this (where the mask is present) is arm
-FREE_BELOW = 1.0      # a drawn frame's arm probability p counts as free by max(0, 1 - p / FREE_BELOW)
 # The modalities whose reference is swapped where the arm's place comes from the decoded mask; where it is
 # known (a mask rendered from the arm's model) every modality is. Colour only: swapping depth too cost held-out
 # AbsRel (0.0429 -> 0.0461 on 12 windows of the shipped default; docs/model.md "The place the arm left"). Where
 # the decoded mask calls a pixel free that is still arm, the table's depth behind a near arm is a larger relative
 # error than the ghost's, and the depth gate copies the arm's old depth less than the colour gate its colour.
 SWAPPED = ('rgb',)
-
-
-def free_weight(p: torch.Tensor) -> torch.Tensor:
-    """How free of the arm a drawn frame's pixel is, from its decoded arm probability p."""
-    return (1 - p / FREE_BELOW).clamp(0, 1)
 
 
 def fill_holes(values: torch.Tensor, known: torch.Tensor, max_iters: int | None = None) -> torch.Tensor:

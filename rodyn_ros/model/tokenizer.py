@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from .layers import Block, CrossAttention, FewOutConv2d, RMSNorm
-from .scene_plate import SWAPPED, context_arm, free_weight, scene_plate
+from .scene_plate import SWAPPED, context_arm, scene_plate
 from .vq import VectorQuantizer
 
 MODALITIES = ('rgb', 'depth', 'mask')
@@ -518,7 +518,7 @@ class Decoder(nn.Module):
             content[m] = body
             if swap and m == 'mask':
                 arm = known_arm.float() if known_arm is not None else torch.sigmoid(img.float())
-                left = scene_arm * free_weight(arm)
+                left = scene_arm * (1 - arm)   # free of the arm by 1 - p (docs/model.md: thresholds did no better)
                 if outputs is not None and 'mask' not in outputs:
                     continue
             out[m] = img
@@ -769,12 +769,6 @@ class Tokenizer(nn.Module):
             return None
         return {m: v.repeat_interleave(k, 0) for m, v in memory.reference.items()}
 
-    @staticmethod
-    def _expand_scene(memory: ContextMemory, k: int) -> tuple[dict[str, torch.Tensor] | None, torch.Tensor | None]:
-        if memory.scene is None:
-            return None, None
-        return {m: v.repeat_interleave(k, 0) for m, v in memory.scene.items()}, memory.scene_arm.repeat_interleave(k, 0)
-
     def decode_context(self, z_q: torch.Tensor) -> dict[str, torch.Tensor]:
         b, t = z_q.shape[:2]
         out = self.context_decoder(self._streams(z_q))
@@ -846,7 +840,10 @@ class Tokenizer(nn.Module):
         dec, layer = self.dynamics_decoder, None
         if dec.object_motion and memory.reference is not None:
             layer = self.object_layer(memory).repeat_interleave(k, 0)
-        scene, scene_arm = self._expand_scene(memory, k)
+        scene = scene_arm = None
+        if memory.scene is not None:   # behind each future frame, as the reference is
+            scene = {m: v.repeat_interleave(k, 0) for m, v in memory.scene.items()}
+            scene_arm = memory.scene_arm.repeat_interleave(k, 0)
         out, content = dec(self._streams(z_q), self._expand_memory(memory, k), self._expand_reference(memory, k),
                            return_content=True, outputs=outputs, object_layer_logit=layer, scene=scene,
                            scene_arm=scene_arm,
