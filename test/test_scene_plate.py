@@ -170,3 +170,40 @@ def test_a_session_places_the_scene_by_the_known_future_masks_it_is_given():
     a, b = run(off, free), run(on, free)
     assert torch.equal(a.tokens[:, :, first], b.tokens[:, :, first])
     assert not torch.equal(a.depth[:, :, first].nan_to_num(-1), b.depth[:, :, first].nan_to_num(-1))
+
+
+def test_a_moved_object_stays_in_front_of_the_scene_plate(monkeypatch):
+    """Where the object layer (moved by the frame's shift) stands, the blend keeps the moved reference, not the
+    plate: an object carried into the place the arm left is not painted over with the table."""
+    from rodyn_ros.model import tokenizer as tok_mod
+
+    torch.manual_seed(0)
+    model = Tokenizer(TokenizerConfig(**{**TINY, 'reference': True, 'scene_plate': True, 'motion': True,
+                                         'object_motion': True, 'object_code': True})).eval()
+    _copying_decoder_with_a_free_frame(model)
+    batch = sample_batch()
+    inputs = model.prepare(batch)
+    ctx = {m: v[:, :2] for m, v in inputs.items()}
+    arm = (batch['robot_mask'][:, :2] > 0) & batch['robot_mask_valid'][:, :2, None, None].bool()
+    here = arm[:, 1]
+    obj = torch.zeros_like(here)
+    obj[:, :, :32] = True                      # the object layer: the left half of the frame
+    _, memory = model.encode_context(ctx)
+    dyn = model.encode_dynamics({m: v[:, 2:] for m, v in inputs.items()}, memory)
+    k = dyn.z_q.shape[1]
+    still = torch.zeros(2, k, 2)               # the object does not move: the moved reference is the reference
+
+    def decode(guard):
+        monkeypatch.setattr(tok_mod, 'OBJECT_GUARD', guard)
+        memory.object_layer = torch.where(obj, 20.0, -20.0)[:, None].float()
+        return model.decode_dynamics(dyn.z_q, memory, shift=still)['rgb'][:, 0].permute(0, 2, 3, 1)
+
+    guarded, unguarded = decode(4.0), decode(0.0)
+    ref = memory.reference['rgb'].permute(0, 2, 3, 1)
+    plate = reference_outputs(scene_plate({'rgb': ctx['rgb']}, arm)[0])['rgb'].permute(0, 2, 3, 1)
+    on_obj, off_obj = here & obj, here & ~obj
+    assert on_obj.any() and off_obj.any(), 'the arm must reach both halves of the frame'
+    torch.testing.assert_close(guarded[on_obj], ref[on_obj], atol=1e-3, rtol=1e-3)       # the object stays
+    torch.testing.assert_close(guarded[off_obj], plate[off_obj], atol=1e-3, rtol=1e-3)   # the table elsewhere
+    torch.testing.assert_close(unguarded[on_obj], plate[on_obj], atol=1e-3, rtol=1e-3)   # without: painted over
+    assert not torch.allclose(ref[on_obj], plate[on_obj], atol=1e-2)

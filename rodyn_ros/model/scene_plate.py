@@ -20,6 +20,12 @@ ARM_THRESHOLD = 0.5   # a context pixel with a mask above this (where the mask i
 # the decoded mask calls a pixel free that is still arm, the table's depth behind a near arm is a larger relative
 # error than the ghost's, and the depth gate copies the arm's old depth less than the colour gate its colour.
 SWAPPED = ('rgb',)
+# Where the object layer, moved by this frame's shift, stands, the moved object is drawn from the warped
+# reference, and the plate must not paint the table over it: the swap is scaled by 1 - min(1, OBJECT_GUARD x the
+# moved layer), so a layer at a quarter of full strength already keeps the plate out. Without it, an object that
+# moves into the place the arm left (lifted, carried) was erased: on long held-out windows moved objects fell
+# from 17.2 to 13.9 dB after the first slide; 16.2 dB with a guard of 1, 16.6 with 4 (docs/model.md).
+OBJECT_GUARD = 4.0
 
 
 def fill_holes(values: torch.Tensor, known: torch.Tensor, max_iters: int | None = None) -> torch.Tensor:

@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from .layers import Block, CrossAttention, FewOutConv2d, RMSNorm
-from .scene_plate import SWAPPED, context_arm, scene_plate
+from .scene_plate import OBJECT_GUARD, SWAPPED, context_arm, scene_plate
 from .vq import VectorQuantizer
 
 MODALITIES = ('rgb', 'depth', 'mask')
@@ -477,7 +477,7 @@ class Decoder(nn.Module):
         if reference is not None and outputs is not None:
             reference = {m: reference[m] for m in heads}   # only those are blended (and moved)
         out, content = {}, {}
-        uncover = None
+        uncover = moved_layer = None
         if self.motion:   # fused: one grid; per modality otherwise, the rgb stream's motion moves every modality
             flow = self.flow(chunks['rgb'])
             if self.object_motion:   # the object layer, moved rigidly, in front of the dense field
@@ -519,6 +519,8 @@ class Decoder(nn.Module):
             if swap and m == 'mask':
                 arm = known_arm.float() if known_arm is not None else torch.sigmoid(img.float())
                 left = scene_arm * (1 - arm)   # free of the arm by 1 - p (docs/model.md: thresholds did no better)
+                if moved_layer is not None:    # the moved object stays in front of the plate (OBJECT_GUARD)
+                    left = left * (1 - (OBJECT_GUARD * moved_layer.to(left.dtype)).clamp(max=1))
                 if outputs is not None and 'mask' not in outputs:
                     continue
             out[m] = img
