@@ -172,38 +172,46 @@ def test_a_session_places_the_scene_by_the_known_future_masks_it_is_given():
     assert not torch.equal(a.depth[:, :, first].nan_to_num(-1), b.depth[:, :, first].nan_to_num(-1))
 
 
-def test_a_moved_object_stays_in_front_of_the_scene_plate(monkeypatch):
-    """Where the object layer (moved by the frame's shift) stands, the blend keeps the moved reference, not the
-    plate: an object carried into the place the arm left is not painted over with the table."""
-    from rodyn_ros.model import tokenizer as tok_mod
+def test_a_moved_object_is_drawn_without_the_arm_and_stays_in_front_of_the_scene_plate(monkeypatch):
+    """object_motion moves the object layer by its shift. Where the moved layer stands and this frame's arm does
+    not, the blend's reference is the object taken from the reference with its arm replaced by the plate (an arm
+    that covered it does not travel with it), and the plate does not paint the table over it (OBJECT_GUARD)."""
+    from rodyn_ros.model import scene_plate as plate_mod
 
     torch.manual_seed(0)
     model = Tokenizer(TokenizerConfig(**{**TINY, 'reference': True, 'scene_plate': True, 'motion': True,
                                          'object_motion': True, 'object_code': True})).eval()
-    _copying_decoder_with_a_free_frame(model)
+    _copying_decoder_with_a_free_frame(model)     # gates copy the reference; the decoded mask: no arm
     batch = sample_batch()
     inputs = model.prepare(batch)
     ctx = {m: v[:, :2] for m, v in inputs.items()}
     arm = (batch['robot_mask'][:, :2] > 0) & batch['robot_mask_valid'][:, :2, None, None].bool()
-    here = arm[:, 1]
-    obj = torch.zeros_like(here)
-    obj[:, :, :32] = True                      # the object layer: the left half of the frame
+    here = arm[:, 1]                                # the reference's arm
     _, memory = model.encode_context(ctx)
     dyn = model.encode_dynamics({m: v[:, 2:] for m, v in inputs.items()}, memory)
     k = dyn.z_q.shape[1]
-    still = torch.zeros(2, k, 2)               # the object does not move: the moved reference is the reference
+    layer = torch.full((2, 1, 64, 64), -20.0)
+    layer[..., :32] = 20.0                          # the object: the left half of the frame
+    right16 = torch.zeros(2, k, 2)
+    right16[..., 0] = 0.5                           # moved 16 px right (grid units: 2 = the frame side)
 
     def decode(guard):
-        monkeypatch.setattr(tok_mod, 'OBJECT_GUARD', guard)
-        memory.object_layer = torch.where(obj, 20.0, -20.0)[:, None].float()
-        return model.decode_dynamics(dyn.z_q, memory, shift=still)['rgb'][:, 0].permute(0, 2, 3, 1)
+        monkeypatch.setattr(plate_mod, 'OBJECT_GUARD', guard)
+        memory.object_layer = layer
+        return model.decode_dynamics(dyn.z_q, memory, shift=right16)['rgb'][:, 0].permute(0, 2, 3, 1)
 
     guarded, unguarded = decode(4.0), decode(0.0)
     ref = memory.reference['rgb'].permute(0, 2, 3, 1)
     plate = reference_outputs(scene_plate({'rgb': ctx['rgb']}, arm)[0])['rgb'].permute(0, 2, 3, 1)
-    on_obj, off_obj = here & obj, here & ~obj
-    assert on_obj.any() and off_obj.any(), 'the arm must reach both halves of the frame'
-    torch.testing.assert_close(guarded[on_obj], ref[on_obj], atol=1e-3, rtol=1e-3)       # the object stays
-    torch.testing.assert_close(guarded[off_obj], plate[off_obj], atol=1e-3, rtol=1e-3)   # the table elsewhere
-    torch.testing.assert_close(unguarded[on_obj], plate[on_obj], atol=1e-3, rtol=1e-3)   # without: painted over
-    assert not torch.allclose(ref[on_obj], plate[on_obj], atol=1e-2)
+    arm_free = torch.where(here[..., None], plate, ref)
+    region = torch.zeros_like(here)
+    region[..., 20:44] = True                       # inside the moved layer (columns 16-47)
+    source = torch.roll(arm_free, 16, dims=2)       # what was 16 px to the left
+    torch.testing.assert_close(guarded[region], source[region], atol=1e-3, rtol=1e-3)
+    left = region & here                            # where the reference had the arm, and it has gone
+    assert left.any() and (region & ~here).any(), 'the arm must reach into the moved object'
+    torch.testing.assert_close(unguarded[left], plate[left], atol=1e-3, rtol=1e-3)    # without: painted over
+    assert not torch.allclose(source[left], plate[left], atol=1e-2)
+    moved_arm = region & torch.roll(here, 16, dims=2) & ~here    # the arm would have travelled here with it
+    assert moved_arm.any()
+    assert not torch.allclose(guarded[moved_arm], torch.roll(ref, 16, dims=2)[moved_arm], atol=1e-2)

@@ -26,6 +26,13 @@ SWAPPED = ('rgb',)
 # moves into the place the arm left (lifted, carried) was erased: on long held-out windows moved objects fell
 # from 17.2 to 13.9 dB after the first slide; 16.2 dB with a guard of 1, 16.6 with 4 (docs/model.md).
 OBJECT_GUARD = 4.0
+# The place the object left (object_motion: its layer where it was, less the layer moved by the frame's shift)
+# shows the scene too, in depth (OBJECT_SWAPPED): the model's own shift places it, not the decoded arm mask, and a
+# still object (no shift) is never touched. The plate fills the layer above OBJECT_HOLE from its neighbours. Depth
+# only: in colour it cost moved objects 0.3 / 0.5 dB (a shift that overshoots erases the object where it still
+# is), for +0.1 dB whole-frame; in depth it gave validation AbsRel 0.0363 -> 0.0357 (docs/model.md).
+OBJECT_SWAPPED = ('depth',)
+OBJECT_HOLE = 0.25
 
 
 def fill_holes(values: torch.Tensor, known: torch.Tensor, max_iters: int | None = None) -> torch.Tensor:
@@ -65,6 +72,43 @@ def scene_plate(frames: dict[str, torch.Tensor], arm: torch.Tensor) -> tuple[dic
         out[m] = filled[:, c:c + n]
         c += n
     return out, seen
+
+
+def plate_holes(arm: torch.Tensor, layer: torch.Tensor | None) -> torch.Tensor:
+    """What the plate behind the object must not show: the context frames' arm (B, T0, H, W) bool and
+    object_motion's layer of the reference (B, 1, H, W) in [0, 1] above OBJECT_HOLE, in every frame (an older
+    frame shows the object about where the newest does)."""
+    return arm if layer is None else arm | (layer[:, :1] > OBJECT_HOLE)
+
+
+def plate_regions(scene_arm: torch.Tensor, arm: torch.Tensor, arm_known: bool, layer: torch.Tensor | None,
+                  moved_layer: torch.Tensor | None) -> dict[str, torch.Tensor]:
+    """Per modality, where the plate stands in for the blend's reference, (B, 1, H, W) in [0, 1].
+
+    scene_arm: the reference frame's arm; arm: this frame's (its decoded probability, or the known mask with
+    arm_known); layer, moved_layer: object_motion's layer of the reference and the layer moved by this frame's
+    shift (None without it). The arm left where the reference has it and this frame has not; colour takes that
+    (SWAPPED), every modality where the arm is known. The object left where its layer was and the moved layer is
+    not, off the arm; depth takes that (OBJECT_SWAPPED). The moved object stays in front of both
+    (OBJECT_GUARD)."""
+    arm_left = scene_arm * (1 - arm)   # free of the arm by 1 - p (docs/model.md: thresholds did no better)
+    guard = 1.0
+    obj_left = None
+    if moved_layer is not None:
+        moved = moved_layer.to(arm_left.dtype)
+        guard = 1 - (OBJECT_GUARD * moved).clamp(max=1)
+        if layer is not None and OBJECT_SWAPPED:
+            obj_left = (layer.to(arm_left.dtype) - moved).clamp(min=0) * (1 - arm)
+    out = {}
+    for m in ('rgb', 'depth'):
+        arm_part = arm_left if (m in SWAPPED or arm_known) else None
+        obj_part = obj_left if m in OBJECT_SWAPPED else None
+        if arm_part is None and obj_part is None:
+            continue
+        either = (arm_part if obj_part is None else obj_part if arm_part is None
+                  else 1 - (1 - arm_part) * (1 - obj_part))
+        out[m] = either * guard
+    return out
 
 
 def context_arm(mask_inputs: torch.Tensor) -> torch.Tensor:

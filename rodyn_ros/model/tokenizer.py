@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from .layers import Block, CrossAttention, FewOutConv2d, RMSNorm
-from .scene_plate import OBJECT_GUARD, SWAPPED, context_arm, scene_plate
+from .scene_plate import OBJECT_SWAPPED, SWAPPED, context_arm, plate_holes, plate_regions, scene_plate
 from .vq import VectorQuantizer
 
 MODALITIES = ('rgb', 'depth', 'mask')
@@ -477,7 +477,8 @@ class Decoder(nn.Module):
         if reference is not None and outputs is not None:
             reference = {m: reference[m] for m in heads}   # only those are blended (and moved)
         out, content = {}, {}
-        uncover = moved_layer = None
+        uncover = moved_layer = unarmed = None
+        unarmed_by = {}
         if self.motion:   # fused: one grid; per modality otherwise, the rgb stream's motion moves every modality
             flow = self.flow(chunks['rgb'])
             if self.object_motion:   # the object layer, moved rigidly, in front of the dense field
@@ -495,6 +496,11 @@ class Decoder(nn.Module):
                 uncover = self.flow_uncover(torch.cat([layer, moved_layer], dim=1))
                 content['object_layer_logit'], content['object_shift'] = layer_logit, shift
             warped = warp_reference(reference, flow)
+            if swap and moved_layer is not None:
+                # the moved object taken from the reference with its arm taken out (the plate where the reference
+                # shows the arm), so an arm that covered it does not travel with it; used off this frame's arm
+                unarmed = warp_reference(arm_free(reference, scene, scene_arm, known_arm is not None), flow)
+                unarmed = {m: unarmed[m] - warped[m] for m in unarmed}     # what taking the arm out changes
             content['warped'], content['flow'] = warped, flow
             if self.flow_stay is not None:
                 moved_logit = self._unpatchify(self.flow_stay(chunks['rgb']), 1)
@@ -507,20 +513,22 @@ class Decoder(nn.Module):
                 reference = {m: moved * warped[m] + (1 - moved) * reference[m].to(warped[m].dtype)
                              for m in reference}
             else:
-                reference = warped
-        left = None
+                moved, reference = 1.0, warped
+        left = {}   # per modality: where the plate stands in for the reference (scene_plate)
         for m in heads:
             ref = reference[m] if self.blend else None
-            if left is not None and m in scene and (m in SWAPPED or known_arm is not None):
-                # where the arm left: the scene behind it, not the arm
-                ref = ref + left.to(ref.dtype) * (scene[m].to(ref.dtype) - ref)
+            if m in unarmed_by:   # the moved object, arm-free where this frame's arm is not
+                ref = ref + unarmed_by[m].to(ref.dtype) * unarmed[m].to(ref.dtype)
+            if left.get(m) is not None and m in scene:   # where the arm or the object left: the scene behind it
+                ref = ref + left[m].to(ref.dtype) * (scene[m].to(ref.dtype) - ref)
             img, body = self._head(m, chunks[m], ref, uncover)
             content[m] = body
             if swap and m == 'mask':
                 arm = known_arm.float() if known_arm is not None else torch.sigmoid(img.float())
-                left = scene_arm * (1 - arm)   # free of the arm by 1 - p (docs/model.md: thresholds did no better)
-                if moved_layer is not None:    # the moved object stays in front of the plate (OBJECT_GUARD)
-                    left = left * (1 - (OBJECT_GUARD * moved_layer.to(left.dtype)).clamp(max=1))
+                left = plate_regions(scene_arm, arm, known_arm is not None,
+                                     None if moved_layer is None else layer, moved_layer)
+                if unarmed is not None:
+                    unarmed_by = {m: moved * moved_layer * (1 - arm) for m in unarmed}
                 if outputs is not None and 'mask' not in outputs:
                     continue
             out[m] = img
@@ -567,6 +575,14 @@ def warp_reference(reference: dict[str, torch.Tensor], flow: torch.Tensor) -> di
     grid = sampling_grid(flow)
     return {m: nn.functional.grid_sample(v.to(flow.dtype), grid, mode='bilinear', padding_mode='border',
                                          align_corners=False) for m, v in reference.items()}
+
+
+def arm_free(reference: dict[str, torch.Tensor], scene: dict[str, torch.Tensor], scene_arm: torch.Tensor,
+             arm_known: bool) -> dict[str, torch.Tensor]:
+    """The reference (per modality (B, C, H, W)) with its arm (scene_arm (B, 1, H, W) in [0, 1]) replaced by the
+    scene plate: in colour (`scene_plate.SWAPPED`), in every modality the plate has where the arm is known."""
+    return {m: reference[m] + scene_arm.to(reference[m].dtype) * (scene[m].to(reference[m].dtype) - reference[m])
+            if m in scene and (m in SWAPPED or arm_known) else reference[m] for m in reference}
 
 
 def sampling_grid(flow: torch.Tensor) -> torch.Tensor:
@@ -754,7 +770,12 @@ class Tokenizer(nn.Module):
         memory = ContextMemory(features, ref)
         if self.cfg.scene_plate:
             arm = context_arm(inputs['mask'])
-            plate, _ = scene_plate({m: inputs[m] for m in inputs if m != 'mask'}, arm)
+            frames = {m: inputs[m] for m in inputs if m != 'mask'}
+            plate, _ = scene_plate(frames, arm)
+            behind_object = {m: frames[m] for m in OBJECT_SWAPPED if m in frames}
+            if behind_object and self.dynamics_decoder.object_motion:   # the place the object left (`plate_regions`)
+                layer = torch.sigmoid(self.object_layer(memory).float())
+                plate.update(scene_plate(behind_object, plate_holes(arm, layer))[0])
             memory.scene = reference_outputs(plate)
             memory.scene_arm = arm[:, -1, None].to(features.dtype)
         return self._encoded(q, b, t), memory
