@@ -215,3 +215,60 @@ def test_a_moved_object_is_drawn_without_the_arm_and_stays_in_front_of_the_scene
     moved_arm = region & torch.roll(here, 16, dims=2) & ~here    # the arm would have travelled here with it
     assert moved_arm.any()
     assert not torch.allclose(guarded[moved_arm], torch.roll(ref, 16, dims=2)[moved_arm], atol=1e-2)
+
+
+def test_the_place_a_moved_object_left_shows_the_scene_behind_it_in_the_swapped_modalities(monkeypatch):
+    """OBJECT_SWAPPED (off by default): where the object layer was and its moved layer is not, off the arm, the
+    blend's reference in those modalities is a plate with the object filled from its neighbours; a still object
+    (no shift) is never touched."""
+    from rodyn_ros.model import scene_plate as plate_mod
+    from rodyn_ros.model import tokenizer as tok_mod
+
+    torch.manual_seed(0)
+    model = Tokenizer(TokenizerConfig(**{**TINY, 'reference': True, 'scene_plate': True, 'motion': True,
+                                         'object_motion': True, 'object_code': True})).eval()
+    _copying_decoder_with_a_free_frame(model)
+    batch = sample_batch()
+    inputs = model.prepare(batch)
+    ctx = {m: v[:, :2] for m, v in inputs.items()}
+    arm = (batch['robot_mask'][:, :2] > 0) & batch['robot_mask_valid'][:, :2, None, None].bool()
+    layer = torch.full((2, 1, 64, 64), -20.0)
+    layer[..., 8:40, 8:40] = 20.0                    # the object, in the reference
+
+    def decode(swapped, shift_px):
+        monkeypatch.setattr(plate_mod, 'OBJECT_SWAPPED', swapped)
+        monkeypatch.setattr(tok_mod, 'OBJECT_SWAPPED', swapped)
+        memory = memory_with_layer(model, ctx, layer)
+        dyn = model.encode_dynamics({m: v[:, 2:] for m, v in inputs.items()}, memory)
+        shift = torch.zeros(2, dyn.z_q.shape[1], 2)
+        shift[..., 0] = shift_px / 32
+        return model.decode_dynamics(dyn.z_q, memory, shift=shift)['depth'][:, 0, 0], memory
+
+    still, _ = decode(('depth',), 0)
+    moved, memory = decode(('depth',), 16)
+    off, _ = decode((), 16)
+    ref = memory.reference['depth'][:, 0]
+    behind = reference_outputs(scene_plate({'rgb': ctx['rgb'], 'depth': ctx['depth']},
+                                           arm | (torch.sigmoid(layer) > 0.25))[0])
+    vacated = torch.zeros(2, 64, 64, dtype=torch.bool)
+    vacated[:, 10:38, 10:22] = True                  # the layer's left part, which a 16 px shift right leaves
+    vacated &= ~arm[:, 1]
+    assert vacated.any()
+    torch.testing.assert_close(moved[vacated], behind['depth'][:, 0][vacated], atol=1e-3, rtol=1e-3)
+    torch.testing.assert_close(off[vacated], ref[vacated], atol=1e-3, rtol=1e-3)
+    assert not torch.allclose(ref[vacated], behind['depth'][:, 0][vacated], atol=1e-2)
+    free = ~arm[:, 1]
+    torch.testing.assert_close(still[free], ref[free], atol=1e-3, rtol=1e-3)   # no shift: nothing swapped
+
+
+def memory_with_layer(model, ctx, logit):
+    """The context's memory with the object layer set before the plate is built (encode_context builds the plate
+    behind the object from the memory's layer)."""
+    original = model.object_layer
+    model.object_layer = lambda memory: memory.object_layer if memory.object_layer is not None else logit
+    try:
+        _, memory = model.encode_context(ctx)
+    finally:
+        model.object_layer = original
+    memory.object_layer = logit
+    return memory

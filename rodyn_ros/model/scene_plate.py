@@ -27,11 +27,13 @@ SWAPPED = ('rgb',)
 # from 17.2 to 13.9 dB after the first slide; 16.2 dB with a guard of 1, 16.6 with 4 (docs/model.md).
 OBJECT_GUARD = 4.0
 # The place the object left (object_motion: its layer where it was, less the layer moved by the frame's shift)
-# shows the scene too, in depth (OBJECT_SWAPPED): the model's own shift places it, not the decoded arm mask, and a
-# still object (no shift) is never touched. The plate fills the layer above OBJECT_HOLE from its neighbours. Depth
-# only: in colour it cost moved objects 0.3 / 0.5 dB (a shift that overshoots erases the object where it still
-# is), for +0.1 dB whole-frame; in depth it gave validation AbsRel 0.0363 -> 0.0357 (docs/model.md).
-OBJECT_SWAPPED = ('depth',)
+# can show the scene too, in the modalities of OBJECT_SWAPPED: the model's own shift places it, not the decoded
+# arm mask, and a still object (no shift) is never touched; the plate fills the layer above OBJECT_HOLE from its
+# neighbours. Off (): in depth it gave validation AbsRel 0.0337 -> 0.0332, but imagined demos with it trained
+# worse hammer policies (imagined hammer 9/100 against 27/100 over two policy seeds, with the guard and the
+# arm-free moved object on too); in colour it cost moved objects 0.3 / 0.5 dB (docs/model.md "An object and the
+# plate").
+OBJECT_SWAPPED: tuple[str, ...] = ()
 OBJECT_HOLE = 0.25
 
 
