@@ -41,9 +41,9 @@ model:
   scene_plate: false               # with reference and the mask: where the newest context frame shows the arm and a
                                    #   future frame's decoded mask does not, blend the scene behind the arm (the
                                    #   context frames without the arm, holes filled from their neighbours), not the
-                                   #   arm; with object_motion the moved object stays in front of it and the place the
-                                   #   object left shows the scene in depth; decode-time only (`rodyn export
-                                   #   --scene-plate on` sets it on a trained model)
+                                   #   arm; with object_motion the moved object stays in front of it, drawn without the
+                                   #   arm that covered it; decode-time only (`rodyn export --scene-plate on` sets
+                                   #   it on a trained model)
 loss:
   rgb_l1: 1.0
   depth_l1: 1.0                    # L1 on valid depth, normalized by the dataset's depth mean / std

@@ -102,9 +102,9 @@ class TokenizerConfig:
     # With reference and a mask modality: where the reference frame shows the arm and the frame being drawn does
     # not (its own decoded mask), the blend's reference is the scene behind the arm (`scene_plate`) instead, so a
     # gate that copies the reference there draws the table, not a ghost of the arm. With object_motion the moved
-    # object stays in front of that scene, drawn without the arm that covered it, and the place it left shows the
-    # scene in depth (`scene_plate.plate_regions`). Decode-time only (no weights): `rodyn export --scene-plate`
-    # turns it on for a trained model (docs/model.md "The place the arm left", "An object and the plate").
+    # object stays in front of that scene, drawn without the arm that covered it (`scene_plate.plate_regions`).
+    # Decode-time only (no weights): `rodyn export --scene-plate` turns it on for a trained model (docs/model.md
+    # "The place the arm left", "An object and the plate").
     scene_plate: bool = False
     depth_mean: float = 1.0        # metres; set from the dataset statistics when training starts
     depth_std: float = 0.5
