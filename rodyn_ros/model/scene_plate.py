@@ -32,7 +32,8 @@ OBJECT_GUARD = 4.0
 # neighbours. Off (): in depth it gave validation AbsRel 0.0337 -> 0.0332, but imagined demos with it trained
 # worse hammer policies (imagined hammer 9/100 against 27/100 over two policy seeds, with the guard and the
 # arm-free moved object on too); in colour it cost moved objects 0.3 / 0.5 dB (docs/model.md "An object and the
-# plate").
+# plate"). On, the object layer is computed at encode time, and a scores-only rollout's masks then differ from a
+# full one's by ~1e-10 (test_plan_scoring compares them exactly).
 OBJECT_SWAPPED: tuple[str, ...] = ()
 OBJECT_HOLE = 0.25
 
