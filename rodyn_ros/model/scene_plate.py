@@ -104,13 +104,10 @@ def plate_regions(scene_arm: torch.Tensor, arm: torch.Tensor, arm_known: bool, l
             obj_left = (layer.to(arm_left.dtype) - moved).clamp(min=0) * (1 - arm)
     out = {}
     for m in ('rgb', 'depth'):
-        arm_part = arm_left if (m in SWAPPED or arm_known) else None
-        obj_part = obj_left if m in OBJECT_SWAPPED else None
-        if arm_part is None and obj_part is None:
-            continue
-        either = (arm_part if obj_part is None else obj_part if arm_part is None
-                  else 1 - (1 - arm_part) * (1 - obj_part))
-        out[m] = either * guard
+        parts = [p for p, on in ((arm_left, m in SWAPPED or arm_known), (obj_left, m in OBJECT_SWAPPED))
+                 if on and p is not None]
+        if parts:   # either place left: 1 - (1 - a)(1 - b)
+            out[m] = (parts[0] if len(parts) == 1 else 1 - (1 - parts[0]) * (1 - parts[1])) * guard
     return out
 
 

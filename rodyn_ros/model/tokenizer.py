@@ -501,8 +501,8 @@ class Decoder(nn.Module):
             if swap and moved_layer is not None:
                 # the moved object taken from the reference with its arm taken out (the plate where the reference
                 # shows the arm), so an arm that covered it does not travel with it; used off this frame's arm
-                unarmed = warp_reference(arm_free(reference, scene, scene_arm, known_arm is not None), flow)
-                unarmed = {m: unarmed[m] - warped[m] for m in unarmed}     # what taking the arm out changes
+                freed = arm_free(reference, scene, scene_arm, known_arm is not None)   # only what it changes
+                unarmed = {m: v - warped[m] for m, v in warp_reference(freed, flow).items()}
             content['warped'], content['flow'] = warped, flow
             if self.flow_stay is not None:
                 moved_logit = self._unpatchify(self.flow_stay(chunks['rgb']), 1)
@@ -522,7 +522,7 @@ class Decoder(nn.Module):
             if m in unarmed_by:   # the moved object, arm-free where this frame's arm is not
                 ref = ref + unarmed_by[m].to(ref.dtype) * unarmed[m].to(ref.dtype)
             if left.get(m) is not None and m in scene:   # where the arm or the object left: the scene behind it
-                ref = ref + left[m].to(ref.dtype) * (scene[m].to(ref.dtype) - ref)
+                ref = toward(ref, scene[m], left[m])
             img, body = self._head(m, chunks[m], ref, uncover)
             content[m] = body
             if swap and m == 'mask':
@@ -581,10 +581,16 @@ def warp_reference(reference: dict[str, torch.Tensor], flow: torch.Tensor) -> di
 
 def arm_free(reference: dict[str, torch.Tensor], scene: dict[str, torch.Tensor], scene_arm: torch.Tensor,
              arm_known: bool) -> dict[str, torch.Tensor]:
-    """The reference (per modality (B, C, H, W)) with its arm (scene_arm (B, 1, H, W) in [0, 1]) replaced by the
-    scene plate: in colour (`scene_plate.SWAPPED`), in every modality the plate has where the arm is known."""
-    return {m: reference[m] + scene_arm.to(reference[m].dtype) * (scene[m].to(reference[m].dtype) - reference[m])
-            if m in scene and (m in SWAPPED or arm_known) else reference[m] for m in reference}
+    """The modalities of the reference (per modality (B, C, H, W)) whose arm (scene_arm (B, 1, H, W) in [0, 1])
+    the scene plate replaces: colour (`scene_plate.SWAPPED`), every modality the plate has where the arm is known.
+    The others are left out (nothing changes there)."""
+    return {m: toward(v, scene[m], scene_arm) for m, v in reference.items()
+            if m in scene and (m in SWAPPED or arm_known)}
+
+
+def toward(ref: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """ref moved toward target by weight (broadcast; 0: ref, 1: target), in ref's dtype."""
+    return ref + weight.to(ref.dtype) * (target.to(ref.dtype) - ref)
 
 
 def sampling_grid(flow: torch.Tensor) -> torch.Tensor:
